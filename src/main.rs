@@ -1,0 +1,304 @@
+//! The `homeward` command line: thin wiring over the library.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use homeward::planner::{DriftBound, Strategy};
+use homeward::study::{self, StudyConfig, StudyReport};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::{self, IsTerminal, Write};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "homeward",
+    version,
+    about = "Brings a drone home when GPS fails"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Monte-Carlo study of the shortcut planner on random graphs (paper section 5.1).
+    Study(StudyArgs),
+    /// The paper's Table 1: the three data sets of section 5.1, next to the paper's figures.
+    Table1(Table1Args),
+    /// JSON-lines planning service on stdin/stdout: one answer line per request line.
+    Plan,
+}
+
+#[derive(Args)]
+struct CommonStudyArgs {
+    /// Random graphs per data set.
+    #[arg(long, default_value_t = 1000)]
+    graphs: usize,
+    /// Monte-Carlo runs per graph.
+    #[arg(long, default_value_t = 100)]
+    runs: usize,
+    /// Maximal drift ratio (lateral error per distance flown); alpha = atan(ratio).
+    #[arg(long, default_value_t = 0.05, conflicts_with = "alpha_deg")]
+    drift_ratio: f64,
+    /// Maximal angular drift alpha, degrees (instead of --drift-ratio).
+    #[arg(long)]
+    alpha_deg: Option<f64>,
+    /// Seed of every random draw.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Strategy: paper, retrace (default: the project's default strategy).
+    #[arg(long)]
+    strategy: Option<String>,
+    /// Print one JSON object per data set as the last line(s).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct StudyArgs {
+    /// Vertices per random graph (first = goal, last = GPS-loss point).
+    #[arg(long, default_value_t = 10)]
+    vertices: usize,
+    /// Side of the square the vertices are drawn in, metres.
+    #[arg(long, default_value_t = 500.0)]
+    side_m: f64,
+    #[command(flatten)]
+    common: CommonStudyArgs,
+    /// Write one CSV row per graph to this file.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Print graph number I of this study as a `homeward plan` request and exit.
+    #[arg(long, value_name = "I")]
+    dump_graph: Option<usize>,
+}
+
+#[derive(Args)]
+struct Table1Args {
+    #[command(flatten)]
+    common: CommonStudyArgs,
+}
+
+/// Paper's Table 1: (vertices, side_m, p50, p95, p99).
+const TABLE1: [(usize, f64, f64, f64, f64); 3] = [
+    (10, 500.0, 1.010, 1.160, 1.479),
+    (10, 5000.0, 1.011, 1.139, 1.449),
+    (100, 500.0, 1.002, 1.021, 1.093),
+];
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Study(args) => cmd_study(args),
+        Command::Table1(args) => cmd_table1(args),
+        Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
+            .context("plan: stdin/stdout"),
+    }
+}
+
+fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConfig> {
+    let drift = match c.alpha_deg {
+        Some(a) => DriftBound::from_deg(a)?,
+        None => DriftBound::from_ratio(c.drift_ratio)
+            .with_context(|| format!("--drift-ratio {}", c.drift_ratio))?,
+    };
+    let strategy = match &c.strategy {
+        Some(name) => name.parse::<Strategy>()?,
+        None => Strategy::DEFAULT,
+    };
+    if vertices < 2 {
+        bail!("--vertices: {vertices}; at least 2 (goal and GPS-loss point)");
+    }
+    if !(side_m.is_finite() && side_m > 0.0) {
+        bail!("--side-m: {side_m}; must be a positive length");
+    }
+    if c.graphs == 0 || c.runs == 0 {
+        bail!("--graphs and --runs must be at least 1");
+    }
+    Ok(StudyConfig {
+        vertices,
+        side_m,
+        graphs: c.graphs,
+        runs: c.runs,
+        drift,
+        seed: c.seed,
+        strategy,
+    })
+}
+
+fn run(
+    cfg: &StudyConfig,
+    threads: usize,
+    label: &str,
+) -> Result<(StudyReport, Vec<study::GraphResult>)> {
+    let bar = if io::stderr().is_terminal() {
+        let b = ProgressBar::new(cfg.graphs as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{msg} [{bar:40}] {pos}/{len} graphs, {elapsed} (eta {eta})",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        b.set_message(label.to_string());
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let out = study::run_study(cfg, threads, &|| bar.inc(1)).context("thread pool")?;
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+fn print_header(out: &mut impl Write) -> io::Result<()> {
+    writeln!(
+        out,
+        "{:<9} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8} {:>8}",
+        "strategy", "vertices", "side_m", "p50", "p95", "p99", "mean", "max", "failures", "wall_s"
+    )
+}
+
+fn print_row(out: &mut impl Write, r: &StudyReport) -> io::Result<()> {
+    writeln!(
+        out,
+        "{:<9} {:>8} {:>8} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>8} {:>8.2}",
+        r.strategy, r.vertices, r.side_m, r.p50, r.p95, r.p99, r.mean, r.max, r.failures, r.wall_s
+    )
+}
+
+fn cmd_study(args: StudyArgs) -> Result<()> {
+    let cfg = config(&args.common, args.vertices, args.side_m)?;
+    if let Some(i) = args.dump_graph {
+        let pts = study::random_graph(cfg.seed, i, cfg.vertices, cfg.side_m);
+        let (last, kf) = pts.split_last().context("empty graph")?;
+        let req = serde_json::json!({
+            "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+            "position": [last.x, last.y],
+            "alpha_deg": cfg.drift.alpha_deg(),
+            "strategy": cfg.strategy.name(),
+        });
+        println!("{req}");
+        return Ok(());
+    }
+    let (report, per_graph) = run(&cfg, args.common.threads, "study")?;
+    let mut out = io::stdout().lock();
+    print_header(&mut out)?;
+    print_row(&mut out, &report)?;
+    writeln!(
+        out,
+        "alpha {:.4} deg, {} graphs x {} runs, seed {}, {} threads; missed map {}, no convergence {}; legs/run {:.2}, shortcuts/run {:.2}; worst graphs {:?}",
+        report.alpha_deg,
+        report.graphs,
+        report.runs,
+        report.seed,
+        report.threads,
+        report.missed_map,
+        report.no_convergence,
+        report.mean_legs,
+        report.mean_shortcuts,
+        report.worst_graphs
+    )?;
+    if let Some(path) = &args.csv {
+        write_csv(path, &per_graph).with_context(|| format!("--csv {}", path.display()))?;
+    }
+    if args.common.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+    }
+    Ok(())
+}
+
+fn write_csv(path: &PathBuf, rows: &[study::GraphResult]) -> io::Result<()> {
+    let mut f = io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(
+        f,
+        "graph,direct_m,ratio,ok_runs,missed_map,no_convergence,mean_legs,mean_shortcuts"
+    )?;
+    for g in rows {
+        let ratio = g.ratio.map(|r| r.to_string()).unwrap_or_default();
+        writeln!(
+            f,
+            "{},{},{},{},{},{},{},{}",
+            g.graph,
+            g.direct_m,
+            ratio,
+            g.ok_runs,
+            g.missed_map,
+            g.no_convergence,
+            g.mean_legs,
+            g.mean_shortcuts
+        )?;
+    }
+    f.flush()
+}
+
+fn cmd_table1(args: Table1Args) -> Result<()> {
+    let mut reports = Vec::new();
+    for (i, &(n, x, ..)) in TABLE1.iter().enumerate() {
+        // Each data set is its own sample: seed + set index. (The planner is scale-invariant,
+        // so sets 1 and 2 with one seed would be the same graphs, scaled, with equal ratios.)
+        let mut cfg = config(&args.common, n, x)?;
+        cfg.seed = args.common.seed.wrapping_add(i as u64);
+        let (r, _) = run(&cfg, args.common.threads, &format!("data set {}", i + 1))?;
+        reports.push(r);
+    }
+    let mut out = io::stdout().lock();
+    let first = &reports[0];
+    writeln!(
+        out,
+        "Table 1: travel distance ratio (mean flown / direct), quantiles over {} graphs x {} runs, alpha {:.4} deg, strategy {}, seeds {}..{}",
+        first.graphs,
+        first.runs,
+        first.alpha_deg,
+        first.strategy,
+        first.seed,
+        first.seed.wrapping_add(2)
+    )?;
+    writeln!(
+        out,
+        "{:<4} {:>8} {:>7} | {:>6} {:>6} {:>6} | {:>6} {:>6} {:>6} | {:>8} {:>7}",
+        "set",
+        "vertices",
+        "side_m",
+        "p50",
+        "p95",
+        "p99",
+        "paper",
+        "paper",
+        "paper",
+        "failures",
+        "wall_s"
+    )?;
+    for (i, (r, &(_, _, p50, p95, p99))) in reports.iter().zip(TABLE1.iter()).enumerate() {
+        writeln!(
+            out,
+            "{:<4} {:>8} {:>7} | {:>6.3} {:>6.3} {:>6.3} | {:>6.3} {:>6.3} {:>6.3} | {:>8} {:>7.2}",
+            i + 1,
+            r.vertices,
+            r.side_m,
+            r.p50,
+            r.p95,
+            r.p99,
+            p50,
+            p95,
+            p99,
+            r.failures,
+            r.wall_s
+        )?;
+    }
+    let total: f64 = reports.iter().map(|r| r.wall_s).sum();
+    writeln!(out, "total wall time {total:.2} s")?;
+    if args.common.json {
+        for r in &reports {
+            writeln!(out, "{}", serde_json::to_string(r)?)?;
+        }
+    }
+    Ok(())
+}

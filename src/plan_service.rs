@@ -1,0 +1,199 @@
+//! `homeward plan`: a JSON-lines planning service. One request per input line, one answer
+//! line per request, flushed at once; a bad request gets `{"error": "..."}` and the service
+//! keeps answering.
+//!
+//! Request: `{"keyframes": [[x,y], ...], "position": [x,y], "alpha_deg": a, "edge": k,
+//! "strategy": "paper"}` in the local frame (x east, y north, metres). `keyframes[0]` is the
+//! goal; consecutive keyframes are joined. With `edge`, the position lies on the segment
+//! `keyframes[k]..keyframes[k+1]` (a relocalization point); without it the position is the
+//! GPS-loss point, joined to the last keyframe (it may equal it).
+//!
+//! Answer: `{"leg":"arrived"}`, `{"leg":"follow","waypoints":[[x,y],...]}` or
+//! `{"leg":"shortcut","direction":[dx,dy]}`, with diagnostics `strategy`, `case`,
+//! `rotation_deg`, `cones_tried`.
+
+use crate::planner::{DriftBound, EnuM, Leg, MappedPath, Strategy};
+use serde::Deserialize;
+use serde_json::{Value, json};
+use std::io::{self, BufRead, Write};
+
+/// One request line.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Request {
+    /// Keyframe positions, goal first, metres.
+    keyframes: Vec<[f64; 2]>,
+    /// The vehicle's position, metres.
+    position: [f64; 2],
+    /// Maximal angular drift, degrees, in (0, 90).
+    alpha_deg: f64,
+    /// The segment the position lies on, if it is a relocalization point.
+    #[serde(default)]
+    edge: Option<usize>,
+    /// Strategy name; the project's default if absent.
+    #[serde(default)]
+    strategy: Option<String>,
+}
+
+fn pt(p: [f64; 2]) -> EnuM {
+    EnuM::new(p[0], p[1])
+}
+
+fn error(msg: impl std::fmt::Display) -> Value {
+    json!({ "error": msg.to_string() })
+}
+
+/// The answer to one request line (without the newline).
+pub fn answer(line: &str) -> String {
+    let value = match serde_json::from_str::<Request>(line) {
+        Err(e) if line.trim().is_empty() => error(format!("empty request line ({e})")),
+        Err(e) => error(format!("bad request: {e}")),
+        Ok(req) => match plan(req) {
+            Ok(v) => v,
+            Err(msg) => error(msg),
+        },
+    };
+    value.to_string()
+}
+
+fn plan(req: Request) -> Result<Value, String> {
+    let strategy = match &req.strategy {
+        Some(name) => name.parse::<Strategy>().map_err(|e| e.to_string())?,
+        None => Strategy::DEFAULT,
+    };
+    let drift = DriftBound::from_deg(req.alpha_deg).map_err(|e| e.to_string())?;
+    let keyframes: Vec<EnuM> = req.keyframes.iter().copied().map(pt).collect();
+    let position = pt(req.position);
+    let (map, at) = match req.edge {
+        None => MappedPath::with_gps_loss_point(keyframes, position),
+        Some(edge) => MappedPath::new(keyframes).and_then(|m| {
+            let at = m.locate_on_edge(edge, position)?;
+            Ok((m, at))
+        }),
+    }
+    .map_err(|e| e.to_string())?;
+    let step = strategy.step(&map, &at, drift).map_err(|e| e.to_string())?;
+    let mut v = match &step.leg {
+        Leg::Arrived => json!({ "leg": "arrived" }),
+        Leg::Follow { waypoints, .. } => json!({
+            "leg": "follow",
+            "waypoints": waypoints.iter().map(|w| [w.x, w.y]).collect::<Vec<_>>(),
+        }),
+        Leg::Shortcut { direction } => json!({
+            "leg": "shortcut",
+            "direction": [direction.x, direction.y],
+        }),
+    };
+    v["strategy"] = json!(strategy.name());
+    v["case"] = json!(step.case.name());
+    v["rotation_deg"] = json!(step.rotation_rad.to_degrees());
+    v["cones_tried"] = json!(step.cones_tried);
+    if at.pos != position {
+        v["snap_m"] = json!(at.pos.dist(position));
+    }
+    Ok(v)
+}
+
+/// Serves requests from `input` until end of input, answering on `output`.
+pub fn serve(mut input: impl BufRead, mut output: impl Write) -> io::Result<()> {
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        if input.read_until(b'\n', &mut buf)? == 0 {
+            return Ok(());
+        }
+        let line = match std::str::from_utf8(&buf) {
+            Ok(s) => answer(s.trim_end_matches(['\n', '\r'])),
+            Err(e) => error(format!("bad request: not UTF-8 ({e})")).to_string(),
+        };
+        output.write_all(line.as_bytes())?;
+        output.write_all(b"\n")?;
+        output.flush()?;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(line: &str) -> Value {
+        serde_json::from_str(&answer(line)).unwrap()
+    }
+
+    #[test]
+    fn answers_each_leg_kind() {
+        let v = parse(r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3}"#);
+        assert_eq!(v["leg"], "arrived");
+        let v = parse(r#"{"keyframes": [[0,0],[10,0]], "position": [10,0], "alpha_deg": 3}"#);
+        assert_eq!(v["leg"], "follow");
+        assert_eq!(v["waypoints"], json!([[0.0, 0.0]]));
+        let v = parse(
+            r#"{"keyframes": [[0,0],[-50,0],[-50,10],[50,10],[50,100]], "position": [0,100], "alpha_deg": 2.86}"#,
+        );
+        assert_eq!(v["leg"], "shortcut", "{v}");
+        assert_eq!(v["case"], "ray_to_ray");
+    }
+
+    #[test]
+    fn bad_requests_name_the_problem() {
+        let cases = [
+            ("{not json", "bad request"),
+            (
+                r#"{"keyframes": [], "position": [0,0], "alpha_deg": 3}"#,
+                "keyframes",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 90}"#,
+                "alpha_deg",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 0}"#,
+                "alpha_deg",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": 3, "edge": 1}"#,
+                "edge",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[1,1e999]], "position": [0,0], "alpha_deg": 3}"#,
+                "bad request",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[1,1e300]], "position": [0,0], "alpha_deg": 3}"#,
+                "keyframes[1]",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "strategy": "x"}"#,
+                "strategy",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "typo": 1}"#,
+                "typo",
+            ),
+            ("", "empty"),
+        ];
+        for (line, needle) in cases {
+            let v = parse(line);
+            let e = v["error"]
+                .as_str()
+                .unwrap_or_else(|| panic!("{line} -> {v}"));
+            assert!(e.contains(needle), "{line} -> {e}");
+        }
+    }
+
+    #[test]
+    fn the_service_keeps_answering_after_bad_input() {
+        let input =
+            b"garbage\n\xff\xfe\n{\"keyframes\": [[0,0]], \"position\": [0,0], \"alpha_deg\": 3}\n";
+        let mut out = Vec::new();
+        serve(&input[..], &mut out).unwrap();
+        let lines: Vec<Value> = String::from_utf8(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 3);
+        assert!(lines[0]["error"].is_string() && lines[1]["error"].is_string());
+        assert_eq!(lines[2]["leg"], "arrived");
+    }
+}

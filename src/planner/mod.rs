@@ -1,0 +1,273 @@
+//! The homing planner: pure geometry, no IO, no clock.
+//!
+//! The mapped path (the paper's graph G: keyframes in flight order, goal first) lives in a
+//! local metric frame ([`EnuM`]: x east, y north, metres). One planning step takes the map,
+//! the vehicle's position on it and the drift bound, and returns the next [`Leg`]:
+//! * [`Leg::Arrived`]: the position is the goal;
+//! * [`Leg::Follow`]: fly localized along mapped edges through the waypoints;
+//! * [`Leg::Shortcut`]: fly a unit direction through unmapped area until the mapped path is
+//!   crossed, where the camera relocalizes and the next step is planned.
+//!
+//! Strategies ([`Strategy`]): `paper` is section 4 of the seed paper, faithfully
+//! ([`paper`]); `retrace` flies the mapped path back, the naive baseline the paper names.
+//!
+//! # Layout
+//! * [`geom`]: points, directions and the exact orientation predicate.
+//! * [`path`]: the mapped path and positions on it.
+//! * `cone`: the drift area and the temporary graph G_t, evaluated with exact predicates.
+//! * [`paper`]: the paper's three cases (direct, ray-to-ray, rotate).
+//! * [`flight`]: where a ray from a position first crosses the mapped path (used by the study
+//!   and by the safety checks).
+
+mod cone;
+pub mod flight;
+pub mod geom;
+pub mod paper;
+pub mod path;
+
+pub use geom::{EnuM, UnitDir};
+pub use path::{MappedPath, PathPos};
+
+use std::fmt;
+use std::str::FromStr;
+
+/// Errors of the planner. Every message names the offending field or value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// The map has no keyframe.
+    #[error("keyframes: empty; the first keyframe is the goal, at least one is needed")]
+    EmptyMap,
+    /// A coordinate is NaN, infinite or absurdly large.
+    #[error("{field}: coordinate ({}, {}) is not finite or exceeds {} m", value.x, value.y, path::MAX_COORD_M)]
+    BadCoordinate {
+        /// Which input (e.g. `keyframes[3]`).
+        field: String,
+        /// The value given.
+        value: EnuM,
+    },
+    /// The maximal angular drift is outside (0, 90) degrees.
+    #[error("alpha_deg: {alpha_deg} is outside (0, 90) degrees")]
+    BadAlpha {
+        /// The value given, degrees.
+        alpha_deg: f64,
+    },
+    /// `edge` names a segment the map does not have.
+    #[error("edge: {edge} is out of range; the map has {segments} segment(s), numbered from 0")]
+    EdgeOutOfRange {
+        /// The value given.
+        edge: usize,
+        /// Segments in the map.
+        segments: usize,
+    },
+    /// The position given as lying on `edge` is off it.
+    #[error(
+        "position: {off_m} m off edge {edge} (tolerance {tol_m} m); project it on the edge first"
+    )]
+    NotOnEdge {
+        /// The edge given.
+        edge: usize,
+        /// Distance from the edge, metres.
+        off_m: f64,
+        /// Accepted distance, metres.
+        tol_m: f64,
+    },
+    /// No case of the algorithm produced a leg (the convergence proof's claim failed).
+    #[error(
+        "no safe leg: tried {cones_tried} drift areas without a direct or valid ray-to-ray connection"
+    )]
+    NoSafeLeg {
+        /// Drift areas evaluated.
+        cones_tried: usize,
+    },
+    /// An unknown strategy name.
+    #[error("strategy: unknown {0:?}; known: {known}", known = Strategy::NAMES.join(", "))]
+    UnknownStrategy(String),
+}
+
+/// The maximal angular drift of visual odometry, alpha: the heading error is bounded by it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriftBound {
+    alpha_rad: f64,
+}
+
+impl DriftBound {
+    /// From degrees; must be in (0, 90).
+    pub fn from_deg(alpha_deg: f64) -> Result<Self, PlanError> {
+        if !(alpha_deg > 0.0 && alpha_deg < 90.0) {
+            return Err(PlanError::BadAlpha { alpha_deg });
+        }
+        Ok(Self {
+            alpha_rad: alpha_deg.to_radians(),
+        })
+    }
+
+    /// From a drift ratio (lateral error per distance flown): alpha = atan(ratio).
+    pub fn from_ratio(ratio: f64) -> Result<Self, PlanError> {
+        Self::from_deg(ratio.atan().to_degrees())
+    }
+
+    /// alpha, radians.
+    pub fn alpha_rad(self) -> f64 {
+        self.alpha_rad
+    }
+
+    /// alpha, degrees.
+    pub fn alpha_deg(self) -> f64 {
+        self.alpha_rad.to_degrees()
+    }
+
+    /// Half-angle of the drift areas the planner evaluates, radians: alpha widened by a
+    /// relative 1e-9 plus 1e-12 rad (and kept below pi/2). The margin makes a shortcut safe
+    /// *at* the drift extremes: a rotation puts a boundary ray of the true alpha exactly on a
+    /// vertex, and the flown ray at exactly +-alpha must still cross the barrier the planner
+    /// found, whatever the last bit of the computed directions. It is far above the rounding of
+    /// the directions (~1e-16 rad) and far below any physical meaning.
+    pub fn planning_half_angle_rad(self) -> f64 {
+        let widened = self.alpha_rad * (1.0 + 1e-9) + 1e-12;
+        widened.min(0.5 * (self.alpha_rad + std::f64::consts::FRAC_PI_2))
+    }
+}
+
+/// Which of the algorithm's cases produced a leg.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Case {
+    /// At the goal.
+    Arrived,
+    /// Direct connection: the mapped way home lies in the drift area.
+    Direct,
+    /// Ray-to-ray connection: a mapped piece closes the drift area.
+    RayToRay,
+    /// Retrace: the whole mapped way home (the `retrace` strategy).
+    Retrace,
+}
+
+impl Case {
+    /// Name used in JSON answers.
+    pub fn name(self) -> &'static str {
+        match self {
+            Case::Arrived => "arrived",
+            Case::Direct => "direct",
+            Case::RayToRay => "ray_to_ray",
+            Case::Retrace => "retrace",
+        }
+    }
+}
+
+/// The next leg to fly.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Leg {
+    /// At the goal.
+    Arrived,
+    /// Fly localized along mapped edges through `waypoints`; the last one is `end`, where the
+    /// next step is planned.
+    Follow {
+        /// Waypoints on the mapped path, in order, not including the current position.
+        waypoints: Vec<EnuM>,
+        /// Where the leg ends, as a position on the map.
+        end: PathPos,
+    },
+    /// Fly this direction until the mapped path is crossed.
+    Shortcut {
+        /// Unit direction, ENU.
+        direction: UnitDir,
+    },
+}
+
+/// One planning step's answer: the leg and how it was found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    /// What to fly.
+    pub leg: Leg,
+    /// The case that produced it.
+    pub case: Case,
+    /// Rotation of the drift area from the goal direction, radians (counter-clockwise
+    /// positive); 0 unless the rotate case was needed.
+    pub rotation_rad: f64,
+    /// Drift areas evaluated to find the leg.
+    pub cones_tried: usize,
+}
+
+impl Step {
+    fn new(leg: Leg, case: Case) -> Self {
+        Self {
+            leg,
+            case,
+            rotation_rad: 0.0,
+            cones_tried: 0,
+        }
+    }
+}
+
+/// A homing strategy, selectable by name (`homeward study --strategy`, `"strategy"` in
+/// `homeward plan`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Strategy {
+    /// Section 4 of the seed paper.
+    Paper,
+    /// Fly the mapped path back to the goal.
+    Retrace,
+}
+
+impl Strategy {
+    /// Names accepted by [`FromStr`].
+    pub const NAMES: [&'static str; 2] = ["paper", "retrace"];
+
+    /// The project's default strategy.
+    pub const DEFAULT: Strategy = Strategy::Paper;
+
+    /// The strategy's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Paper => "paper",
+            Strategy::Retrace => "retrace",
+        }
+    }
+
+    /// One planning step from `at` on `map`.
+    pub fn step(
+        self,
+        map: &MappedPath,
+        at: &PathPos,
+        drift: DriftBound,
+    ) -> Result<Step, PlanError> {
+        if at.pos == map.goal() {
+            return Ok(Step::new(Leg::Arrived, Case::Arrived));
+        }
+        match self {
+            Strategy::Paper => paper::step(map, at, drift),
+            Strategy::Retrace => Ok(retrace(map, at)),
+        }
+    }
+}
+
+impl FromStr for Strategy {
+    type Err = PlanError;
+    fn from_str(s: &str) -> Result<Self, PlanError> {
+        match s {
+            "paper" => Ok(Strategy::Paper),
+            "retrace" => Ok(Strategy::Retrace),
+            other => Err(PlanError::UnknownStrategy(other.to_string())),
+        }
+    }
+}
+
+impl fmt::Display for Strategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The whole mapped way home as one follow leg.
+fn retrace(map: &MappedPath, at: &PathPos) -> Step {
+    let goal_pos = PathPos {
+        pos: map.goal(),
+        seg: 0,
+    };
+    Step::new(
+        Leg::Follow {
+            waypoints: map.way_home(at),
+            end: goal_pos,
+        },
+        Case::Retrace,
+    )
+}

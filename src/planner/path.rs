@@ -1,0 +1,253 @@
+//! The mapped path: keyframe positions joined in flight order (the paper's graph G), and
+//! positions on it.
+
+use super::PlanError;
+use super::geom::{EnuM, project_on_segment};
+
+/// Largest coordinate accepted, metres. Local frames are anchored at home; anything beyond a
+/// million kilometres is corrupt input, and keeping coordinates bounded keeps every product in
+/// the orientation predicate far from overflow.
+pub const MAX_COORD_M: f64 = 1e9;
+
+/// The paper's graph G: keyframe positions in flight order, each joined to its predecessor.
+///
+/// Invariants: at least one point; every coordinate finite with magnitude <= [`MAX_COORD_M`].
+/// `points()[0]` is the goal (take-off point). Zero-length edges (repeated keyframes) are allowed.
+#[derive(Debug, Clone)]
+pub struct MappedPath {
+    /// Keyframe positions, goal first.
+    pts: Vec<EnuM>,
+    /// `cum_m[i]`: length along the path from the goal to `pts[i]`, metres.
+    cum_m: Vec<f64>,
+    /// Axis-aligned bounding box: (min, max) corners.
+    bbox: (EnuM, EnuM),
+}
+
+/// A position on the mapped path: on segment `seg` (from `points()[seg]` to
+/// `points()[seg + 1]`), so that the mapped way home is `pos`, `points()[seg]`, ..., `points()[0]`.
+/// For a one-point map, `seg` is 0 and `pos` is the goal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PathPos {
+    /// Where the vehicle is, metres.
+    pub pos: EnuM,
+    /// Index of the segment it lies on.
+    pub seg: usize,
+}
+
+impl MappedPath {
+    /// Validates and indexes keyframe positions (goal first).
+    pub fn new(pts: Vec<EnuM>) -> Result<Self, PlanError> {
+        if pts.is_empty() {
+            return Err(PlanError::EmptyMap);
+        }
+        for (i, p) in pts.iter().enumerate() {
+            if !p.is_finite() || p.max_abs() > MAX_COORD_M {
+                return Err(PlanError::BadCoordinate {
+                    field: format!("keyframes[{i}]"),
+                    value: *p,
+                });
+            }
+        }
+        let mut cum_m = Vec::with_capacity(pts.len());
+        let mut acc = 0.0;
+        cum_m.push(0.0);
+        for w in pts.windows(2) {
+            acc += w[0].dist(w[1]);
+            cum_m.push(acc);
+        }
+        let mut lo = pts[0];
+        let mut hi = pts[0];
+        for p in &pts {
+            lo = EnuM::new(lo.x.min(p.x), lo.y.min(p.y));
+            hi = EnuM::new(hi.x.max(p.x), hi.y.max(p.y));
+        }
+        Ok(Self {
+            pts,
+            cum_m,
+            bbox: (lo, hi),
+        })
+    }
+
+    /// The map of a GPS-loss request: the keyframes, plus the GPS-loss position joined to the
+    /// last keyframe unless it equals it. Returns the map and the start on it.
+    pub fn with_gps_loss_point(
+        mut keyframes: Vec<EnuM>,
+        position: EnuM,
+    ) -> Result<(Self, PathPos), PlanError> {
+        check_position(position)?;
+        if keyframes.is_empty() {
+            return Err(PlanError::EmptyMap);
+        }
+        if keyframes.last() != Some(&position) {
+            keyframes.push(position);
+        }
+        let map = Self::new(keyframes)?;
+        let start = map.end();
+        Ok((map, start))
+    }
+
+    /// The keyframe positions, goal first.
+    pub fn points(&self) -> &[EnuM] {
+        &self.pts
+    }
+
+    /// Number of segments (keyframes minus one).
+    pub fn segment_count(&self) -> usize {
+        self.pts.len() - 1
+    }
+
+    /// The goal: the first keyframe (take-off point).
+    pub fn goal(&self) -> EnuM {
+        self.pts[0]
+    }
+
+    /// The last keyframe as a position on the path.
+    pub fn end(&self) -> PathPos {
+        PathPos {
+            pos: self.pts[self.pts.len() - 1],
+            seg: self.pts.len().saturating_sub(2),
+        }
+    }
+
+    /// Bounding box (min corner, max corner), metres.
+    pub fn bbox(&self) -> (EnuM, EnuM) {
+        self.bbox
+    }
+
+    /// Distance from `p` to the farthest point of the bounding box, metres: an upper bound on
+    /// the distance from `p` to any point of the map.
+    pub fn reach_from(&self, p: EnuM) -> f64 {
+        let (lo, hi) = self.bbox;
+        let dx = (p.x - lo.x).abs().max((p.x - hi.x).abs());
+        let dy = (p.y - lo.y).abs().max((p.y - hi.y).abs());
+        dx.hypot(dy)
+    }
+
+    /// Side of the bounding box's largest dimension, metres.
+    pub fn extent_m(&self) -> f64 {
+        let (lo, hi) = self.bbox;
+        (hi.x - lo.x).max(hi.y - lo.y)
+    }
+
+    /// A length below which two points on this map are the same point up to rounding, metres:
+    /// relative to the map's extent and to the magnitude of its coordinates.
+    pub fn length_eps_m(&self) -> f64 {
+        let (lo, hi) = self.bbox;
+        let mag = lo.max_abs().max(hi.max_abs());
+        1e-12 * self.extent_m() + 16.0 * f64::EPSILON * mag
+    }
+
+    /// Locates a relocalization point given as lying on segment `edge`. The position is
+    /// projected on the segment; it must lie on it up to rounding (a millionth of the map's
+    /// extent), else the request is inconsistent and is refused.
+    pub fn locate_on_edge(&self, edge: usize, position: EnuM) -> Result<PathPos, PlanError> {
+        check_position(position)?;
+        if edge + 1 >= self.pts.len() {
+            return Err(PlanError::EdgeOutOfRange {
+                edge,
+                segments: self.segment_count(),
+            });
+        }
+        let (a, b) = (self.pts[edge], self.pts[edge + 1]);
+        let (on, _) = project_on_segment(position, a, b);
+        let off_m = on.dist(position);
+        let tol_m = 1e-6 * self.extent_m() + 1e3 * self.length_eps_m();
+        if off_m > tol_m {
+            return Err(PlanError::NotOnEdge { edge, off_m, tol_m });
+        }
+        Ok(PathPos { pos: on, seg: edge })
+    }
+
+    /// Length of the mapped way home from `at`, metres.
+    pub fn way_home_length_m(&self, at: &PathPos) -> f64 {
+        self.cum_m[at.seg] + at.pos.dist(self.pts[at.seg])
+    }
+
+    /// Length along the path from the goal to keyframe `i`, metres.
+    pub fn cum_length_m(&self, i: usize) -> f64 {
+        self.cum_m[i]
+    }
+
+    /// Waypoints of the mapped way home from `at`: `points()[seg]` down to the goal, without
+    /// repeated points and without `at.pos` itself. Empty when `at.pos` is the goal and the
+    /// path goes nowhere.
+    pub fn way_home(&self, at: &PathPos) -> Vec<EnuM> {
+        let mut out: Vec<EnuM> = Vec::with_capacity(at.seg + 1);
+        let mut last = at.pos;
+        for i in (0..=at.seg).rev() {
+            let p = self.pts[i];
+            if p != last {
+                out.push(p);
+                last = p;
+            }
+        }
+        out
+    }
+}
+
+fn check_position(p: EnuM) -> Result<(), PlanError> {
+    if !p.is_finite() || p.max_abs() > MAX_COORD_M {
+        return Err(PlanError::BadCoordinate {
+            field: "position".into(),
+            value: p,
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p(x: f64, y: f64) -> EnuM {
+        EnuM::new(x, y)
+    }
+
+    #[test]
+    fn gps_loss_point_is_joined_unless_it_is_the_last_keyframe() {
+        let (m, s) =
+            MappedPath::with_gps_loss_point(vec![p(0., 0.), p(1., 0.)], p(1., 1.)).unwrap();
+        assert_eq!(m.points().len(), 3);
+        assert_eq!(
+            s,
+            PathPos {
+                pos: p(1., 1.),
+                seg: 1
+            }
+        );
+        let (m, s) =
+            MappedPath::with_gps_loss_point(vec![p(0., 0.), p(1., 0.)], p(1., 0.)).unwrap();
+        assert_eq!(m.points().len(), 2);
+        assert_eq!(s.seg, 0);
+        assert_eq!(m.way_home(&s), vec![p(0., 0.)]);
+    }
+
+    #[test]
+    fn way_home_skips_repeated_keyframes() {
+        let m =
+            MappedPath::new(vec![p(0., 0.), p(0., 0.), p(1., 0.), p(1., 0.), p(2., 0.)]).unwrap();
+        let s = PathPos {
+            pos: p(1.5, 0.),
+            seg: 3,
+        };
+        assert_eq!(m.way_home(&s), vec![p(1., 0.), p(0., 0.)]);
+        assert!((m.way_home_length_m(&s) - 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_input_is_named() {
+        assert!(matches!(MappedPath::new(vec![]), Err(PlanError::EmptyMap)));
+        let e = MappedPath::new(vec![p(0., 0.), p(f64::NAN, 0.)]).unwrap_err();
+        assert!(e.to_string().contains("keyframes[1]"), "{e}");
+        let m = MappedPath::new(vec![p(0., 0.), p(1., 0.)]).unwrap();
+        assert!(matches!(
+            m.locate_on_edge(1, p(0.5, 0.)),
+            Err(PlanError::EdgeOutOfRange { .. })
+        ));
+        assert!(matches!(
+            m.locate_on_edge(0, p(0.5, 0.3)),
+            Err(PlanError::NotOnEdge { .. })
+        ));
+        assert_eq!(m.locate_on_edge(0, p(0.5, 0.)).unwrap().pos, p(0.5, 0.));
+    }
+}

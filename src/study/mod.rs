@@ -1,0 +1,371 @@
+//! The Monte-Carlo study of the paper's section 5.1 (Table 1).
+//!
+//! Random graphs: `n` vertices drawn uniformly in a square of side `x` metres, joined in the
+//! order drawn; the first vertex is the goal, the last the GPS-loss point. Each graph is flown
+//! `runs` times: follow legs exactly; each shortcut leg with a constant heading error drawn
+//! uniformly from [-alpha, alpha], until the first crossing of any mapped segment, where the
+//! vehicle relocalizes and plans again. Per graph, the travel distance ratio `r_d` of eq. 7 is
+//! the mean distance flown over the runs divided by the direct distance; the study reports its
+//! quantiles over the graphs.
+//!
+//! Determinism: graph `i` draws everything (its vertices, then its runs' heading errors) from
+//! its own ChaCha8 stream `i` of the seed, so results do not depend on the thread count.
+
+use crate::planner::flight::first_crossing;
+use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Legs after which a run counts as not converging.
+pub const MAX_LEGS: usize = 1000;
+
+/// What one study runs.
+#[derive(Debug, Clone)]
+pub struct StudyConfig {
+    /// Vertices per graph (>= 2).
+    pub vertices: usize,
+    /// Side of the square the vertices are drawn in, metres.
+    pub side_m: f64,
+    /// Number of random graphs.
+    pub graphs: usize,
+    /// Monte-Carlo runs per graph.
+    pub runs: usize,
+    /// The maximal angular drift.
+    pub drift: DriftBound,
+    /// Seed of every random draw.
+    pub seed: u64,
+    /// The strategy flown.
+    pub strategy: Strategy,
+}
+
+/// Why a run did not reach the goal.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunFailure {
+    /// A shortcut never crossed the mapped path.
+    MissedMap {
+        /// Legs flown before.
+        legs: usize,
+    },
+    /// More than [`MAX_LEGS`] legs.
+    NoConvergence,
+    /// The planner returned an error.
+    Planner(PlanError),
+}
+
+/// A run that reached the goal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunOutcome {
+    /// Distance flown, metres.
+    pub dist_m: f64,
+    /// Legs flown (follow and shortcut).
+    pub legs: usize,
+    /// Shortcut legs among them.
+    pub shortcuts: usize,
+}
+
+/// Flies one homing from `start`, drawing each shortcut's constant heading error uniformly
+/// from [-alpha, alpha] with `rng`.
+pub fn fly_home(
+    map: &MappedPath,
+    start: PathPos,
+    strategy: Strategy,
+    drift: DriftBound,
+    rng: &mut impl Rng,
+) -> Result<RunOutcome, RunFailure> {
+    let alpha = drift.alpha_rad();
+    let mut at = start;
+    let mut out = RunOutcome {
+        dist_m: 0.0,
+        legs: 0,
+        shortcuts: 0,
+    };
+    while out.legs <= MAX_LEGS {
+        let step = strategy
+            .step(map, &at, drift)
+            .map_err(RunFailure::Planner)?;
+        match step.leg {
+            Leg::Arrived => return Ok(out),
+            Leg::Follow { waypoints, end } => {
+                let mut last = at.pos;
+                for w in waypoints {
+                    out.dist_m += last.dist(w);
+                    last = w;
+                }
+                at = end;
+            }
+            Leg::Shortcut { direction } => {
+                let error_rad = rng.gen_range(-alpha..=alpha);
+                let flown = direction.rotated(error_rad);
+                let Some(c) = first_crossing(map, &at, flown) else {
+                    return Err(RunFailure::MissedMap { legs: out.legs });
+                };
+                out.dist_m += c.dist_m;
+                out.shortcuts += 1;
+                at = c.at;
+            }
+        }
+        out.legs += 1;
+    }
+    Err(RunFailure::NoConvergence)
+}
+
+/// Graph `index` of a study: its vertices (goal first, GPS-loss point last).
+pub fn random_graph(seed: u64, index: usize, vertices: usize, side_m: f64) -> Vec<EnuM> {
+    let mut rng = graph_rng(seed, index);
+    draw_vertices(&mut rng, vertices, side_m)
+}
+
+fn graph_rng(seed: u64, index: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(index as u64);
+    rng
+}
+
+fn draw_vertices(rng: &mut impl Rng, vertices: usize, side_m: f64) -> Vec<EnuM> {
+    (0..vertices)
+        .map(|_| EnuM::new(rng.gen_range(0.0..side_m), rng.gen_range(0.0..side_m)))
+        .collect()
+}
+
+/// One graph's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct GraphResult {
+    /// Index of the graph (regenerate it with [`random_graph`]).
+    pub graph: usize,
+    /// Direct distance GPS-loss point to goal, metres.
+    pub direct_m: f64,
+    /// Travel distance ratio r_d (eq. 7) over the successful runs; `None` if none succeeded.
+    pub ratio: Option<f64>,
+    /// Runs that reached the goal.
+    pub ok_runs: usize,
+    /// Runs whose shortcut missed the map.
+    pub missed_map: usize,
+    /// Runs that did not converge (or whose planner failed).
+    pub no_convergence: usize,
+    /// Mean legs per successful run.
+    pub mean_legs: f64,
+    /// Mean shortcut legs per successful run.
+    pub mean_shortcuts: f64,
+}
+
+fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
+    let mut rng = graph_rng(cfg.seed, index);
+    let pts = draw_vertices(&mut rng, cfg.vertices, cfg.side_m);
+    let direct_m = pts[0].dist(pts[pts.len() - 1]);
+    let mut res = GraphResult {
+        graph: index,
+        direct_m,
+        ratio: None,
+        ok_runs: 0,
+        missed_map: 0,
+        no_convergence: 0,
+        mean_legs: 0.0,
+        mean_shortcuts: 0.0,
+    };
+    let map = match MappedPath::new(pts) {
+        Ok(m) => m,
+        Err(_) => {
+            res.no_convergence = cfg.runs;
+            return res;
+        }
+    };
+    let (mut sum_m, mut legs, mut shortcuts) = (0.0, 0usize, 0usize);
+    for _ in 0..cfg.runs {
+        match fly_home(&map, map.end(), cfg.strategy, cfg.drift, &mut rng) {
+            Ok(o) => {
+                res.ok_runs += 1;
+                sum_m += o.dist_m;
+                legs += o.legs;
+                shortcuts += o.shortcuts;
+            }
+            Err(RunFailure::MissedMap { .. }) => res.missed_map += 1,
+            Err(_) => res.no_convergence += 1,
+        }
+    }
+    if res.ok_runs > 0 {
+        let n = res.ok_runs as f64;
+        res.ratio = Some(if direct_m > 0.0 {
+            sum_m / n / direct_m
+        } else {
+            1.0
+        });
+        res.mean_legs = legs as f64 / n;
+        res.mean_shortcuts = shortcuts as f64 / n;
+    }
+    res
+}
+
+/// The study's summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct StudyReport {
+    /// Strategy name.
+    pub strategy: String,
+    /// Vertices per graph.
+    pub vertices: usize,
+    /// Square side, metres.
+    pub side_m: f64,
+    /// Graphs.
+    pub graphs: usize,
+    /// Runs per graph.
+    pub runs: usize,
+    /// alpha, degrees.
+    pub alpha_deg: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Median of r_d over graphs (linear interpolation between order statistics).
+    pub p50: f64,
+    /// 95 % quantile of r_d.
+    pub p95: f64,
+    /// 99 % quantile of r_d.
+    pub p99: f64,
+    /// Mean of r_d.
+    pub mean: f64,
+    /// Largest r_d.
+    pub max: f64,
+    /// Failed runs in all (missed map + no convergence).
+    pub failures: usize,
+    /// Runs whose shortcut missed the map.
+    pub missed_map: usize,
+    /// Runs that did not converge.
+    pub no_convergence: usize,
+    /// Mean legs per run.
+    pub mean_legs: f64,
+    /// Mean shortcut legs per run.
+    pub mean_shortcuts: f64,
+    /// Indices of the graphs with the largest r_d, worst first (up to 5).
+    pub worst_graphs: Vec<usize>,
+    /// Wall time of the study, seconds.
+    pub wall_s: f64,
+    /// Worker threads used.
+    pub threads: usize,
+}
+
+/// Quantile `q` in [0, 1] of sorted data, linear interpolation (Hyndman-Fan type 7, as
+/// numpy's default). NaN for empty data.
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let h = (sorted.len() - 1) as f64 * q;
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(sorted.len() - 1);
+    sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
+}
+
+/// Runs the study on `threads` worker threads (0: all cores), calling `tick` after each graph.
+pub fn run_study(
+    cfg: &StudyConfig,
+    threads: usize,
+    tick: &(dyn Fn() + Sync),
+) -> Result<(StudyReport, Vec<GraphResult>), rayon::ThreadPoolBuildError> {
+    let started = Instant::now();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let per_graph: Vec<GraphResult> = pool.install(|| {
+        (0..cfg.graphs)
+            .into_par_iter()
+            .map(|i| {
+                let r = run_graph(cfg, i);
+                tick();
+                r
+            })
+            .collect()
+    });
+    let wall_s = started.elapsed().as_secs_f64();
+    let mut ratios: Vec<f64> = per_graph.iter().filter_map(|g| g.ratio).collect();
+    ratios.sort_by(f64::total_cmp);
+    let mut by_ratio: Vec<&GraphResult> = per_graph.iter().filter(|g| g.ratio.is_some()).collect();
+    by_ratio.sort_by(|a, b| b.ratio.unwrap_or(0.0).total_cmp(&a.ratio.unwrap_or(0.0)));
+    let missed_map = per_graph.iter().map(|g| g.missed_map).sum();
+    let no_convergence = per_graph.iter().map(|g| g.no_convergence).sum();
+    let ok: usize = per_graph.iter().map(|g| g.ok_runs).sum();
+    let legs: f64 = per_graph
+        .iter()
+        .map(|g| g.mean_legs * g.ok_runs as f64)
+        .sum();
+    let shortcuts: f64 = per_graph
+        .iter()
+        .map(|g| g.mean_shortcuts * g.ok_runs as f64)
+        .sum();
+    let report = StudyReport {
+        strategy: cfg.strategy.name().to_string(),
+        vertices: cfg.vertices,
+        side_m: cfg.side_m,
+        graphs: cfg.graphs,
+        runs: cfg.runs,
+        alpha_deg: cfg.drift.alpha_deg(),
+        seed: cfg.seed,
+        p50: quantile(&ratios, 0.50),
+        p95: quantile(&ratios, 0.95),
+        p99: quantile(&ratios, 0.99),
+        mean: ratios.iter().sum::<f64>() / ratios.len().max(1) as f64,
+        max: ratios.last().copied().unwrap_or(f64::NAN),
+        failures: missed_map + no_convergence,
+        missed_map,
+        no_convergence,
+        mean_legs: legs / ok.max(1) as f64,
+        mean_shortcuts: shortcuts / ok.max(1) as f64,
+        worst_graphs: by_ratio.iter().take(5).map(|g| g.graph).collect(),
+        wall_s,
+        threads: pool.current_num_threads(),
+    };
+    Ok((report, per_graph))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_interpolate_like_numpy() {
+        let d = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(quantile(&d, 0.5), 2.5);
+        assert_eq!(quantile(&d, 0.0), 1.0);
+        assert_eq!(quantile(&d, 1.0), 4.0);
+        assert!((quantile(&d, 0.95) - 3.85).abs() < 1e-12);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let cfg = StudyConfig {
+            vertices: 10,
+            side_m: 500.0,
+            graphs: 40,
+            runs: 5,
+            drift: DriftBound::from_ratio(0.05).unwrap(),
+            seed: 7,
+            strategy: Strategy::Paper,
+        };
+        let (a, ga) = run_study(&cfg, 1, &|| {}).unwrap();
+        let (b, gb) = run_study(&cfg, 2, &|| {}).unwrap();
+        assert_eq!(
+            (a.p50, a.p95, a.p99, a.failures),
+            (b.p50, b.p95, b.p99, b.failures)
+        );
+        let ra: Vec<_> = ga.iter().map(|g| g.ratio).collect();
+        let rb: Vec<_> = gb.iter().map(|g| g.ratio).collect();
+        assert_eq!(ra, rb);
+    }
+
+    #[test]
+    fn retrace_flies_exactly_the_mapped_path() {
+        let pts = random_graph(3, 0, 10, 500.0);
+        let map = MappedPath::new(pts).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let o = fly_home(
+            &map,
+            map.end(),
+            Strategy::Retrace,
+            DriftBound::from_deg(3.0).unwrap(),
+            &mut rng,
+        )
+        .unwrap();
+        let along = map.way_home_length_m(&map.end());
+        assert!((o.dist_m - along).abs() < 1e-9 * along);
+        assert_eq!((o.legs, o.shortcuts), (1, 0));
+    }
+}
