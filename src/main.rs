@@ -194,7 +194,7 @@ fn cmd_study(args: StudyArgs) -> Result<()> {
     print_row(&mut out, &report)?;
     writeln!(
         out,
-        "alpha {:.4} deg, {} graphs x {} runs, seed {}, {} threads; missed map {}, no convergence {}; legs/run {:.2}, shortcuts/run {:.2}; worst graphs {:?}",
+        "alpha {:.4} deg, {} graphs x {} runs, seed {}, {} threads; missed map {}, no convergence {}, fallback legs {}; legs/run {:.2}, shortcuts/run {:.2}; worst graphs {:?}",
         report.alpha_deg,
         report.graphs,
         report.runs,
@@ -202,6 +202,7 @@ fn cmd_study(args: StudyArgs) -> Result<()> {
         report.threads,
         report.missed_map,
         report.no_convergence,
+        report.fallbacks,
         report.mean_legs,
         report.mean_shortcuts,
         report.worst_graphs

@@ -20,7 +20,7 @@
 //! through the start point does not guarantee that a drifted ray crosses it anywhere but at
 //! the start, so such pieces are split there.
 
-use super::geom::{EnuM, UnitDir, orient};
+use super::geom::{EnuM, UnitDir, orient, project_on_segment};
 use super::path::{MappedPath, PathPos};
 
 /// Where a point lies against the closed cone.
@@ -58,6 +58,10 @@ pub(crate) struct Cone {
     /// the left and the right ray. Such a vertex is *on* that ray, whatever the last bit of
     /// the rotated far point says.
     pub pins: Pins,
+    /// Points within this distance of the apex are the apex, metres
+    /// ([`MappedPath::snap_eps_m`]). A barrier must keep clear of it: a crossing that close
+    /// to the origin is not representable as a point of its own.
+    pub apex_eps_m: f64,
 }
 
 /// See [`Cone::pins`].
@@ -72,17 +76,32 @@ pub(crate) struct Pins {
 }
 
 impl Cone {
-    /// The cone at `apex` around `axis` with half-angle `half_angle_rad` (< pi/2). `reach_m`
-    /// must bound the distance from the apex to every point of the map: the far points are
-    /// placed beyond it, which the crossing tests rely on.
-    pub fn new(apex: EnuM, axis: UnitDir, half_angle_rad: f64, reach_m: f64) -> Self {
-        let far = 4.0 * reach_m.max(f64::MIN_POSITIVE);
+    /// The cone at `apex` around `axis` with half-angle `half_angle_rad` (< pi/2). `far_m`
+    /// must exceed the distance from the apex to every point of the map (the crossing tests
+    /// rely on it) and should be large against the coordinates ([`MappedPath::far_m`]).
+    pub fn new(
+        apex: EnuM,
+        axis: UnitDir,
+        half_angle_rad: f64,
+        far_m: f64,
+        apex_eps_m: f64,
+    ) -> Self {
+        let far = far_m.max(f64::MIN_POSITIVE);
         Self {
             apex,
             left_far: apex + axis.rotated(half_angle_rad).scaled(far),
             right_far: apex + axis.rotated(-half_angle_rad).scaled(far),
             pins: Pins::default(),
+            apex_eps_m,
         }
+    }
+
+    /// Is `v` the apex, up to [`Cone::apex_eps_m`]?
+    #[inline]
+    fn is_apex(&self, v: EnuM) -> bool {
+        let d = v - self.apex;
+        let e = self.apex_eps_m;
+        v == self.apex || (d.x.abs() <= e && d.y.abs() <= e && d.norm() <= e)
     }
 
     /// The same cone with vertices pinned to its boundary rays.
@@ -117,7 +136,7 @@ impl Cone {
     fn class_of(&self, v: EnuM, ol: f64, or: f64) -> Class {
         // Inside the cone: right of (or on) the left line and left of (or on) the right line.
         // With a half-angle below pi/2 this intersection of half-planes is exactly the cone.
-        if v == self.apex {
+        if self.is_apex(v) {
             Class::Apex
         } else if self.pinned(v, ol, self.left_far, self.pins.left) {
             Class::Left
@@ -157,20 +176,25 @@ impl Cone {
         let s = self.apex;
         let crosses_left = (olp < 0.0 && olq > 0.0) || (olp > 0.0 && olq < 0.0);
         let crosses_right = (orp < 0.0 && orq > 0.0) || (orp > 0.0 && orq < 0.0);
-        let in_box = s.x >= p.x.min(q.x)
-            && s.x <= p.x.max(q.x)
-            && s.y >= p.y.min(q.y)
-            && s.y <= p.y.max(q.y);
-        if !(crosses_left || crosses_right || in_box) {
+        let e = self.apex_eps_m;
+        let near_box = s.x >= p.x.min(q.x) - e
+            && s.x <= p.x.max(q.x) + e
+            && s.y >= p.y.min(q.y) - e
+            && s.y <= p.y.max(q.y) + e;
+        if !(crosses_left || crosses_right || near_box) || self.is_apex(p) || self.is_apex(q) {
+            // Nothing to meet, or a segment from the apex: it meets the boundary lines there.
             return 0;
         }
-        let os = orient(p, q, s);
-        if os == 0.0 && in_box && s != p && s != q {
-            // The segment passes exactly through the apex.
-            let t = (s - p).norm() / (q - p).norm();
-            out[n] = (t, Class::Apex);
-            n += 1;
+        if near_box {
+            let (closest, t) = project_on_segment(s, p, q);
+            if self.is_apex(closest) || (orient(p, q, s) == 0.0 && t > 0.0 && t < 1.0) {
+                // The segment passes through the apex (up to rounding): it meets the boundary
+                // lines there, and a flown ray cannot use it as a barrier.
+                out[0] = (t, Class::Apex);
+                return 1;
+            }
         }
+        let os = orient(p, q, s);
         if os != 0.0 {
             // A strict crossing of a boundary line is on the ray (ahead of the apex) iff the
             // segment's line separates the apex from that line's far point.
@@ -377,7 +401,8 @@ mod tests {
             apex,
             UnitDir { x: 0.0, y: 1.0 },
             half_deg.to_radians(),
-            100.0,
+            400.0,
+            1e-12,
         )
     }
 
@@ -438,6 +463,7 @@ mod tests {
             left_far: p(-400., 400.),
             right_far: p(400., 400.),
             pins: Pins::default(),
+            apex_eps_m: 1e-12,
         };
         let connected = MappedPath::new(vec![
             p(-10., 10.),

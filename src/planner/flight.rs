@@ -2,7 +2,7 @@
 //! flying a shortcut with a constant heading experiences (the line model: relocalization
 //! happens where the flown line meets a mapped segment).
 
-use super::geom::{EnuM, UnitDir, orient};
+use super::geom::{EnuM, UnitDir, orient, project_on_segment};
 use super::path::{MappedPath, PathPos};
 
 /// The first point where a flown ray meets the mapped path.
@@ -15,21 +15,22 @@ pub struct Crossing {
 }
 
 /// The first crossing of the ray from `from.pos` along `dir` with a mapped segment, ignoring
-/// the segment `from` lies on (a ray from a point of a line meets it only there) and contacts
-/// closer than [`MappedPath::length_eps_m`] (rounding of the origin). Intersections are decided
-/// with exact orientation predicates; a crossing within rounding of a vertex is snapped to it.
+/// the segment `from` lies on (a ray from a point of a line meets it only there) and segments
+/// through the origin up to rounding ([`MappedPath::snap_eps_m`]; the planner does not use
+/// them as barriers either). Intersections are decided with exact orientation predicates; a
+/// crossing within rounding of a vertex ahead is snapped to it.
 /// A segment collinear with the ray counts at its near end, or at its far end when the ray
 /// starts on it (the vehicle flies along it, localized, and leaves it there).
 pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<Crossing> {
     let s = from.pos;
     let pts = map.points();
-    let far = s + dir.scaled(4.0 * map.reach_from(s).max(f64::MIN_POSITIVE));
-    let eps = map.length_eps_m();
+    let far = s + dir.scaled(map.far_m(s));
+    let eps = map.snap_eps_m();
     let along = |x: EnuM| (x - s).x * dir.x + (x - s).y * dir.y;
     let mut best: Option<Crossing> = None;
     let consider = |x: EnuM, seg: usize, best: &mut Option<Crossing>| {
         let d = along(x);
-        if d > eps && best.is_none_or(|b| d < b.dist_m) {
+        if d > 0.0 && best.is_none_or(|b| d < b.dist_m) {
             *best = Some(Crossing {
                 at: PathPos { pos: x, seg },
                 dist_m: d,
@@ -48,7 +49,7 @@ pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<
         if o1 == 0.0 && o2 == 0.0 {
             let (dp, dq) = (along(p), along(q));
             let (near, far_end) = if dp <= dq { (p, q) } else { (q, p) };
-            if along(near) > eps {
+            if along(near) > 0.0 {
                 consider(near, j, &mut best);
             } else {
                 consider(far_end, j, &mut best);
@@ -56,8 +57,8 @@ pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<
             continue;
         }
         let o3 = orient(p, q, s);
-        if o3 == 0.0 {
-            continue; // the origin is on this segment's line: contact only at the origin
+        if o3 == 0.0 || project_on_segment(s, p, q).0.dist(s) <= eps {
+            continue; // the segment passes through the origin (up to rounding): contact there
         }
         let o4 = orient(p, q, far);
         if (o3 > 0.0 && o4 > 0.0) || (o3 < 0.0 && o4 < 0.0) {
@@ -70,9 +71,9 @@ pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<
         } else {
             let t = o1 / (o1 - o2);
             let x = p + (q - p) * t;
-            if x.dist(p) <= eps {
+            if x.dist(p) <= eps && along(p) > 0.0 {
                 p
-            } else if x.dist(q) <= eps {
+            } else if x.dist(q) <= eps && along(q) > 0.0 {
                 q
             } else {
                 x

@@ -139,6 +139,9 @@ pub enum Case {
     RayToRay,
     /// Retrace: the whole mapped way home (the `retrace` strategy).
     Retrace,
+    /// No case of the algorithm applied (degenerate geometry the paper's proof does not
+    /// cover): the mapped way home is followed instead.
+    Fallback,
 }
 
 impl Case {
@@ -149,6 +152,7 @@ impl Case {
             Case::Direct => "direct",
             Case::RayToRay => "ray_to_ray",
             Case::Retrace => "retrace",
+            Case::Fallback => "fallback",
         }
     }
 }
@@ -230,7 +234,7 @@ impl Strategy {
         at: &PathPos,
         drift: DriftBound,
     ) -> Result<Step, PlanError> {
-        if at.pos == map.goal() {
+        if at.pos.dist(map.goal()) <= map.snap_eps_m() {
             return Ok(Step::new(Leg::Arrived, Case::Arrived));
         }
         match self {

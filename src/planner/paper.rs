@@ -26,12 +26,12 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             cones_tried: 0,
         });
     };
-    let reach_m = map.reach_from(s);
+    let far_m = map.far_m(s);
     let half_rad = drift.planning_half_angle_rad();
     let mut cones_tried = 0;
     let mut try_cone = |beta_rad: f64, pins: Pins| -> Option<Step> {
         let axis = axis0.rotated(beta_rad);
-        let cone = Cone::new(s, axis, half_rad, reach_m).with_pins(pins);
+        let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(pins);
         cones_tried += 1;
         let (leg, case) = match scan(map, at, &cone, true) {
             ConeVerdict::Direct => (
@@ -62,7 +62,21 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             return Ok(step);
         }
     }
-    Err(PlanError::NoSafeLeg { cones_tried })
+    // The paper's proof (Lemma 2) says this is unreachable; in degenerate geometry (mapped
+    // edges overlapping at the start, a map that folds back on itself) it is not. Following
+    // the mapped way home is always safe: do that, and say so.
+    Ok(Step {
+        leg: Leg::Follow {
+            waypoints: map.way_home(at),
+            end: PathPos {
+                pos: map.goal(),
+                seg: 0,
+            },
+        },
+        case: Case::Fallback,
+        rotation_rad: 0.0,
+        cones_tried,
+    })
 }
 
 /// One entry of case 3's list.

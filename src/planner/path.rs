@@ -123,6 +123,16 @@ impl MappedPath {
         dx.hypot(dy)
     }
 
+    /// A distance for the far points of rays cast from `from`, metres: beyond every point of
+    /// the map, and large against the coordinates' magnitude, so that the rounding of
+    /// `from + direction * far` turns the direction by no more than a few 1e-16 rad even for a
+    /// millimetre mission a thousand kilometres from the origin.
+    pub fn far_m(&self, from: EnuM) -> f64 {
+        let (lo, hi) = self.bbox;
+        let mag = lo.max_abs().max(hi.max_abs()).max(from.max_abs());
+        4.0 * self.reach_from(from).max(mag).max(f64::MIN_POSITIVE)
+    }
+
     /// Side of the bounding box's largest dimension, metres.
     pub fn extent_m(&self) -> f64 {
         let (lo, hi) = self.bbox;
@@ -130,11 +140,11 @@ impl MappedPath {
     }
 
     /// A length below which two points on this map are the same point up to rounding, metres:
-    /// relative to the map's extent and to the magnitude of its coordinates.
-    pub fn length_eps_m(&self) -> f64 {
+    /// a few units in the last place of the coordinates (and a 1e-15 of the extent).
+    pub fn snap_eps_m(&self) -> f64 {
         let (lo, hi) = self.bbox;
         let mag = lo.max_abs().max(hi.max_abs());
-        1e-12 * self.extent_m() + 16.0 * f64::EPSILON * mag
+        8.0 * f64::EPSILON * mag + 1e-15 * self.extent_m()
     }
 
     /// Locates a relocalization point given as lying on segment `edge`. The position is
@@ -151,7 +161,7 @@ impl MappedPath {
         let (a, b) = (self.pts[edge], self.pts[edge + 1]);
         let (on, _) = project_on_segment(position, a, b);
         let off_m = on.dist(position);
-        let tol_m = 1e-6 * self.extent_m() + 1e3 * self.length_eps_m();
+        let tol_m = 1e-6 * self.extent_m() + 1e3 * self.snap_eps_m();
         if off_m > tol_m {
             return Err(PlanError::NotOnEdge { edge, off_m, tol_m });
         }

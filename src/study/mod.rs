@@ -12,7 +12,7 @@
 //! its own ChaCha8 stream `i` of the seed, so results do not depend on the thread count.
 
 use crate::planner::flight::first_crossing;
-use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy};
+use crate::planner::{Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -64,6 +64,8 @@ pub struct RunOutcome {
     pub legs: usize,
     /// Shortcut legs among them.
     pub shortcuts: usize,
+    /// Legs where no case of the algorithm applied and the way home was followed instead.
+    pub fallbacks: usize,
 }
 
 /// Flies one homing from `start`, drawing each shortcut's constant heading error uniformly
@@ -81,11 +83,15 @@ pub fn fly_home(
         dist_m: 0.0,
         legs: 0,
         shortcuts: 0,
+        fallbacks: 0,
     };
     while out.legs <= MAX_LEGS {
         let step = strategy
             .step(map, &at, drift)
             .map_err(RunFailure::Planner)?;
+        if step.case == Case::Fallback {
+            out.fallbacks += 1;
+        }
         match step.leg {
             Leg::Arrived => return Ok(out),
             Leg::Follow { waypoints, end } => {
@@ -149,6 +155,8 @@ pub struct GraphResult {
     pub mean_legs: f64,
     /// Mean shortcut legs per successful run.
     pub mean_shortcuts: f64,
+    /// Fallback legs over all runs (see [`Case::Fallback`]).
+    pub fallbacks: usize,
 }
 
 fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
@@ -164,6 +172,7 @@ fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
         no_convergence: 0,
         mean_legs: 0.0,
         mean_shortcuts: 0.0,
+        fallbacks: 0,
     };
     let map = match MappedPath::new(pts) {
         Ok(m) => m,
@@ -180,6 +189,7 @@ fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
                 sum_m += o.dist_m;
                 legs += o.legs;
                 shortcuts += o.shortcuts;
+                res.fallbacks += o.fallbacks;
             }
             Err(RunFailure::MissedMap { .. }) => res.missed_map += 1,
             Err(_) => res.no_convergence += 1,
@@ -235,6 +245,8 @@ pub struct StudyReport {
     pub mean_legs: f64,
     /// Mean shortcut legs per run.
     pub mean_shortcuts: f64,
+    /// Fallback legs in all runs (no case of the algorithm applied; see [`Case::Fallback`]).
+    pub fallbacks: usize,
     /// Indices of the graphs with the largest r_d, worst first (up to 5).
     pub worst_graphs: Vec<usize>,
     /// Wall time of the study, seconds.
@@ -309,6 +321,7 @@ pub fn run_study(
         no_convergence,
         mean_legs: legs / ok.max(1) as f64,
         mean_shortcuts: shortcuts / ok.max(1) as f64,
+        fallbacks: per_graph.iter().map(|g| g.fallbacks).sum(),
         worst_graphs: by_ratio.iter().take(5).map(|g| g.graph).collect(),
         wall_s,
         threads: pool.current_num_threads(),
@@ -366,6 +379,6 @@ mod tests {
         .unwrap();
         let along = map.way_home_length_m(&map.end());
         assert!((o.dist_m - along).abs() < 1e-9 * along);
-        assert_eq!((o.legs, o.shortcuts), (1, 0));
+        assert_eq!((o.legs, o.shortcuts, o.fallbacks), (1, 0, 0));
     }
 }

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Runs every test: formatting, clippy (warnings are errors), the Rust unit, property and
+# integration tests, and the Python SITL tests. Does its own set-up first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+
+echo "== cargo clippy --all-targets -- -D warnings"
+cargo clippy --quiet --all-targets -- -D warnings
+
+echo "== Rust tests"
+if cargo nextest --version >/dev/null 2>&1; then
+  cargo nextest run --no-fail-fast --cargo-quiet
+  cargo test --quiet --doc
+else
+  cargo test --no-fail-fast
+fi
+
+echo "== Python SITL tests"
+if ls tests/sitl/test_*.py >/dev/null 2>&1; then
+  # Exit code 5 means "no tests collected", which is a failure of this script too.
+  python3 -m pytest -q tests/sitl
+else
+  echo "no Python tests"
+fi
+echo "== all tests passed"

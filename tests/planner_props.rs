@@ -1,0 +1,198 @@
+//! The paper's guarantees as executable checks on random maps (proptest):
+//! * Lemma 1 / Lemma 2 / Theorem 1: the step loop arrives within a bounded number of legs;
+//! * every shortcut is safe: for every heading error in [-alpha, alpha] (both extremes, zero
+//!   and samples) the drifted ray crosses the mapped path;
+//! * every follow leg lies on mapped edges.
+//!
+//! Maps are drawn on a coarse grid on purpose, so that duplicate keyframes, collinear runs,
+//! zero-length edges and rays through vertices are common, and are shifted to 1e6 m and
+//! scaled down to millimetres to exercise rounding.
+
+use homeward::planner::flight::first_crossing;
+use homeward::planner::geom::project_on_segment;
+use homeward::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, Strategy as Planner};
+use proptest::prelude::*;
+use proptest::test_runner::TestCaseError;
+
+const MAX_LEGS: usize = 300;
+
+/// A map: keyframes on a 0..grid integer lattice (degenerate on purpose) or uniform floats,
+/// then scaled and shifted.
+fn map_strategy() -> impl Strategy<Value = Vec<EnuM>> {
+    let grid_pts = (2usize..14, 3u32..25).prop_flat_map(|(n, grid)| {
+        prop::collection::vec((0..grid, 0..grid), n).prop_map(|v| {
+            v.into_iter()
+                .map(|(x, y)| EnuM::new(x as f64, y as f64))
+                .collect::<Vec<_>>()
+        })
+    });
+    let float_pts = (2usize..40).prop_flat_map(|n| {
+        prop::collection::vec((0.0..100.0f64, 0.0..100.0f64), n).prop_map(|v| {
+            v.into_iter()
+                .map(|(x, y)| EnuM::new(x, y))
+                .collect::<Vec<_>>()
+        })
+    });
+    let walk = (5usize..60, any::<u64>()).prop_map(|(n, seed)| random_walk(n, seed));
+    let shape = prop_oneof![3 => grid_pts, 2 => float_pts, 1 => walk];
+    let scale = prop_oneof![Just(1.0), Just(1e-4), Just(37.0)];
+    let offset = prop_oneof![Just(EnuM::new(0.0, 0.0)), Just(EnuM::new(1e6, -1e6))];
+    (shape, scale, offset).prop_map(|(pts, k, o)| pts.into_iter().map(|p| o + p * k).collect())
+}
+
+fn random_walk(n: usize, seed: u64) -> Vec<EnuM> {
+    // A deterministic heading random walk with 10 m steps (a flight with turns).
+    let mut s = seed | 1;
+    let mut next = || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut p, mut h) = (EnuM::new(0.0, 0.0), next() * std::f64::consts::TAU);
+    let mut out = vec![p];
+    for _ in 1..n {
+        h += (next() - 0.5) * 2.0;
+        p = p + EnuM::new(h.cos(), h.sin()) * 10.0;
+        out.push(p);
+    }
+    out
+}
+
+fn alpha_strategy() -> impl Strategy<Value = f64> {
+    prop_oneof![Just(0.05f64.atan().to_degrees()), Just(10.0), 0.05..60.0f64]
+}
+
+/// Heading errors as a fraction of alpha: extremes often.
+fn error_strategy() -> impl Strategy<Value = Vec<f64>> {
+    prop::collection::vec(
+        prop_oneof![Just(-1.0), Just(1.0), Just(0.0), -1.0..=1.0f64],
+        MAX_LEGS,
+    )
+}
+
+fn on_edges(map: &MappedPath, from: &PathPos, waypoints: &[EnuM]) -> bool {
+    let pts = map.points();
+    let is_segment = |a: EnuM, b: EnuM| {
+        pts.windows(2)
+            .any(|w| (w[0] == a && w[1] == b) || (w[0] == b && w[1] == a))
+    };
+    let mut prev = from.pos;
+    for (i, &w) in waypoints.iter().enumerate() {
+        let ok = if i == 0 && !is_segment(prev, w) {
+            // From the current position along its own segment to that segment's first vertex.
+            let (a, b) = (pts[from.seg], pts[from.seg + 1]);
+            let (on, _) = project_on_segment(prev, a, b);
+            w == a && on.dist(prev) <= 1e3 * map.snap_eps_m()
+        } else {
+            is_segment(prev, w)
+        };
+        if !ok {
+            return false;
+        }
+        prev = w;
+    }
+    true
+}
+
+/// Flies the homing loop, checking every leg. Returns the number of legs.
+fn check_homing(
+    strategy: Planner,
+    pts: Vec<EnuM>,
+    alpha_deg: f64,
+    errors: &[f64],
+) -> Result<usize, TestCaseError> {
+    let map = MappedPath::new(pts).map_err(|e| TestCaseError::fail(e.to_string()))?;
+    let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+    let alpha = drift.alpha_rad();
+    let mut at = map.end();
+    for (leg, &frac) in errors.iter().enumerate() {
+        let step = strategy
+            .step(&map, &at, drift)
+            .map_err(|e| TestCaseError::fail(format!("leg {leg} at {at:?}: {e}")))?;
+        match step.leg {
+            Leg::Arrived => return Ok(leg),
+            Leg::Follow { waypoints, end } => {
+                prop_assert!(
+                    on_edges(&map, &at, &waypoints),
+                    "follow leg off the map from {at:?}: {waypoints:?}"
+                );
+                prop_assert_eq!(waypoints.last().copied(), Some(end.pos));
+                at = end;
+            }
+            Leg::Shortcut { direction } => {
+                prop_assert!(
+                    step.rotation_rad.abs() <= drift.planning_half_angle_rad() * (1.0 + 1e-12)
+                );
+                for k in -8..=8 {
+                    let e = alpha * k as f64 / 8.0;
+                    prop_assert!(
+                        first_crossing(&map, &at, direction.rotated(e)).is_some(),
+                        "shortcut from {at:?} along {direction:?} misses the map at heading error {e} rad (alpha {alpha})"
+                    );
+                }
+                let c = first_crossing(&map, &at, direction.rotated(alpha * frac));
+                prop_assert!(c.is_some());
+                if let Some(c) = c {
+                    at = c.at;
+                }
+            }
+        }
+    }
+    Err(TestCaseError::fail(format!(
+        "no arrival within {} legs",
+        errors.len()
+    )))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn paper_arrives_safely(pts in map_strategy(), alpha_deg in alpha_strategy(), errors in error_strategy()) {
+        check_homing(Planner::Paper, pts, alpha_deg, &errors)?;
+    }
+
+    #[test]
+    fn retrace_arrives_in_one_leg_on_the_map(pts in map_strategy(), alpha_deg in alpha_strategy()) {
+        let legs = check_homing(Planner::Retrace, pts, alpha_deg, &[0.0; 3])?;
+        prop_assert!(legs <= 1);
+    }
+
+    #[test]
+    fn relocalization_requests_on_any_edge_plan_safely(
+        pts in map_strategy(), alpha_deg in alpha_strategy(), edge_frac in 0.0..1.0f64, t in 0.0..=1.0f64,
+        errors in error_strategy(),
+    ) {
+        let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assume!(map.segment_count() > 0);
+        let edge = ((map.segment_count() as f64 * edge_frac) as usize).min(map.segment_count() - 1);
+        let (a, b) = (pts[edge], pts[edge + 1]);
+        let at = map.locate_on_edge(edge, a + (b - a) * t).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        // Plan from there on the map truncated after the edge's far end is the same problem
+        // as a GPS loss at that point only if it is the end; here the whole map stays.
+        let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let mut at = at;
+        let mut arrived = false;
+        for &frac in errors.iter() {
+            let step = Planner::Paper.step(&map, &at, drift).map_err(|e| TestCaseError::fail(format!("{at:?}: {e}")))?;
+            match step.leg {
+                Leg::Arrived => { arrived = true; break; }
+                Leg::Follow { waypoints, end } => {
+                    prop_assert!(on_edges(&map, &at, &waypoints));
+                    at = end;
+                }
+                Leg::Shortcut { direction } => {
+                    for e in [-1.0, 0.0, 1.0] {
+                        prop_assert!(first_crossing(&map, &at, direction.rotated(e * drift.alpha_rad())).is_some());
+                    }
+                    match first_crossing(&map, &at, direction.rotated(frac * drift.alpha_rad())) {
+                        Some(c) => at = c.at,
+                        None => return Err(TestCaseError::fail("missed the map")),
+                    }
+                }
+            }
+        }
+        prop_assert!(arrived, "no arrival");
+    }
+}
