@@ -218,6 +218,94 @@ impl Cone {
     }
 }
 
+/// Angles of the map's vertices seen from one start, computed once and shared by all the
+/// rotated cones of that start, so that a cone only evaluates exact predicates near its own
+/// angular range. Floating-point angles are accurate to ~1e-15 rad; the filter's guard is
+/// 1e-7 rad, so it never discards what the exact predicates would keep.
+#[derive(Debug, Clone)]
+pub(crate) struct AngleTable {
+    /// Angle of each vertex from the initial target ray, radians in (-pi, pi].
+    pub phi: Vec<f64>,
+    /// The vertex is within rounding of the start (its angle means nothing).
+    pub near_apex: Vec<bool>,
+}
+
+impl AngleTable {
+    /// The table for the start `s` with initial target ray `axis0`.
+    pub fn new(pts: &[EnuM], s: EnuM, axis0: UnitDir, eps_m: f64) -> Self {
+        let mut phi = Vec::with_capacity(pts.len());
+        let mut near_apex = Vec::with_capacity(pts.len());
+        for &v in pts {
+            let d = v - s;
+            phi.push(axis0.angle_to(d));
+            near_apex.push(d.x.abs() <= 2.0 * eps_m && d.y.abs() <= 2.0 * eps_m);
+        }
+        Self { phi, near_apex }
+    }
+}
+
+/// The angular range of one cone against an [`AngleTable`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ConeFilter<'a> {
+    table: &'a AngleTable,
+    /// Rotation of the cone's axis from the initial target ray, radians.
+    beta_rad: f64,
+    /// Half-angle plus guard, radians.
+    reach_rad: f64,
+}
+
+const FILTER_GUARD_RAD: f64 = 1e-7;
+
+fn wrap_pi(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if a > PI {
+        a - TAU
+    } else if a <= -PI {
+        a + TAU
+    } else {
+        a
+    }
+}
+
+impl<'a> ConeFilter<'a> {
+    /// The filter of the cone rotated by `beta_rad` with half-angle `half_rad`.
+    pub fn new(table: &'a AngleTable, beta_rad: f64, half_rad: f64) -> Self {
+        Self {
+            table,
+            beta_rad,
+            reach_rad: half_rad + FILTER_GUARD_RAD,
+        }
+    }
+
+    /// Can vertex `i` be anything but outside the cone?
+    #[inline]
+    fn vertex_may_touch(&self, i: usize) -> bool {
+        self.table.near_apex[i]
+            || wrap_pi(self.table.phi[i] - self.beta_rad).abs() <= self.reach_rad
+    }
+
+    /// Can segment `i` (vertex `i` to `i + 1`) meet the cone?
+    #[inline]
+    fn segment_may_touch(&self, i: usize) -> bool {
+        use std::f64::consts::TAU;
+        if self.vertex_may_touch(i) || self.vertex_may_touch(i + 1) {
+            return true;
+        }
+        let a = wrap_pi(self.table.phi[i] - self.beta_rad);
+        let sweep = wrap_pi(self.table.phi[i + 1] - self.table.phi[i]);
+        if sweep.abs() > std::f64::consts::PI - 1e-3 {
+            return true; // passes close to the apex: the short way round is ambiguous
+        }
+        let (lo, hi) = if sweep >= 0.0 {
+            (a, a + sweep)
+        } else {
+            (a + sweep, a)
+        };
+        let c = self.reach_rad;
+        [0.0, TAU, -TAU].iter().any(|k| lo + k <= c && hi + k >= -c)
+    }
+}
+
 /// A piece of mapped path inside the cone joining its two boundary rays.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Barrier {
@@ -244,10 +332,18 @@ pub(crate) enum ConeVerdict {
 
 /// Is the mapped way home from `start` inside the closed cone? (Convexity: it is iff every
 /// vertex on it is.)
-pub(crate) fn way_home_inside(map: &MappedPath, start: &PathPos, cone: &Cone) -> bool {
+pub(crate) fn way_home_inside(
+    map: &MappedPath,
+    start: &PathPos,
+    cone: &Cone,
+    filter: Option<&ConeFilter>,
+) -> bool {
     map.points()[..=start.seg]
         .iter()
-        .all(|&v| cone.classify(v) != Class::Out)
+        .enumerate()
+        .all(|(i, &v)| {
+            filter.is_none_or(|f| f.vertex_may_touch(i)) && cone.classify(v) != Class::Out
+        })
 }
 
 /// Incremental state of the walk along the path.
@@ -325,11 +421,12 @@ pub(crate) fn scan(
     start: &PathPos,
     cone: &Cone,
     require_valid: bool,
+    filter: Option<&ConeFilter>,
 ) -> ConeVerdict {
-    if way_home_inside(map, start, cone) {
+    if way_home_inside(map, start, cone, filter) {
         return ConeVerdict::Direct;
     }
-    match find_barrier(map, start, cone, require_valid) {
+    match find_barrier(map, start, cone, require_valid, filter) {
         Some(b) => ConeVerdict::RayToRay(b),
         None => ConeVerdict::Nothing,
     }
@@ -341,6 +438,7 @@ pub(crate) fn find_barrier(
     start: &PathPos,
     cone: &Cone,
     require_valid: bool,
+    filter: Option<&ConeFilter>,
 ) -> Option<Barrier> {
     let pts = map.points();
     let goal = map.goal();
@@ -354,11 +452,22 @@ pub(crate) fn find_barrier(
         found: None,
         require_valid,
     };
-    let mut o_prev = cone.orients(pts[0]);
-    walk.visit(cone.class_of(pts[0], o_prev.0, o_prev.1), pts[0], 0.0, true);
+    let vertex_relevant = |i: usize| filter.is_none_or(|f| f.vertex_may_touch(i));
+    // Orientations of the previous vertex, computed only where the cone can be met.
+    let mut o_prev = vertex_relevant(0).then(|| cone.orients(pts[0]));
+    let class0 = o_prev.map_or(Class::Out, |(ol, or)| cone.class_of(pts[0], ol, or));
+    walk.visit(class0, pts[0], 0.0, true);
     let mut events = [(0.0, Class::Out); 3];
     for (i, w) in pts.windows(2).enumerate() {
         let (p, q) = (w[0], w[1]);
+        let segment_relevant = i == start.seg || filter.is_none_or(|f| f.segment_may_touch(i));
+        if !segment_relevant {
+            // Neither the segment nor its far vertex can meet the cone.
+            walk.visit(Class::Out, q, (i + 1) as f64, false);
+            o_prev = None;
+            continue;
+        }
+        let o_p = o_prev.unwrap_or_else(|| cone.orients(p));
         let o_q = cone.orients(q);
         let n = if i == start.seg {
             // The start's own segment passes through the apex (the start may lie a rounding
@@ -374,7 +483,7 @@ pub(crate) fn find_barrier(
                 0
             }
         } else {
-            cone.interior_events(p, q, o_prev, o_q, &mut events)
+            cone.interior_events(p, q, o_p, o_q, &mut events)
         };
         for &(t, class) in &events[..n] {
             walk.visit(class, p + (q - p) * t, i as f64 + t, false);
@@ -383,7 +492,7 @@ pub(crate) fn find_barrier(
         if walk.found.is_some() {
             break;
         }
-        o_prev = o_q;
+        o_prev = Some(o_q);
     }
     walk.found
 }
@@ -432,7 +541,7 @@ mod tests {
         .unwrap();
         let start = map.end();
         let c = north_cone(p(0., 0.), 10.0);
-        let b = find_barrier(&map, &start, &c, true).expect("barrier");
+        let b = find_barrier(&map, &start, &c, true, None).expect("barrier");
         assert!(b.close && !b.goal_connected);
         assert!(b.from_t > 2.0 && b.to_t < 3.0);
     }
@@ -451,7 +560,7 @@ mod tests {
         .unwrap();
         let start = map.end();
         let c = north_cone(p(0., 0.), 10.0);
-        assert_eq!(find_barrier(&map, &start, &c, false), None);
+        assert_eq!(find_barrier(&map, &start, &c, false, None), None);
     }
 
     #[test]
@@ -474,7 +583,7 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(c.classify(connected.goal()), Class::Left);
-        let b = find_barrier(&connected, &connected.end(), &c, true).expect("barrier");
+        let b = find_barrier(&connected, &connected.end(), &c, true, None).expect("barrier");
         assert!(b.goal_connected && !b.close);
         let detached = MappedPath::new(vec![
             p(-10., 10.),
@@ -485,8 +594,12 @@ mod tests {
             p(0., 0.),
         ])
         .unwrap();
-        assert_eq!(find_barrier(&detached, &detached.end(), &c, true), None);
-        let any = find_barrier(&detached, &detached.end(), &c, false).expect("invalid barrier");
+        assert_eq!(
+            find_barrier(&detached, &detached.end(), &c, true, None),
+            None
+        );
+        let any =
+            find_barrier(&detached, &detached.end(), &c, false, None).expect("invalid barrier");
         assert!(!any.close && !any.goal_connected);
     }
 }

@@ -12,7 +12,7 @@
 //!    stays in the drift area), sort by |angle|; then, one angle per iteration, rotate the
 //!    initial rays by it and try cases 1 and 2 again.
 
-use super::cone::{Cone, ConeVerdict, Pins, scan};
+use super::cone::{AngleTable, Cone, ConeFilter, ConeVerdict, Pins, scan};
 use super::{Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, UnitDir};
 
 /// One planning step of the paper's algorithm from `at` (not the goal).
@@ -29,11 +29,11 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
     let far_m = map.far_m(s);
     let half_rad = drift.planning_half_angle_rad();
     let mut cones_tried = 0;
-    let mut try_cone = |beta_rad: f64, pins: Pins| -> Option<Step> {
+    let mut try_cone = |beta_rad: f64, pins: Pins, filter: Option<&ConeFilter>| -> Option<Step> {
         let axis = axis0.rotated(beta_rad);
         let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(pins);
         cones_tried += 1;
-        let (leg, case) = match scan(map, at, &cone, true) {
+        let (leg, case) = match scan(map, at, &cone, true, filter) {
             ConeVerdict::Direct => (
                 Leg::Follow {
                     waypoints: map.way_home(at),
@@ -54,11 +54,14 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             cones_tried,
         })
     };
-    if let Some(step) = try_cone(0.0, Pins::default()) {
+    if let Some(step) = try_cone(0.0, Pins::default(), None) {
         return Ok(step);
     }
-    for rot in rotations(map.points(), s, axis0, half_rad) {
-        if let Some(step) = try_cone(rot.beta_rad, rot.pins) {
+    // Case 3. The vertex angles serve both the rotation list and the cones' filter.
+    let table = AngleTable::new(map.points(), s, axis0, map.snap_eps_m());
+    for rot in rotations(map.points(), &table.phi, s, axis0, half_rad) {
+        let filter = ConeFilter::new(&table, rot.beta_rad, half_rad);
+        if let Some(step) = try_cone(rot.beta_rad, rot.pins, Some(&filter)) {
             return Ok(step);
         }
     }
@@ -95,13 +98,18 @@ pub(crate) struct Rotation {
 /// `half_rad` is the planning half-angle ([`DriftBound::planning_half_angle_rad`]), slightly
 /// wider than alpha: a ray of the planning cone put on a vertex leaves the flown extremes
 /// (+-alpha) a small margin inside it.
-pub(crate) fn rotations(pts: &[EnuM], s: EnuM, axis0: UnitDir, half_rad: f64) -> Vec<Rotation> {
+pub(crate) fn rotations(
+    pts: &[EnuM],
+    phi: &[f64],
+    s: EnuM,
+    axis0: UnitDir,
+    half_rad: f64,
+) -> Vec<Rotation> {
     let mut out: Vec<Rotation> = Vec::new();
-    for &v in pts {
+    for (&v, &phi) in pts.iter().zip(phi) {
         if v == s {
             continue;
         }
-        let phi = axis0.angle_to(v - s);
         // The goal's own angle is 0 up to rounding; the tolerance keeps both of its rotations.
         let bound = half_rad * (1.0 + 1e-12);
         let left = phi - half_rad;
@@ -213,7 +221,12 @@ mod tests {
     fn rotation_angles_are_bounded_sorted_and_include_the_goal_extremes() {
         let pts = [p(0., 0.), p(1., 50.), p(-3., 60.), p(0., 100.)];
         let a = 0.05f64.atan();
-        let angles: Vec<f64> = rotations(&pts, p(0., 100.), UnitDir { x: 0.0, y: -1.0 }, a)
+        let axis0 = UnitDir { x: 0.0, y: -1.0 };
+        let phi: Vec<f64> = pts
+            .iter()
+            .map(|&v| axis0.angle_to(v - p(0., 100.)))
+            .collect();
+        let angles: Vec<f64> = rotations(&pts, &phi, p(0., 100.), axis0, a)
             .iter()
             .map(|r| r.beta_rad)
             .collect();

@@ -124,6 +124,23 @@ pub fn random_graph(seed: u64, index: usize, vertices: usize, side_m: f64) -> Ve
     draw_vertices(&mut rng, vertices, side_m)
 }
 
+/// A random-walk flight path of `vertices` keyframes `step_m` apart, the heading changing by
+/// up to `turn_rad` (uniform) between keyframes: a flight with turns rather than the paper's
+/// chaotic graphs. Starts at the origin (the goal) heading in a random direction.
+pub fn random_walk_path(seed: u64, vertices: usize, step_m: f64, turn_rad: f64) -> Vec<EnuM> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut heading_rad = rng.gen_range(0.0..std::f64::consts::TAU);
+    let mut p = EnuM::new(0.0, 0.0);
+    let mut out = Vec::with_capacity(vertices);
+    out.push(p);
+    for _ in 1..vertices {
+        heading_rad += rng.gen_range(-turn_rad..=turn_rad);
+        p = p + EnuM::new(heading_rad.sin(), heading_rad.cos()) * step_m;
+        out.push(p);
+    }
+    out
+}
+
 fn graph_rng(seed: u64, index: usize) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(index as u64);

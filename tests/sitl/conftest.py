@@ -51,12 +51,14 @@ def cmd_long(command: int, *params: float, target: tuple[int, int] = (1, 1)) -> 
 
 
 def vel_setpoint(ve: float = 0.0, vn: float = 0.0, vu: float = 0.0, mask: int = 3527, frame: int = 1) -> Any:
+    """SET_POSITION_TARGET_LOCAL_NED velocity target (east/north/up in, NED on the wire)."""
     return mavlink.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, frame, mask, 0, 0, 0, vn, ve, -vu, 0, 0, 0, 0, 0
     )
 
 
 def pos_setpoint(e: float, n: float, u: float, mask: int = 3576, frame: int = 1) -> Any:
+    """SET_POSITION_TARGET_LOCAL_NED position target (east/north/up in, NED on the wire)."""
     return mavlink.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, frame, mask, n, e, -u, 0, 0, 0, 0, 0, 0, 0, 0
     )
@@ -108,6 +110,7 @@ class Harness:
         return acks[0].result
 
     def set_mode(self, name: str) -> int:
+        """DO_SET_MODE to a mode by name, encoded as the flavour expects."""
         m = self.ap.rules.mode(name)
         if self.ap.flavour == "px4":
             main, sub = self.ap.rules.custom_to_set_mode_params(m.custom_mode)
@@ -132,31 +135,45 @@ class Client:
         )
         self.port: int = self.conn.port.getsockname()[1]
         self.log: list[tuple[float, Any]] = []
+        """Every message received, with its arrival time (monotonic)."""
+        self._cursor = 0
+        """Index in ``log`` of the first message not yet consumed."""
 
-    def pump(self, timeout_s: float) -> list[Any]:
-        """Receive for up to ``timeout_s``; returns what arrived (also appended to ``log``)."""
-        got: list[Any] = []
+    def _read(self, timeout_s: float) -> None:
+        """Receive for up to ``timeout_s`` into ``log``."""
         deadline = time.monotonic() + timeout_s
         while True:
             m = self.conn.recv_msg()
             if m is not None:
                 if m.get_type() != "BAD_DATA":
-                    got.append(m)
                     self.log.append((time.monotonic(), m))
                 continue
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                return got
+                return
             select.select([self.conn.port], [], [], min(0.02, remaining))
 
+    def pump(self, timeout_s: float) -> list[Any]:
+        """Receive for up to ``timeout_s``; returns (and consumes) every message not consumed yet."""
+        self._read(timeout_s)
+        new = [m for _, m in self.log[self._cursor:]]
+        self._cursor = len(self.log)
+        return new
+
     def wait_for(self, pred: Callable[[Any], bool], timeout_s: float, what: str) -> Any:
-        """First message satisfying ``pred`` within ``timeout_s``; fails naming ``what``."""
+        """First not-yet-consumed message satisfying ``pred`` within ``timeout_s``; messages after
+        it stay available to the next call. Fails naming ``what``."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for m in self.pump(min(0.05, max(0.0, deadline - time.monotonic()))):
+        while True:
+            while self._cursor < len(self.log):
+                m = self.log[self._cursor][1]
+                self._cursor += 1
                 if pred(m):
                     return m
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            self._read(min(0.05, remaining))
 
     def send(self, msg: Any) -> None:
         self.conn.mav.send(msg)
@@ -169,7 +186,8 @@ class Client:
         return ack.result
 
     def heartbeat(self) -> None:
-        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+        self.send(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
 
     def close(self) -> None:
         self.conn.close()
@@ -191,6 +209,7 @@ class FakeProcess:
         self.proc = subprocess.Popen(args, stdout=self._logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
     def stop(self, timeout_s: float = 5.0) -> Optional[int]:
+        """SIGTERM, then SIGKILL after ``timeout_s``; returns the exit code."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -203,7 +222,8 @@ class FakeProcess:
         return self.proc.returncode
 
     def output(self) -> str:
-        self._logf.flush()
+        if not self._logf.closed:
+            self._logf.flush()
         return self.log_path.read_text(encoding="utf-8", errors="replace")
 
 
@@ -223,8 +243,8 @@ def fake(tmp_path: Path) -> Iterator[Callable[..., tuple[FakeProcess, Client]]]:
                 client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0, "first HEARTBEAT")
             except AssertionError:
                 proc.stop()
-                raise AssertionError("fake did not come up; its output:\n" + proc.output())
-            client.heartbeat()  # the fake learns nothing from it, but it is what a companion does
+                raise AssertionError("fake did not come up; its output:\n" + proc.output()) from None
+            client.heartbeat()  # what a companion does; it also tells a udpin fake where we are
         return proc, client
 
     yield start

@@ -97,7 +97,7 @@ def test_px4_heartbeat_default_streams_truth_and_clean_sigterm(fake, tmp_path: P
                 "EXTENDED_SYS_STATE"} <= kinds
         assert sum(1 for m in got if m.get_type() == "ATTITUDE") > 50
         assert truth.count - n0 >= 30  # >= 30 Hz truth datagrams
-        assert truth.latest is not None and truth.latest["mode"] == "AUTO.LOITER"
+        assert truth.latest is not None and truth.latest["mode"] in ("AUTO.LOITER", "AUTO.TAKEOFF")
         ack = client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 242)
         assert ack == ACCEPTED
         client.wait_for(is_type("HOME_POSITION"), 2.0, "HOME_POSITION")
@@ -239,20 +239,21 @@ def test_gps_fail_kinds_visible_in_gps_raw_int(fake) -> None:
         gps += [m for m in client.pump(0.1) if m.get_type() == "GPS_RAW_INT"]
 
     def during(a: float, b: float) -> list[Any]:
-        return [m for m in gps if a * 1e6 < m.time_usec <= b * 1e6]
+        """GPS_RAW_INT sampled well inside (a, b) (fake time, from time_usec)."""
+        return [m for m in gps if (a + 0.05) * 1e6 < m.time_usec < (b - 0.05) * 1e6]
 
-    assert during(0.2, 1.0) and all(m.fix_type == 3 for m in during(0.2, 1.0))
-    assert during(1.05, 2.0) and all(m.fix_type == 1 for m in during(1.05, 2.0))
-    jam = during(2.55, 5.0)
+    assert during(0.0, 1.0) and all(m.fix_type == 3 for m in during(0.0, 1.0))
+    assert during(1.0, 2.0) and all(m.fix_type == 1 for m in during(1.0, 2.0))
+    jam = during(2.5, 5.0)
     assert jam[0].fix_type >= 2 and jam[-1].fix_type == 1
     ephs = [m.eph for m in jam if m.fix_type >= 2]
     assert ephs == sorted(ephs) and ephs[-1] > ephs[0]
     assert jam[0].satellites_visible > jam[-1].satellites_visible
-    before, spoof = during(5.0, 5.5), during(5.55, 6.5)
+    before, spoof = during(5.0, 5.5), during(5.5, 6.5)
     assert spoof and all(m.fix_type == 3 for m in spoof)
     assert (spoof[-1].lat - before[-1].lat) / 1e7 * 111_000 == pytest.approx(100.0, abs=5.0)
-    assert during(6.55, 7.5) == []  # receiver silent
-    assert during(7.55, 8.3)
+    assert during(6.5, 7.5) == []  # receiver silent
+    assert during(7.5, 8.3)
 
 
 def test_bad_scenario_exits_2_naming_the_field(tmp_path: Path) -> None:

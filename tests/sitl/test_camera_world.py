@@ -1,0 +1,139 @@
+"""SITL camera renderer: procedural world (determinism, seams, regions, grass ambiguity)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import cv2  # noqa: E402
+
+from sitl.camera import CameraModel, Pose, Region, Renderer, SensorConfig, SensorModel, World, WorldConfig  # noqa: E402
+from sitl.camera.metrics import orb_ambiguity, periodicity  # noqa: E402
+from sitl.camera.raster import TileRaster  # noqa: E402
+
+cv2.setNumThreads(1)
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World(WorldConfig(seed=1))
+
+
+def test_tiles_are_deterministic_for_a_seed() -> None:
+    a, b, c = World(seed=7), World(seed=7), World(seed=8)
+    for tx, ty in ((3, -2), (0, 0), (-5, 4)):
+        ta, tb, tc = a.tile(tx, ty), b.tile(tx, ty), c.tile(tx, ty)
+        assert np.array_equal(ta.gray[0], tb.gray[0]) and np.array_equal(ta.cls, tb.cls)
+        assert all(np.array_equal(x, y) for x, y in zip(ta.gray, tb.gray))
+        assert not np.array_equal(ta.gray[0], tc.gray[0])
+    # generation order must not matter
+    d = World(seed=7)
+    d.tile(-5, 4)
+    assert np.array_equal(d.tile(3, -2).gray[0], a.tile(3, -2).gray[0])
+
+
+def test_rendered_frames_are_deterministic(world: World) -> None:
+    cam = CameraModel()
+    p = Pose(42.0, 120.0, -60.0, 55.0, 0.05, -0.04, 0.8)
+    f1 = Renderer(world, cam, SensorModel(SensorConfig(seed=3), 640, 480)).render(p)
+    f2 = Renderer(World(seed=1), CameraModel(), SensorModel(SensorConfig(seed=3), 640, 480)).render(p)
+    assert np.array_equal(f1.gray, f2.gray)
+    assert f1.exposure_s == f2.exposure_s and f1.gain == f2.gain
+    f3 = Renderer(world, cam, SensorModel(SensorConfig(seed=4), 640, 480)).render(p)
+    assert not np.array_equal(f1.gray, f3.gray)  # other sensor seed: other noise
+
+
+def test_tiles_join_without_seams(world: World) -> None:
+    """2x2 stitched tiles equal the same area rasterised as one big tile (no seams)."""
+    c = world.cfg
+    for kind in ("residential", "park"):  # lots of structure crossing tile borders
+        tx, ty = world.tile_index(*world.nearest_block(kind, 0, 0)["center_m"])
+        a, b = (tx - 1) // 2, (ty - 1) // 2
+        big, big_cls = TileRaster(world.layout, c.seed, c.res_m_px, 2 * c.tile_px, a, b, world.grass_patch,
+                                  c.sun_azimuth_deg, c.sun_elevation_deg).render()
+        mos, *_ = world.mosaic(0, 2 * a, 2 * b, 2 * a + 1, 2 * b + 1)
+        cls, *_ = world.mosaic(0, 2 * a, 2 * b, 2 * a + 1, 2 * b + 1, what="cls")
+        d = np.abs(big.astype(np.int16) - mos.astype(np.int16))
+        # polygon edges may rasterise a texel differently when clipped at another canvas border
+        assert d.mean() < 0.02 and np.percentile(d, 99.9) <= 1, (kind, d.mean(), d.max())
+        assert np.mean(big_cls != cls) < 1e-4
+        assert mos.std() > 12  # the texture has real content
+
+
+def test_world_covers_2km_with_all_content_kinds(world: World) -> None:
+    kinds = {b["kind"] for b in world.blocks_in((-1000.0, -1000.0, 1000.0, 1000.0))}
+    assert {"residential", "industrial", "farmland", "forest", "grass"} <= kinds
+    # far away tiles exist too (the world is unbounded) and memory stays bounded by the LRU
+    small = World(seed=1, max_cached_tiles=4)
+    for k in range(8):
+        small.tile(40 + k, -40)
+    assert small.stats()["tiles_cached"] == 4
+
+
+def test_region_lookup(world: World) -> None:
+    lay = world.layout
+    # designated grass: the whole interior of a grass block
+    g = world.nearest_block("grass", 0, 0)
+    x0, y0, x1, y1 = g["interior_m"]
+    xs, ys = np.meshgrid(np.linspace(x0 + 1, x1 - 1, 15), np.linspace(y0 + 1, y1 - 1, 15))
+    assert np.all(world.regions_at(xs, ys) == Region.GRASS)
+    assert world.region_at(*g["center_m"]) is Region.GRASS
+    # a main road: centre line of vertical line 0 between two crossings
+    (ax, ay), (bx, by) = lay.node(0, 0), lay.node(0, 1)
+    ym = (ay + by) / 2
+    assert world.region_at(float(lay.vline(0).at(ym)), ym) is Region.ROAD
+    # buildings, trees, fields from the vector layout
+    r = world.nearest_block("residential", 0, 0)
+    house = lay.block(r["i"], r["j"]).buildings[0]
+    assert world.region_at(house.cx, house.cy) is Region.BUILDING
+    f = world.nearest_block("forest", 0, 0)
+    fx, fy = lay.block(f["i"], f["j"]).tree_info[len(lay.block(f["i"], f["j"]).tree_info) // 2, :2]
+    assert world.region_at(float(fx), float(fy)) is Region.TREE
+    fm = world.nearest_block("farmland", 0, 0)
+    fr = world.region_fractions(tuple(fm["interior_m"]), step_m=4.0)
+    assert fr.get("field", 0) > 0.6, fr
+    assert Region.from_label("grass") is Region.GRASS
+
+
+def _frame(r: Renderer, x: float, y: float, h: float, yaw: float, t: float) -> np.ndarray:
+    return r.render(Pose(t, x, y, h, 0.02, -0.03, yaw)).gray
+
+
+def test_grass_is_more_self_similar_than_built_up_areas(world: World) -> None:
+    """Repetitive grass must be measurably more ambiguous for ORB matching and more periodic."""
+    r = Renderer(world, CameraModel(), SensorModel(SensorConfig(seed=1), 640, 480))
+    amb: dict[str, list[float]] = {"grass": [], "built": []}
+    per: dict[str, list[float]] = {"grass": [], "built": []}
+    for kind, group in (("grass", "grass"), ("residential", "built"), ("industrial", "built")):
+        for k, (sx, sy) in enumerate(((0.0, 0.0), (400.0, -300.0))):
+            b = world.nearest_block(kind, sx, sy)
+            cx, cy = b["center_m"]
+            yaw = 0.3 * k
+            a = _frame(r, cx, cy, 50.0, yaw, 50.0)
+            bb = _frame(r, cx + 3.0, cy - 2.0, 52.0, yaw + 0.05, 51.0)  # same place, seen again
+            amb[group].append(orb_ambiguity(a, bb)[0])
+            per[group].append(periodicity(a))
+            if kind == "grass":
+                assert world.region_at(cx, cy) is Region.GRASS
+    g_amb, b_amb = np.mean(amb["grass"]), np.mean(amb["built"])
+    g_per, b_per = np.mean(per["grass"]), np.mean(per["built"])
+    assert g_amb > b_amb + 0.15, (amb, per)
+    assert min(amb["grass"]) > max(amb["built"]), (amb, per)
+    assert g_per > b_per + 0.05, (amb, per)
+
+
+def test_built_up_areas_are_featureful(world: World) -> None:
+    r = Renderer(world, CameraModel(), SensorModel(SensorConfig(seed=1), 640, 480))
+    orb = cv2.ORB_create(1000)
+    for kind in ("residential", "industrial", "forest"):
+        cx, cy = world.nearest_block(kind, 0, 0)["center_m"]
+        img = _frame(r, cx, cy, 60.0, 0.0, 20.0)
+        assert len(orb.detect(img, None)) > 300, kind
+        assert img.std() > 15, kind
