@@ -78,6 +78,20 @@ pub fn fly_home(
     rng: &mut impl Rng,
 ) -> Result<RunOutcome, RunFailure> {
     let alpha = drift.alpha_rad();
+    fly_home_with(map, start, strategy, drift, || {
+        rng.gen_range(-alpha..=alpha)
+    })
+}
+
+/// Flies one homing from `start`; `heading_error_rad` gives the constant heading error of
+/// each shortcut leg in turn (it should stay within [-alpha, alpha]).
+pub fn fly_home_with(
+    map: &MappedPath,
+    start: PathPos,
+    strategy: Strategy,
+    drift: DriftBound,
+    mut heading_error_rad: impl FnMut() -> f64,
+) -> Result<RunOutcome, RunFailure> {
     let mut at = start;
     let mut out = RunOutcome {
         dist_m: 0.0,
@@ -103,7 +117,7 @@ pub fn fly_home(
                 at = end;
             }
             Leg::Shortcut { direction } => {
-                let error_rad = rng.gen_range(-alpha..=alpha);
+                let error_rad = heading_error_rad();
                 let flown = direction.rotated(error_rad);
                 let Some(c) = first_crossing(map, &at, flown) else {
                     return Err(RunFailure::MissedMap { legs: out.legs });

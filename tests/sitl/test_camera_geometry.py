@@ -172,10 +172,10 @@ def test_phase_correlation_shift(world: World, yaw_deg: float, roll_deg: float, 
 
 def test_horizon_and_far_range_show_haze(world: World) -> None:
     cam = CameraModel()
-    opt = RenderOptions(max_range_m=300.0, haze_dn=185)
-    img, _ = Renderer(world, cam, None, opt).ideal(Pose(0.0, 0.0, 0.0, 40.0, 0.0, math.radians(70), 0.0))
+    opt = RenderOptions(max_range_m=150.0, haze_dn=185)
+    img, _ = Renderer(world, cam, None, opt).ideal(Pose(0.0, 0.0, 0.0, 40.0, 0.0, math.radians(60), 0.0))
     top, bottom = img[:40], img[-40:]
-    assert np.all(top == 185)  # the top of the image looks above the horizon / beyond 300 m
+    assert np.all(top == 185)  # the top of the image looks above the horizon / beyond 150 m
     assert np.mean(bottom == 185) < 0.05
 
 

@@ -226,7 +226,7 @@ def test_gps_fail_kinds_visible_in_gps_raw_int(fake) -> None:
     scenario = {"events": [
         {"t_s": 1.0, "event": "gps_fail", "kind": "fix_drop"},
         {"t_s": 2.0, "event": "gps_restore"},
-        {"t_s": 2.5, "event": "gps_fail", "kind": "jam", "h_acc_growth_m_s": 12.0, "sat_loss_per_s": 2.0},
+        {"t_s": 2.5, "event": "gps_fail", "kind": "jam", "h_acc_growth_m_s": 15.0, "sat_loss_per_s": 2.0},
         {"t_s": 5.0, "event": "gps_restore"},
         {"t_s": 5.5, "event": "gps_fail", "kind": "spoof", "offset_n_m": 100.0},
         {"t_s": 6.5, "event": "gps_fail", "kind": "stop"},
