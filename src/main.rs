@@ -27,6 +27,28 @@ enum Command {
     Table1(Table1Args),
     /// JSON-lines planning service on stdin/stdout: one answer line per request line.
     Plan,
+    /// Planning-step latency over many random-walk flight paths: median, p90 and max.
+    BenchStep(BenchStepArgs),
+}
+
+#[derive(Args)]
+struct BenchStepArgs {
+    /// Keyframe counts to measure.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "10,100,1000,10000,100000"
+    )]
+    vertices: Vec<usize>,
+    /// Random-walk maps per keyframe count (seeds 1..=maps).
+    #[arg(long, default_value_t = 50)]
+    maps: usize,
+    /// Strategy (default: the project's default strategy).
+    #[arg(long)]
+    strategy: Option<String>,
+    /// Print one JSON object per keyframe count.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -99,6 +121,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Study(args) => cmd_study(args),
         Command::Table1(args) => cmd_table1(args),
+        Command::BenchStep(args) => cmd_bench_step(args),
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
     }
@@ -299,6 +322,72 @@ fn cmd_table1(args: Table1Args) -> Result<()> {
     if args.common.json {
         for r in &reports {
             writeln!(out, "{}", serde_json::to_string(r)?)?;
+        }
+    }
+    Ok(())
+}
+
+fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
+    use std::time::{Duration, Instant};
+    let strategy = match &args.strategy {
+        Some(name) => name.parse::<Strategy>()?,
+        None => Strategy::DEFAULT,
+    };
+    let drift = DriftBound::from_ratio(0.05)?;
+    let mut out = io::stdout().lock();
+    writeln!(
+        out,
+        "planning step from the GPS-loss point of random-walk paths (5 m keyframe spacing, turns up to 0.3 rad), alpha {:.4} deg, strategy {}, {} maps each",
+        drift.alpha_deg(),
+        strategy,
+        args.maps
+    )?;
+    writeln!(
+        out,
+        "{:>8} {:>12} {:>12} {:>12} {:>10}",
+        "vertices", "median_us", "p90_us", "max_us", "cones_p50"
+    )?;
+    for &n in &args.vertices {
+        let mut times_us = Vec::with_capacity(args.maps);
+        let mut cones = Vec::with_capacity(args.maps);
+        for seed in 1..=args.maps as u64 {
+            let map =
+                homeward::planner::MappedPath::new(study::random_walk_path(seed, n, 5.0, 0.3))?;
+            let start = map.end();
+            // Repeat until 20 ms have passed (at least 3 times); keep the fastest, the figure
+            // least disturbed by the rest of the machine.
+            let mut best = Duration::MAX;
+            let mut reps = 0;
+            let begun = Instant::now();
+            while reps < 3 || begun.elapsed() < Duration::from_millis(20) {
+                let t = Instant::now();
+                let step = strategy.step(&map, &start, drift)?;
+                best = best.min(t.elapsed());
+                if reps == 0 {
+                    cones.push(step.cones_tried as f64);
+                }
+                reps += 1;
+            }
+            times_us.push(best.as_secs_f64() * 1e6);
+        }
+        times_us.sort_by(f64::total_cmp);
+        cones.sort_by(f64::total_cmp);
+        let (p50, p90, max) = (
+            study::quantile(&times_us, 0.5),
+            study::quantile(&times_us, 0.9),
+            times_us.last().copied().unwrap_or(f64::NAN),
+        );
+        let c50 = study::quantile(&cones, 0.5);
+        writeln!(
+            out,
+            "{n:>8} {p50:>12.1} {p90:>12.1} {max:>12.1} {c50:>10.0}"
+        )?;
+        if args.json {
+            writeln!(
+                out,
+                "{}",
+                serde_json::json!({"vertices": n, "maps": args.maps, "median_us": p50, "p90_us": p90, "max_us": max, "cones_p50": c50, "strategy": strategy.name()})
+            )?;
         }
     }
     Ok(())
