@@ -77,6 +77,13 @@ struct CommonStudyArgs {
     /// Print one JSON object per data set as the last line(s).
     #[arg(long)]
     json: bool,
+    /// Heading-error model of flown shortcuts: constant, extremes, extreme-left,
+    /// extreme-right, gaussian, random-walk.
+    #[arg(long, default_value = "constant")]
+    drift_model: String,
+    /// What relocalizes a flown shortcut: first (any mapped segment) or barrier.
+    #[arg(long, default_value = "first")]
+    crossing: String,
 }
 
 #[derive(Args)]
@@ -95,6 +102,12 @@ struct StudyArgs {
     /// Print graph number I of this study as a `homeward plan` request and exit.
     #[arg(long, value_name = "I")]
     dump_graph: Option<usize>,
+    /// Print graph number I and its first --trace-runs flights as one JSON object and exit.
+    #[arg(long, value_name = "I")]
+    trace_graph: Option<usize>,
+    /// Flights printed by --trace-graph.
+    #[arg(long, default_value_t = 20)]
+    trace_runs: usize,
 }
 
 #[derive(Args)]
@@ -146,6 +159,19 @@ fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConf
     if c.graphs == 0 || c.runs == 0 {
         bail!("--graphs and --runs must be at least 1");
     }
+    let drift_model = study::DriftModel::parse(&c.drift_model).with_context(|| {
+        format!(
+            "--drift-model: unknown {:?}; known: {}",
+            c.drift_model,
+            study::DriftModel::NAMES.join(", ")
+        )
+    })?;
+    let crossing = study::CrossingRule::parse(&c.crossing).with_context(|| {
+        format!(
+            "--crossing: unknown {:?}; known: first, barrier",
+            c.crossing
+        )
+    })?;
     Ok(StudyConfig {
         vertices,
         side_m,
@@ -154,6 +180,10 @@ fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConf
         drift,
         seed: c.seed,
         strategy,
+        flight: study::FlightModel {
+            drift: drift_model,
+            crossing,
+        },
     })
 }
 
@@ -209,6 +239,22 @@ fn cmd_study(args: StudyArgs) -> Result<()> {
             "strategy": cfg.strategy.name(),
         });
         println!("{req}");
+        return Ok(());
+    }
+    if let Some(i) = args.trace_graph {
+        let pts = study::random_graph(cfg.seed, i, cfg.vertices, cfg.side_m);
+        let flights: Vec<_> = study::trace_graph(&cfg, i, args.trace_runs)
+            .into_iter()
+            .map(|(t, d)| serde_json::json!({"points": t.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(), "dist_m": d}))
+            .collect();
+        let direct_m = pts[0].dist(pts[pts.len() - 1]);
+        println!(
+            "{}",
+            serde_json::json!({
+                "graph": i, "seed": cfg.seed, "strategy": cfg.strategy.name(), "alpha_deg": cfg.drift.alpha_deg(),
+                "keyframes": pts.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(), "direct_m": direct_m, "flights": flights,
+            })
+        );
         return Ok(());
     }
     let (report, per_graph) = run(&cfg, args.common.threads, "study")?;
@@ -277,11 +323,13 @@ fn cmd_table1(args: Table1Args) -> Result<()> {
     let first = &reports[0];
     writeln!(
         out,
-        "Table 1: travel distance ratio (mean flown / direct), quantiles over {} graphs x {} runs, alpha {:.4} deg, strategy {}, seeds {}..{}",
+        "Table 1: travel distance ratio (mean flown / direct), quantiles over {} graphs x {} runs, alpha {:.4} deg, strategy {}, drift model {}, crossing {}, seeds {}..{}",
         first.graphs,
         first.runs,
         first.alpha_deg,
         first.strategy,
+        first.drift_model,
+        first.crossing,
         first.seed,
         first.seed.wrapping_add(2)
     )?;

@@ -22,6 +22,16 @@ pub struct Crossing {
 /// A segment collinear with the ray counts at its near end, or at its far end when the ray
 /// starts on it (the vehicle flies along it, localized, and leaves it there).
 pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<Crossing> {
+    first_crossing_where(map, from, dir, |_| true)
+}
+
+/// [`first_crossing`] counting only the segments `counts` accepts (by index).
+pub fn first_crossing_where(
+    map: &MappedPath,
+    from: &PathPos,
+    dir: UnitDir,
+    counts: impl Fn(usize) -> bool,
+) -> Option<Crossing> {
     let s = from.pos;
     let pts = map.points();
     let far = s + dir.scaled(map.far_m(s));
@@ -43,7 +53,7 @@ pub fn first_crossing(map: &MappedPath, from: &PathPos, dir: UnitDir) -> Option<
         let o1 = o_prev;
         let o2 = orient(s, far, q);
         o_prev = o2;
-        if j == from.seg || (o1 > 0.0 && o2 > 0.0) || (o1 < 0.0 && o2 < 0.0) {
+        if j == from.seg || (o1 > 0.0 && o2 > 0.0) || (o1 < 0.0 && o2 < 0.0) || !counts(j) {
             continue;
         }
         if o1 == 0.0 && o2 == 0.0 {

@@ -189,6 +189,21 @@ pub struct Step {
     pub rotation_rad: f64,
     /// Drift areas evaluated to find the leg.
     pub cones_tried: usize,
+    /// For a ray-to-ray shortcut: the piece of mapped path that closes the drift area.
+    pub barrier: Option<BarrierInfo>,
+}
+
+/// The piece of mapped path that closes a shortcut's drift area (diagnostics).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BarrierInfo {
+    /// Where it starts along the path (segment index + fraction).
+    pub from_t: f64,
+    /// Where it ends along the path (segment index + fraction), `>= from_t`.
+    pub to_t: f64,
+    /// All its vertices are closer to the goal than the start (eq. 6).
+    pub close: bool,
+    /// It lies in the goal's component of the temporary graph.
+    pub goal_connected: bool,
 }
 
 impl Step {
@@ -198,6 +213,7 @@ impl Step {
             case,
             rotation_rad: 0.0,
             cones_tried: 0,
+            barrier: None,
         }
     }
 }

@@ -13,7 +13,9 @@
 //!    initial rays by it and try cases 1 and 2 again.
 
 use super::cone::{AngleTable, Cone, ConeFilter, ConeVerdict, Pins, scan};
-use super::{Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, UnitDir};
+use super::{
+    BarrierInfo, Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, UnitDir,
+};
 
 /// One planning step of the paper's algorithm from `at` (not the goal).
 pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, PlanError> {
@@ -24,6 +26,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             case: Case::Arrived,
             rotation_rad: 0.0,
             cones_tried: 0,
+            barrier: None,
         });
     };
     let far_m = map.far_m(s);
@@ -33,6 +36,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
         let axis = axis0.rotated(beta_rad);
         let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(pins);
         cones_tried += 1;
+        let mut barrier = None;
         let (leg, case) = match scan(map, at, &cone, true, filter) {
             ConeVerdict::Direct => (
                 Leg::Follow {
@@ -44,7 +48,15 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
                 },
                 Case::Direct,
             ),
-            ConeVerdict::RayToRay(_) => (Leg::Shortcut { direction: axis }, Case::RayToRay),
+            ConeVerdict::RayToRay(b) => {
+                barrier = Some(BarrierInfo {
+                    from_t: b.from_t.min(b.to_t),
+                    to_t: b.from_t.max(b.to_t),
+                    close: b.close,
+                    goal_connected: b.goal_connected,
+                });
+                (Leg::Shortcut { direction: axis }, Case::RayToRay)
+            }
             ConeVerdict::Nothing => return None,
         };
         Some(Step {
@@ -52,6 +64,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             case,
             rotation_rad: beta_rad,
             cones_tried,
+            barrier,
         })
     };
     if let Some(step) = try_cone(0.0, Pins::default(), None) {
@@ -79,6 +92,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
         case: Case::Fallback,
         rotation_rad: 0.0,
         cones_tried,
+        barrier: None,
     })
 }
 

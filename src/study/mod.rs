@@ -11,8 +11,10 @@
 //! Determinism: graph `i` draws everything (its vertices, then its runs' heading errors) from
 //! its own ChaCha8 stream `i` of the seed, so results do not depend on the thread count.
 
-use crate::planner::flight::first_crossing;
-use crate::planner::{Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy};
+use crate::planner::flight::{Crossing, first_crossing, first_crossing_where};
+use crate::planner::{
+    Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, Strategy, UnitDir,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -21,6 +23,137 @@ use std::time::Instant;
 
 /// Legs after which a run counts as not converging.
 pub const MAX_LEGS: usize = 1000;
+
+/// How the heading error of a flown shortcut behaves. The planner's guarantee covers every
+/// one of them: each keeps the flown path inside the drift area (the bearing of the
+/// displacement from the leg's start stays within [-alpha, alpha]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriftModel {
+    /// A constant heading error per leg, uniform in [-alpha, alpha] (the study's yardstick).
+    Constant,
+    /// Per leg, +alpha or -alpha with equal chance: every shortcut at a drift extreme.
+    Extremes,
+    /// Every leg at +alpha (counter-clockwise extreme).
+    ExtremeLeft,
+    /// Every leg at -alpha (clockwise extreme).
+    ExtremeRight,
+    /// A constant heading error per leg, normal with sigma = alpha / 3, clipped to +-alpha
+    /// (a sensitivity check: errors concentrated near zero).
+    Gaussian,
+    /// The heading error wanders along the leg: it starts uniform in [-alpha, alpha] and
+    /// takes a normal step of sigma = alpha / 5 every 1 % of the map's extent flown,
+    /// reflected at +-alpha. The flown path is a curve, not a ray.
+    RandomWalk,
+}
+
+impl DriftModel {
+    /// Names accepted by [`DriftModel::parse`].
+    pub const NAMES: [&'static str; 6] = [
+        "constant",
+        "extremes",
+        "extreme-left",
+        "extreme-right",
+        "gaussian",
+        "random-walk",
+    ];
+
+    /// From a name (see [`DriftModel::NAMES`]).
+    pub fn parse(name: &str) -> Option<Self> {
+        Some(match name {
+            "constant" => Self::Constant,
+            "extremes" => Self::Extremes,
+            "extreme-left" => Self::ExtremeLeft,
+            "extreme-right" => Self::ExtremeRight,
+            "gaussian" => Self::Gaussian,
+            "random-walk" => Self::RandomWalk,
+            _ => return None,
+        })
+    }
+
+    /// The model's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Constant => "constant",
+            Self::Extremes => "extremes",
+            Self::ExtremeLeft => "extreme-left",
+            Self::ExtremeRight => "extreme-right",
+            Self::Gaussian => "gaussian",
+            Self::RandomWalk => "random-walk",
+        }
+    }
+
+    /// The heading error at the start of a leg, radians.
+    fn initial_error_rad(self, alpha: f64, rng: &mut impl Rng) -> f64 {
+        match self {
+            Self::Constant | Self::RandomWalk => rng.gen_range(-alpha..=alpha),
+            Self::Extremes => {
+                if rng.gen_bool(0.5) {
+                    alpha
+                } else {
+                    -alpha
+                }
+            }
+            Self::ExtremeLeft => alpha,
+            Self::ExtremeRight => -alpha,
+            Self::Gaussian => {
+                // Box-Muller, clipped.
+                let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
+                let u2: f64 = rng.gen_range(0.0..1.0);
+                let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                (z * alpha / 3.0).clamp(-alpha, alpha)
+            }
+        }
+    }
+}
+
+/// Which contact with the map relocalizes a flown shortcut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CrossingRule {
+    /// The first crossing of any mapped segment (what a camera sees; the yardstick).
+    First,
+    /// Only the piece of path that closed the drift area counts; other crossings on the way
+    /// are flown through (a reading of the paper's text, for the tail analysis).
+    Barrier,
+}
+
+impl CrossingRule {
+    /// From a name: `first` or `barrier`.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "first" => Some(Self::First),
+            "barrier" => Some(Self::Barrier),
+            _ => None,
+        }
+    }
+
+    /// The rule's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::First => "first",
+            Self::Barrier => "barrier",
+        }
+    }
+}
+
+/// How a study flies its shortcuts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct FlightModel {
+    /// Heading error behaviour.
+    pub drift: DriftModel,
+    /// What relocalizes.
+    pub crossing: CrossingRule,
+}
+
+impl Default for FlightModel {
+    fn default() -> Self {
+        Self {
+            drift: DriftModel::Constant,
+            crossing: CrossingRule::First,
+        }
+    }
+}
 
 /// What one study runs.
 #[derive(Debug, Clone)]
@@ -39,6 +172,8 @@ pub struct StudyConfig {
     pub seed: u64,
     /// The strategy flown.
     pub strategy: Strategy,
+    /// How shortcuts are flown.
+    pub flight: FlightModel,
 }
 
 /// Why a run did not reach the goal.
@@ -77,9 +212,46 @@ pub fn fly_home(
     drift: DriftBound,
     rng: &mut impl Rng,
 ) -> Result<RunOutcome, RunFailure> {
+    fly_home_model(map, start, strategy, drift, FlightModel::default(), rng)
+}
+
+/// Flies one homing from `start` with the given flight model.
+pub fn fly_home_model(
+    map: &MappedPath,
+    start: PathPos,
+    strategy: Strategy,
+    drift: DriftBound,
+    model: FlightModel,
+    rng: &mut impl Rng,
+) -> Result<RunOutcome, RunFailure> {
+    fly_home_traced(map, start, strategy, drift, model, rng, None)
+}
+
+/// [`fly_home_model`], recording every point flown through (start, waypoints, crossings)
+/// in `trace` when given.
+pub fn fly_home_traced(
+    map: &MappedPath,
+    start: PathPos,
+    strategy: Strategy,
+    drift: DriftBound,
+    model: FlightModel,
+    rng: &mut impl Rng,
+    trace: Option<&mut Vec<EnuM>>,
+) -> Result<RunOutcome, RunFailure> {
     let alpha = drift.alpha_rad();
-    fly_home_with(map, start, strategy, drift, || {
-        rng.gen_range(-alpha..=alpha)
+    fly_legs(map, start, strategy, drift, trace, |at, step, direction| {
+        let error_rad = model.drift.initial_error_rad(alpha, rng);
+        let counts = |j: usize| match (model.crossing, step.barrier) {
+            (CrossingRule::Barrier, Some(b)) => {
+                j + 1 > b.from_t.floor() as usize && (j as f64) <= b.to_t
+            }
+            _ => true,
+        };
+        if model.drift == DriftModel::RandomWalk {
+            fly_wandering(map, at, direction, error_rad, alpha, rng, counts)
+        } else {
+            first_crossing_where(map, at, direction.rotated(error_rad), counts)
+        }
     })
 }
 
@@ -92,7 +264,69 @@ pub fn fly_home_with(
     drift: DriftBound,
     mut heading_error_rad: impl FnMut() -> f64,
 ) -> Result<RunOutcome, RunFailure> {
+    fly_legs(map, start, strategy, drift, None, |at, _, direction| {
+        first_crossing(map, at, direction.rotated(heading_error_rad()))
+    })
+}
+
+/// A shortcut whose heading error wanders (see [`DriftModel::RandomWalk`]).
+fn fly_wandering(
+    map: &MappedPath,
+    at: &PathPos,
+    direction: UnitDir,
+    mut error_rad: f64,
+    alpha: f64,
+    rng: &mut impl Rng,
+    counts: impl Fn(usize) -> bool,
+) -> Option<Crossing> {
+    let step_m = (map.extent_m() / 100.0).max(f64::MIN_POSITIVE);
+    let max_steps = (4.0 * map.far_m(at.pos) / step_m).min(1e6) as usize;
+    let mut from = *at;
+    let mut flown_m = 0.0;
+    for _ in 0..max_steps {
+        let heading = direction.rotated(error_rad);
+        if let Some(c) = first_crossing_where(map, &from, heading, &counts)
+            && c.dist_m <= step_m
+        {
+            return Some(Crossing {
+                at: c.at,
+                dist_m: flown_m + c.dist_m,
+            });
+        }
+        from = PathPos {
+            pos: from.pos + heading.scaled(step_m),
+            seg: usize::MAX, // off the map: no segment to ignore
+        };
+        flown_m += step_m;
+        let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
+        let u2: f64 = rng.gen_range(0.0..1.0);
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        error_rad += z * alpha / 5.0;
+        // Reflect at the bounds.
+        if error_rad > alpha {
+            error_rad = 2.0 * alpha - error_rad;
+        }
+        if error_rad < -alpha {
+            error_rad = -2.0 * alpha - error_rad;
+        }
+        error_rad = error_rad.clamp(-alpha, alpha);
+    }
+    None
+}
+
+/// The homing loop: plans, flies follow legs exactly and shortcuts with `fly_shortcut`.
+fn fly_legs(
+    map: &MappedPath,
+    start: PathPos,
+    strategy: Strategy,
+    drift: DriftBound,
+    mut trace: Option<&mut Vec<EnuM>>,
+    mut fly_shortcut: impl FnMut(&PathPos, &Step, UnitDir) -> Option<Crossing>,
+) -> Result<RunOutcome, RunFailure> {
     let mut at = start;
+    if let Some(t) = trace.as_deref_mut() {
+        t.push(at.pos);
+    }
     let mut out = RunOutcome {
         dist_m: 0.0,
         legs: 0,
@@ -106,25 +340,29 @@ pub fn fly_home_with(
         if step.case == Case::Fallback {
             out.fallbacks += 1;
         }
-        match step.leg {
+        match &step.leg {
             Leg::Arrived => return Ok(out),
             Leg::Follow { waypoints, end } => {
                 let mut last = at.pos;
-                for w in waypoints {
+                for &w in waypoints {
                     out.dist_m += last.dist(w);
                     last = w;
+                    if let Some(t) = trace.as_deref_mut() {
+                        t.push(w);
+                    }
                 }
-                at = end;
+                at = *end;
             }
             Leg::Shortcut { direction } => {
-                let error_rad = heading_error_rad();
-                let flown = direction.rotated(error_rad);
-                let Some(c) = first_crossing(map, &at, flown) else {
+                let Some(c) = fly_shortcut(&at, &step, *direction) else {
                     return Err(RunFailure::MissedMap { legs: out.legs });
                 };
                 out.dist_m += c.dist_m;
                 out.shortcuts += 1;
                 at = c.at;
+                if let Some(t) = trace.as_deref_mut() {
+                    t.push(at.pos);
+                }
             }
         }
         out.legs += 1;
@@ -164,6 +402,31 @@ fn graph_rng(seed: u64, index: usize) -> ChaCha8Rng {
 fn draw_vertices(rng: &mut impl Rng, vertices: usize, side_m: f64) -> Vec<EnuM> {
     (0..vertices)
         .map(|_| EnuM::new(rng.gen_range(0.0..side_m), rng.gen_range(0.0..side_m)))
+        .collect()
+}
+
+/// The flights of graph `index` of a study, as flown by [`run_study`] (same random draws):
+/// for each of the first `runs` runs, the points flown through and the distance.
+pub fn trace_graph(cfg: &StudyConfig, index: usize, runs: usize) -> Vec<(Vec<EnuM>, Option<f64>)> {
+    let mut rng = graph_rng(cfg.seed, index);
+    let pts = draw_vertices(&mut rng, cfg.vertices, cfg.side_m);
+    let Ok(map) = MappedPath::new(pts) else {
+        return Vec::new();
+    };
+    (0..runs.min(cfg.runs))
+        .map(|_| {
+            let mut trace = Vec::new();
+            let r = fly_home_traced(
+                &map,
+                map.end(),
+                cfg.strategy,
+                cfg.drift,
+                cfg.flight,
+                &mut rng,
+                Some(&mut trace),
+            );
+            (trace, r.ok().map(|o| o.dist_m))
+        })
         .collect()
 }
 
@@ -214,7 +477,14 @@ fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
     };
     let (mut sum_m, mut legs, mut shortcuts) = (0.0, 0usize, 0usize);
     for _ in 0..cfg.runs {
-        match fly_home(&map, map.end(), cfg.strategy, cfg.drift, &mut rng) {
+        match fly_home_model(
+            &map,
+            map.end(),
+            cfg.strategy,
+            cfg.drift,
+            cfg.flight,
+            &mut rng,
+        ) {
             Ok(o) => {
                 res.ok_runs += 1;
                 sum_m += o.dist_m;
@@ -244,6 +514,10 @@ fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
 pub struct StudyReport {
     /// Strategy name.
     pub strategy: String,
+    /// Heading-error model of the flown shortcuts.
+    pub drift_model: String,
+    /// What relocalizes a flown shortcut.
+    pub crossing: String,
     /// Vertices per graph.
     pub vertices: usize,
     /// Square side, metres.
@@ -336,6 +610,8 @@ pub fn run_study(
         .sum();
     let report = StudyReport {
         strategy: cfg.strategy.name().to_string(),
+        drift_model: cfg.flight.drift.name().to_string(),
+        crossing: cfg.flight.crossing.name().to_string(),
         vertices: cfg.vertices,
         side_m: cfg.side_m,
         graphs: cfg.graphs,
@@ -383,6 +659,7 @@ mod tests {
             drift: DriftBound::from_ratio(0.05).unwrap(),
             seed: 7,
             strategy: Strategy::Paper,
+            flight: FlightModel::default(),
         };
         let (a, ga) = run_study(&cfg, 1, &|| {}).unwrap();
         let (b, gb) = run_study(&cfg, 2, &|| {}).unwrap();
