@@ -254,8 +254,12 @@ def fake(tmp_path: Path) -> Iterator[Callable[..., tuple[FakeProcess, Client]]]:
 
 
 @pytest.fixture(autouse=True)
-def _hang_guard() -> Iterator[None]:
-    """Dump tracebacks and abort if a single test hangs for 120 s (fakes die by themselves)."""
-    faulthandler.dump_traceback_later(120, exit=True)
+def _hang_guard(request: pytest.FixtureRequest) -> Iterator[None]:
+    """In the fake-autopilot tests: dump tracebacks and abort if one test hangs for 120 s
+    (the fakes themselves exit after FAKE_SAFETY_DURATION_S). Other tests here are left alone."""
+    mine = request.node.module.__name__.startswith("test_fake_autopilot")
+    if mine:
+        faulthandler.dump_traceback_later(120, exit=True)
     yield
-    faulthandler.cancel_dump_traceback_later()
+    if mine:
+        faulthandler.cancel_dump_traceback_later()

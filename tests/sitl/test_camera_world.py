@@ -86,8 +86,7 @@ def test_region_lookup(world: World) -> None:
     assert np.all(world.regions_at(xs, ys) == Region.GRASS)
     assert world.region_at(*g["center_m"]) is Region.GRASS
     # a main road: centre line of vertical line 0 between two crossings
-    (ax, ay), (bx, by) = lay.node(0, 0), lay.node(0, 1)
-    ym = (ay + by) / 2
+    ym = (lay.node(0, 0)[1] + lay.node(0, 1)[1]) / 2
     assert world.region_at(float(lay.vline(0).at(ym)), ym) is Region.ROAD
     # buildings, trees, fields from the vector layout
     r = world.nearest_block("residential", 0, 0)

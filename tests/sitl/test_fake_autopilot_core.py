@@ -107,6 +107,8 @@ def test_ardupilot_arming_rules_and_guided_takeoff() -> None:
     assert h.set_mode("GUIDED") == MAV_RESULT_ACCEPTED
     assert h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 8) == MAV_RESULT_FAILED  # not armed
     assert h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV_RESULT_ACCEPTED
+    h.run(2.0, every=lambda h: h.send(pos_setpoint(0, 0, 5)), step_s=0.2)
+    assert h.ap.vehicle.state.on_ground  # GUIDED targets do not take off by themselves
     assert h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 8) == MAV_RESULT_ACCEPTED
     h.run(1.0)
     assert h.ap.landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF
@@ -419,3 +421,29 @@ def test_truth_record_fields() -> None:
     for key in ("t_s", "x_e_m", "y_n_m", "z_u_m", "lat_deg", "lon_deg", "alt_m", "vel_e_m_s", "vel_n_m_s",
                 "vel_u_m_s", "roll_rad", "pitch_rad", "yaw_rad", "mode", "armed", "gps", "vision_in_use"):
         assert key in rec
+
+
+def test_global_int_setpoint_odometry_and_command_int() -> None:
+    h = hover("ardupilot", alt_m=6.0)
+    target = h.ap.ltp.to_lla(15.0, -10.0, 0.0)
+    sp = mavlink.MAVLink_set_position_target_global_int_message(
+        0, 1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3576,
+        int(target.lat_deg * 1e7), int(target.lon_deg * 1e7), 9.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    h.send(sp)
+    h.run(15.0)
+    s = h.ap.vehicle.state
+    assert (s.e_m, s.n_m, s.u_m) == (pytest.approx(15.0, abs=1.0), pytest.approx(-10.0, abs=1.0), pytest.approx(9.0, abs=0.7))
+
+    def odometry(h: Harness) -> None:
+        st = h.ap.vehicle.state
+        h.send(mavlink.MAVLink_odometry_message(
+            int(h.t * 1e6), mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD, st.n_m, st.e_m, -st.u_m,
+            [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [float("nan")] * 21, [float("nan")] * 21, 0, 0, 100))
+
+    cmd_int = mavlink.MAVLink_command_int_message(1, 1, 0, 42007, 0, 0, 2, 0, 0, 0, 0, 0, 0)
+    h.send(cmd_int)
+    h.run(0.1)
+    assert h.of_type("COMMAND_ACK")[-1].command == 42007 and h.of_type("COMMAND_ACK")[-1].result == MAV_RESULT_ACCEPTED
+    h.ap.gps_fail("stop")
+    h.run(12.0, every=odometry, step_s=0.1)
+    assert h.ap.mode.name == "GUIDED" and h.ap.ekf.aid.value == "extnav"

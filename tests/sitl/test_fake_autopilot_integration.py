@@ -166,7 +166,7 @@ def test_ardupilot_gps_cut_ekf_failsafe_then_land(fake) -> None:
         "takeoff_alt_m": 5.0,
         "auto": {"arm_at_s": 0.5, "takeoff": True, "mission": False},
         "ardupilot": {"ekf_failsafe_delay_s": 3.0},
-        "events": [{"t_s": 5.0, "event": "gps_fail", "kind": "fix_drop"}],
+        "events": [{"t_s": 3.5, "event": "gps_fail", "kind": "fix_drop"}],
     }
     _, client = fake("ardupilot", scenario)
     assert client.command(SET_INTERVAL, 24, 100_000) == ACCEPTED
@@ -187,7 +187,7 @@ def test_ardupilot_external_nav_keeps_guided_after_gps_cut(fake) -> None:
             "takeoff_alt_m": 5.0,
             "auto": {"arm_at_s": 0.5, "takeoff": True, "mission": False},
             "ardupilot": {"ekf_failsafe_delay_s": 3.0},
-            "events": [{"t_s": 5.0, "event": "gps_fail", "kind": "fix_drop"}],
+            "events": [{"t_s": 3.5, "event": "gps_fail", "kind": "fix_drop"}],
         }
         _, client = fake("ardupilot", scenario, ["--truth-udp", f"127.0.0.1:{truth.port}"])
         assert client.command(SET_INTERVAL, 24, 100_000) == ACCEPTED
@@ -208,13 +208,13 @@ def test_ardupilot_external_nav_keeps_guided_after_gps_cut(fake) -> None:
         def companion() -> list[Any]:
             return vision() + [vel_setpoint(ve=1.5)]
 
-        stream_while(client, 5.5, 0.1, companion)
+        stream_while(client, 4.5, 0.1, companion)  # past the 3 s failsafe delay
         end = truth.drain()
         texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
         assert "EKF3 IMU0 is using external nav data" in texts
         assert "EKF variance" not in texts
         assert end["mode"] == "GUIDED" and end["vision_in_use"] and end["gps"] == "fix_drop"
-        assert end["x_e_m"] - start["x_e_m"] > 4.0  # velocity targets followed east
+        assert end["x_e_m"] - start["x_e_m"] > 3.5  # velocity targets followed east
         assert abs(end["z_u_m"] - start["z_u_m"]) < 1.0  # height held
         hb = client.wait_for(is_type("HEARTBEAT"), 1.5, "HEARTBEAT")
         assert hb.custom_mode == 4
@@ -224,36 +224,36 @@ def test_ardupilot_external_nav_keeps_guided_after_gps_cut(fake) -> None:
 
 def test_gps_fail_kinds_visible_in_gps_raw_int(fake) -> None:
     scenario = {"events": [
-        {"t_s": 1.0, "event": "gps_fail", "kind": "fix_drop"},
-        {"t_s": 2.0, "event": "gps_restore"},
-        {"t_s": 2.5, "event": "gps_fail", "kind": "jam", "h_acc_growth_m_s": 15.0, "sat_loss_per_s": 2.0},
-        {"t_s": 5.0, "event": "gps_restore"},
-        {"t_s": 5.5, "event": "gps_fail", "kind": "spoof", "offset_n_m": 100.0},
-        {"t_s": 6.5, "event": "gps_fail", "kind": "stop"},
-        {"t_s": 7.5, "event": "gps_restore"},
+        {"t_s": 0.8, "event": "gps_fail", "kind": "fix_drop"},
+        {"t_s": 1.6, "event": "gps_restore"},
+        {"t_s": 2.0, "event": "gps_fail", "kind": "jam", "h_acc_growth_m_s": 30.0, "sat_loss_per_s": 4.0},
+        {"t_s": 3.6, "event": "gps_restore"},
+        {"t_s": 4.0, "event": "gps_fail", "kind": "spoof", "offset_n_m": 100.0},
+        {"t_s": 4.8, "event": "gps_fail", "kind": "stop"},
+        {"t_s": 5.6, "event": "gps_restore"},
     ]}
     _, client = fake("px4", scenario)  # PX4 streams GPS_RAW_INT at 5 Hz unasked
     deadline = time.monotonic() + 10.0
     gps: list[Any] = []
-    while time.monotonic() < deadline and not (gps and gps[-1].time_usec > 8.3e6):
+    while time.monotonic() < deadline and not (gps and gps[-1].time_usec > 6.3e6):
         gps += [m for m in client.pump(0.1) if m.get_type() == "GPS_RAW_INT"]
 
     def during(a: float, b: float) -> list[Any]:
         """GPS_RAW_INT sampled well inside (a, b) (fake time, from time_usec)."""
         return [m for m in gps if (a + 0.05) * 1e6 < m.time_usec < (b - 0.05) * 1e6]
 
-    assert during(0.0, 1.0) and all(m.fix_type == 3 for m in during(0.0, 1.0))
-    assert during(1.0, 2.0) and all(m.fix_type == 1 for m in during(1.0, 2.0))
-    jam = during(2.5, 5.0)
+    assert during(0.0, 0.8) and all(m.fix_type == 3 for m in during(0.0, 0.8))
+    assert during(0.8, 1.6) and all(m.fix_type == 1 for m in during(0.8, 1.6))
+    jam = during(2.0, 3.6)
     assert jam[0].fix_type >= 2 and jam[-1].fix_type == 1
     ephs = [m.eph for m in jam if m.fix_type >= 2]
-    assert ephs == sorted(ephs) and ephs[-1] > ephs[0]
+    assert len(ephs) >= 2 and ephs == sorted(ephs) and ephs[-1] > ephs[0]
     assert jam[0].satellites_visible > jam[-1].satellites_visible
-    before, spoof = during(5.0, 5.5), during(5.5, 6.5)
+    before, spoof = during(3.6, 4.0), during(4.0, 4.8)
     assert spoof and all(m.fix_type == 3 for m in spoof)
     assert (spoof[-1].lat - before[-1].lat) / 1e7 * 111_000 == pytest.approx(100.0, abs=5.0)
-    assert during(6.5, 7.5) == []  # receiver silent
-    assert during(7.5, 8.3)
+    assert during(4.8, 5.6) == []  # receiver silent
+    assert during(5.6, 6.3)
 
 
 def test_bad_scenario_exits_2_naming_the_field(tmp_path: Path) -> None:
@@ -274,3 +274,36 @@ def test_duration_and_sigint(fake) -> None:
     proc2, _ = fake("px4", None)
     proc2.proc.send_signal(signal.SIGINT)
     assert proc2.proc.wait(10) == 0
+
+
+def test_udpin_waits_for_the_companion(tmp_path: Path) -> None:
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    logf = open(tmp_path / "udpin.log", "w", encoding="utf-8")
+    proc = subprocess.Popen(
+        [sys.executable, str(SITL / "fake_autopilot.py"), "--flavour", "ardupilot", "--mavlink",
+         f"udpin:127.0.0.1:{port}", "--duration-s", "15"],
+        stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190,
+                                      dialect="ardupilotmega")
+    try:
+        deadline = time.monotonic() + 8.0
+        hb = None
+        while hb is None and time.monotonic() < deadline:
+            conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.3)
+        assert hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    finally:
+        conn.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            assert proc.wait(5) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            logf.close()

@@ -1,0 +1,149 @@
+"""Command line and real-time loop of the fake autopilot.
+
+One loop merges every input: received MAVLink, the wall clock (physics steps), signals. Physics
+runs at the scenario's ``physics_hz`` in simulation time, which tracks ``time.monotonic()``.
+SIGTERM and SIGINT end the loop cleanly (exit 0); a dead link exits 1; a bad scenario or option
+exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import select
+import signal
+import sys
+import time
+from dataclasses import replace
+from typing import Optional, Sequence
+
+from .core import FakeAutopilot
+from .geo import LatLonAlt
+from .link import MavlinkLink, TruthSinks, check_mavlink_url, parse_host_port
+from .scenario import ScenarioError, default_scenario, load_scenario
+
+log = logging.getLogger("fake_autopilot")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fake_autopilot.py",
+        description="Fake PX4 / ArduPilot multicopter speaking MAVLink 2, for Homeward SITL tests.",
+    )
+    p.add_argument("--flavour", required=True, choices=("px4", "ardupilot"), help="autopilot to imitate")
+    p.add_argument("--mavlink", default="udpout:127.0.0.1:14540",
+                   help="pymavlink connection string (udpout:HOST:PORT, udpin:HOST:PORT, tcp:...); "
+                        "default %(default)s")
+    p.add_argument("--scenario", metavar="FILE.json", help="scenario file (default: built-in scenario)")
+    p.add_argument("--truth-log", metavar="FILE.jsonl", help="write ground truth as JSON lines")
+    p.add_argument("--truth-log-hz", type=float, default=20.0, help="truth log rate (default %(default)s)")
+    p.add_argument("--truth-udp", metavar="HOST:PORT", help="send ground truth as JSON datagrams")
+    p.add_argument("--truth-udp-hz", type=float, default=50.0, help="truth datagram rate (default %(default)s)")
+    p.add_argument("--home-lat", type=float, help="override the scenario's home latitude (deg)")
+    p.add_argument("--home-lon", type=float, help="override the scenario's home longitude (deg)")
+    p.add_argument("--home-alt", type=float, help="override the scenario's home altitude AMSL (m)")
+    p.add_argument("--seed", type=int, default=0, help="RNG seed (wind gusts, sensor noise); default 0")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--compid", type=int, default=1, help="MAVLink component id (default 1)")
+    p.add_argument("--duration-s", type=float, help="exit after this many seconds (default: run until SIGTERM)")
+    p.add_argument("--announce-modes", action="store_true",
+                   help="send an INFO STATUSTEXT on every mode change (real autopilots do not)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        check_mavlink_url(args.mavlink)
+        udp_addr = parse_host_port(args.truth_udp) if args.truth_udp else None
+        for name in ("truth_log_hz", "truth_udp_hz"):
+            if getattr(args, name) <= 0:
+                raise ValueError(f"--{name.replace('_', '-')}: must be > 0")
+        if not 1 <= args.sysid <= 255 or not 1 <= args.compid <= 255:
+            raise ValueError("--sysid/--compid: must be within 1..255")
+        scenario = load_scenario(args.scenario) if args.scenario else default_scenario()
+        h = scenario.home
+        if args.home_lat is not None or args.home_lon is not None or args.home_alt is not None:
+            scenario = replace(
+                scenario,
+                home=LatLonAlt(
+                    h.lat_deg if args.home_lat is None else args.home_lat,
+                    h.lon_deg if args.home_lon is None else args.home_lon,
+                    h.alt_m if args.home_alt is None else args.home_alt,
+                ),
+            )
+        ap = FakeAutopilot(args.flavour, scenario, seed=args.seed, sysid=args.sysid, compid=args.compid,
+                           announce_modes=args.announce_modes)
+    except ScenarioError as exc:
+        print(f"fake_autopilot: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, OSError) as exc:
+        print(f"fake_autopilot: {exc}", file=sys.stderr)
+        return 2
+
+    stop = {"flag": False}
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop["flag"] = True
+        log.info("signal %d: stopping", signum)
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+
+    try:
+        link = MavlinkLink(args.mavlink, args.sysid, args.compid)
+    except OSError as exc:
+        print(f"fake_autopilot: --mavlink {args.mavlink}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        sinks = TruthSinks(args.truth_log, args.truth_log_hz, udp_addr, args.truth_udp_hz)
+    except OSError as exc:
+        print(f"fake_autopilot: --truth-log {args.truth_log}: {exc}", file=sys.stderr)
+        link.close()
+        return 2
+    log.info(
+        "fake %s autopilot: mavlink=%s sysid=%d compid=%d scenario=%s home=%.7f,%.7f,%.1f",
+        args.flavour, args.mavlink, args.sysid, args.compid, args.scenario or "built-in",
+        scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m,
+    )
+    rc = 0
+    try:
+        rc = _run(ap, link, sinks, args.duration_s, stop)
+    finally:
+        sinks.close()
+        link.close()
+    log.info("fake autopilot stopped (rc=%d)", rc)
+    return rc
+
+
+def _run(ap: FakeAutopilot, link: MavlinkLink, sinks: TruthSinks, duration_s: Optional[float], stop: dict) -> int:
+    t0 = time.monotonic()
+    fd = link.fileno()
+    while not stop["flag"]:
+        now_s = time.monotonic() - t0
+        if duration_s is not None and now_s >= duration_s:
+            break
+        try:
+            for msg in link.receive():
+                ap.handle(msg)
+            link.send(ap.advance(now_s))
+        except OSError as exc:
+            log.error("MAVLink link failed: %s", exc)
+            return 1
+        if sinks.active:
+            sinks.maybe_emit(ap.t_s, ap.truth_record)
+        wait_s = max(0.0, min(ap.dt_s, (ap.t_s + ap.dt_s) - (time.monotonic() - t0)))
+        if fd is not None:
+            try:
+                select.select([fd], [], [], wait_s)
+            except (OSError, ValueError):
+                time.sleep(wait_s)
+        else:
+            time.sleep(wait_s)
+    return 0
