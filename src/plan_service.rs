@@ -88,6 +88,10 @@ fn plan(req: Request) -> Result<Value, String> {
     v["case"] = json!(step.case.name());
     v["rotation_deg"] = json!(step.rotation_rad.to_degrees());
     v["cones_tried"] = json!(step.cones_tried);
+    if let Some(d) = step.then {
+        // A committed launch: fly this direction from the last waypoint, without asking again.
+        v["then_direction"] = json!([d.x, d.y]);
+    }
     if at.pos != position {
         v["snap_m"] = json!(at.pos.dist(position));
     }

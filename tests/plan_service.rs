@@ -43,12 +43,19 @@ fn answers_line_by_line_and_survives_bad_requests() {
         .as_str()
         .unwrap()
         .contains("edge"));
-    // A relocalization point on the first edge: follow it home.
-    let v = ask(
-        r#"{"keyframes": [[0,0],[-50,0],[-50,10],[50,10],[50,100]], "position": [-25,0], "alpha_deg": 2.8624, "edge": 0}"#,
-    );
+    // A relocalization point on the first edge: follow it home (the paper: a direct
+    // connection; the default strategy: the shortest route, the same here).
+    let reloc = r#"{"keyframes": [[0,0],[-50,0],[-50,10],[50,10],[50,100]], "position": [-25,0], "alpha_deg": 2.8624, "edge": 0}"#;
+    let v = ask(&reloc.replace("}", r#", "strategy": "paper"}"#));
     assert_eq!(v["leg"], "follow", "{v}");
     assert_eq!(v["case"], "direct");
+    assert_eq!(v["waypoints"], serde_json::json!([[0.0, 0.0]]));
+    let v = ask(reloc);
+    assert_eq!(
+        (v["leg"].as_str(), v["strategy"].as_str()),
+        (Some("follow"), Some("homeward")),
+        "{v}"
+    );
     assert_eq!(v["waypoints"], serde_json::json!([[0.0, 0.0]]));
     let v = ask(&fig4b.replace("}", r#", "strategy": "retrace"}"#));
     assert_eq!(v["leg"], "follow");

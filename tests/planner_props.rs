@@ -71,23 +71,15 @@ fn error_strategy() -> impl Strategy<Value = Vec<f64>> {
     )
 }
 
+/// Every piece of the follow leg (from the current position through the waypoints) lies on
+/// one mapped segment: both its ends are on that segment, up to the rounding of junctions.
 fn on_edges(map: &MappedPath, from: &PathPos, waypoints: &[EnuM]) -> bool {
     let pts = map.points();
-    let is_segment = |a: EnuM, b: EnuM| {
-        pts.windows(2)
-            .any(|w| (w[0] == a && w[1] == b) || (w[0] == b && w[1] == a))
-    };
+    let tol = 1e3 * map.snap_eps_m() + 1e-12 * map.extent_m();
+    let on = |x: EnuM, j: usize| project_on_segment(x, pts[j], pts[j + 1]).0.dist(x) <= tol;
     let mut prev = from.pos;
-    for (i, &w) in waypoints.iter().enumerate() {
-        let ok = if i == 0 && !is_segment(prev, w) {
-            // From the current position along its own segment to that segment's first vertex.
-            let (a, b) = (pts[from.seg], pts[from.seg + 1]);
-            let (on, _) = project_on_segment(prev, a, b);
-            w == a && on.dist(prev) <= 1e3 * map.snap_eps_m()
-        } else {
-            is_segment(prev, w)
-        };
-        if !ok {
+    for &w in waypoints {
+        if !(0..map.segment_count()).any(|j| on(prev, j) && on(w, j)) {
             return false;
         }
         prev = w;
@@ -119,11 +111,26 @@ fn check_homing(
                 );
                 prop_assert_eq!(waypoints.last().copied(), Some(end.pos));
                 at = end;
+                if let Some(direction) = step.then {
+                    for k in -8..=8 {
+                        let e = alpha * k as f64 / 8.0;
+                        prop_assert!(
+                            first_crossing(&map, &at, direction.rotated(e)).is_some(),
+                            "committed shortcut misses"
+                        );
+                    }
+                    match first_crossing(&map, &at, direction.rotated(alpha * frac)) {
+                        Some(c) => at = c.at,
+                        None => return Err(TestCaseError::fail("committed shortcut missed")),
+                    }
+                }
             }
             Leg::Shortcut { direction } => {
-                prop_assert!(
-                    step.rotation_rad.abs() <= drift.planning_half_angle_rad() * (1.0 + 1e-12)
-                );
+                if strategy == Planner::Paper {
+                    prop_assert!(
+                        step.rotation_rad.abs() <= drift.planning_half_angle_rad() * (1.0 + 1e-12)
+                    );
+                }
                 for k in -8..=8 {
                     let e = alpha * k as f64 / 8.0;
                     prop_assert!(
@@ -154,6 +161,21 @@ proptest! {
     }
 
     #[test]
+    fn homeward_arrives_safely(pts in map_strategy(), alpha_deg in alpha_strategy(), errors in error_strategy()) {
+        check_homing(Planner::Homeward, pts, alpha_deg, &errors)?;
+    }
+
+    #[test]
+    fn retrace_pruned_is_never_longer_than_retrace(pts in map_strategy(), alpha_deg in alpha_strategy()) {
+        let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let legs = check_homing(Planner::RetracePruned, pts, alpha_deg, &[0.0; 3])?;
+        prop_assert!(legs <= 1);
+        let pruned = map.network().dist_home_m(&map, &map.end());
+        prop_assert!(pruned <= map.way_home_length_m(&map.end()) * (1.0 + 1e-12) + 1e-9);
+        prop_assert!(pruned + 1e-9 >= map.goal().dist(map.end().pos) * (1.0 - 1e-12));
+    }
+
+    #[test]
     fn retrace_arrives_in_one_leg_on_the_map(pts in map_strategy(), alpha_deg in alpha_strategy()) {
         let legs = check_homing(Planner::Retrace, pts, alpha_deg, &[0.0; 3])?;
         prop_assert!(legs <= 1);
@@ -162,8 +184,9 @@ proptest! {
     #[test]
     fn relocalization_requests_on_any_edge_plan_safely(
         pts in map_strategy(), alpha_deg in alpha_strategy(), edge_frac in 0.0..1.0f64, t in 0.0..=1.0f64,
-        errors in error_strategy(),
+        errors in error_strategy(), homeward in any::<bool>(),
     ) {
+        let strategy = if homeward { Planner::Homeward } else { Planner::Paper };
         let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
         prop_assume!(map.segment_count() > 0);
         let edge = ((map.segment_count() as f64 * edge_frac) as usize).min(map.segment_count() - 1);
@@ -175,12 +198,21 @@ proptest! {
         let mut at = at;
         let mut arrived = false;
         for &frac in errors.iter() {
-            let step = Planner::Paper.step(&map, &at, drift).map_err(|e| TestCaseError::fail(format!("{at:?}: {e}")))?;
+            let step = strategy.step(&map, &at, drift).map_err(|e| TestCaseError::fail(format!("{at:?}: {e}")))?;
             match step.leg {
                 Leg::Arrived => { arrived = true; break; }
                 Leg::Follow { waypoints, end } => {
                     prop_assert!(on_edges(&map, &at, &waypoints));
                     at = end;
+                    if let Some(direction) = step.then {
+                        for e in [-1.0, 0.0, 1.0] {
+                            prop_assert!(first_crossing(&map, &at, direction.rotated(e * drift.alpha_rad())).is_some());
+                        }
+                        match first_crossing(&map, &at, direction.rotated(frac * drift.alpha_rad())) {
+                            Some(c) => at = c.at,
+                            None => return Err(TestCaseError::fail("committed shortcut missed")),
+                        }
+                    }
                 }
                 Leg::Shortcut { direction } => {
                     for e in [-1.0, 0.0, 1.0] {

@@ -8,8 +8,10 @@
 //! * [`Leg::Shortcut`]: fly a unit direction through unmapped area until the mapped path is
 //!   crossed, where the camera relocalizes and the next step is planned.
 //!
-//! Strategies ([`Strategy`]): `paper` is section 4 of the seed paper, faithfully
-//! ([`paper`]); `retrace` flies the mapped path back, the naive baseline the paper names.
+//! Strategies ([`Strategy`]): `homeward` (the default) keeps the paper's guarantee and picks
+//! legs by expected cost ([`costed`]); `paper` is section 4 of the seed paper, faithfully
+//! ([`paper`]); `retrace` flies the mapped path back, the naive baseline the paper names;
+//! `retrace-pruned` flies the shortest route over the junction network ([`network`]).
 //!
 //! # Layout
 //! * [`geom`]: points, directions and the exact orientation predicate.
@@ -20,8 +22,10 @@
 //!   and by the safety checks).
 
 mod cone;
+pub mod costed;
 pub mod flight;
 pub mod geom;
+pub mod network;
 pub mod paper;
 pub mod path;
 
@@ -142,6 +146,10 @@ pub enum Case {
     /// No case of the algorithm applied (degenerate geometry the paper's proof does not
     /// cover): the mapped way home is followed instead.
     Fallback,
+    /// The shortest localized route home over the junction network.
+    Route,
+    /// Follow the route home to a better point to leave it from.
+    Launch,
 }
 
 impl Case {
@@ -153,6 +161,8 @@ impl Case {
             Case::RayToRay => "ray_to_ray",
             Case::Retrace => "retrace",
             Case::Fallback => "fallback",
+            Case::Route => "route",
+            Case::Launch => "launch",
         }
     }
 }
@@ -191,6 +201,11 @@ pub struct Step {
     pub cones_tried: usize,
     /// For a ray-to-ray shortcut: the piece of mapped path that closes the drift area.
     pub barrier: Option<BarrierInfo>,
+    /// For a follow leg to a launch point ([`Case::Launch`]): the shortcut to fly from its
+    /// end, without planning again. The choice of the launch point rests on it: a client that
+    /// re-plans at the launch point instead may get a different answer, and loses the
+    /// strategy's progress guarantee (see [`costed`]).
+    pub then: Option<UnitDir>,
 }
 
 /// The piece of mapped path that closes a shortcut's drift area (diagnostics).
@@ -214,6 +229,7 @@ impl Step {
             rotation_rad: 0.0,
             cones_tried: 0,
             barrier: None,
+            then: None,
         }
     }
 }
@@ -222,24 +238,32 @@ impl Step {
 /// `homeward plan`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Strategy {
+    /// The project's planner: the paper's guarantee, legs chosen by expected cost
+    /// ([`costed`]).
+    Homeward,
     /// Section 4 of the seed paper.
     Paper,
     /// Fly the mapped path back to the goal.
     Retrace,
+    /// Fly the shortest localized route back over the junction network (loops pruned where
+    /// the path crosses itself, as ArduPilot's SmartRTL prunes loops).
+    RetracePruned,
 }
 
 impl Strategy {
     /// Names accepted by [`FromStr`].
-    pub const NAMES: [&'static str; 2] = ["paper", "retrace"];
+    pub const NAMES: [&'static str; 4] = ["homeward", "paper", "retrace", "retrace-pruned"];
 
     /// The project's default strategy.
-    pub const DEFAULT: Strategy = Strategy::Paper;
+    pub const DEFAULT: Strategy = Strategy::Homeward;
 
     /// The strategy's name.
     pub fn name(self) -> &'static str {
         match self {
+            Strategy::Homeward => "homeward",
             Strategy::Paper => "paper",
             Strategy::Retrace => "retrace",
+            Strategy::RetracePruned => "retrace-pruned",
         }
     }
 
@@ -254,8 +278,10 @@ impl Strategy {
             return Ok(Step::new(Leg::Arrived, Case::Arrived));
         }
         match self {
+            Strategy::Homeward => costed::step(map, at, drift),
             Strategy::Paper => paper::step(map, at, drift),
             Strategy::Retrace => Ok(retrace(map, at)),
+            Strategy::RetracePruned => Ok(retrace_pruned(map, at)),
         }
     }
 }
@@ -264,8 +290,10 @@ impl FromStr for Strategy {
     type Err = PlanError;
     fn from_str(s: &str) -> Result<Self, PlanError> {
         match s {
+            "homeward" => Ok(Strategy::Homeward),
             "paper" => Ok(Strategy::Paper),
             "retrace" => Ok(Strategy::Retrace),
+            "retrace-pruned" => Ok(Strategy::RetracePruned),
             other => Err(PlanError::UnknownStrategy(other.to_string())),
         }
     }
@@ -289,5 +317,19 @@ fn retrace(map: &MappedPath, at: &PathPos) -> Step {
             end: goal_pos,
         },
         Case::Retrace,
+    )
+}
+
+/// The shortest localized route home over the junction network, as one follow leg.
+fn retrace_pruned(map: &MappedPath, at: &PathPos) -> Step {
+    Step::new(
+        Leg::Follow {
+            waypoints: map.network().route_home(map, at),
+            end: PathPos {
+                pos: map.goal(),
+                seg: 0,
+            },
+        },
+        Case::Route,
     )
 }

@@ -27,6 +27,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             rotation_rad: 0.0,
             cones_tried: 0,
             barrier: None,
+            then: None,
         });
     };
     let far_m = map.far_m(s);
@@ -65,6 +66,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             rotation_rad: beta_rad,
             cones_tried,
             barrier,
+            then: None,
         })
     };
     if let Some(step) = try_cone(0.0, Pins::default(), None) {
@@ -93,6 +95,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
         rotation_rad: 0.0,
         cones_tried,
         barrier: None,
+        then: None,
     })
 }
 

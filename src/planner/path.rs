@@ -3,6 +3,8 @@
 
 use super::PlanError;
 use super::geom::{EnuM, project_on_segment};
+use super::network::Network;
+use std::sync::OnceLock;
 
 /// Largest coordinate accepted, metres. Local frames are anchored at home; anything beyond a
 /// million kilometres is corrupt input, and keeping coordinates bounded keeps every product in
@@ -21,6 +23,8 @@ pub struct MappedPath {
     cum_m: Vec<f64>,
     /// Axis-aligned bounding box: (min, max) corners.
     bbox: (EnuM, EnuM),
+    /// The junction network, built on first use.
+    network: OnceLock<Network>,
 }
 
 /// A position on the mapped path: on segment `seg` (from `points()[seg]` to
@@ -65,6 +69,7 @@ impl MappedPath {
             pts,
             cum_m,
             bbox: (lo, hi),
+            network: OnceLock::new(),
         })
     }
 
@@ -84,6 +89,11 @@ impl MappedPath {
         let map = Self::new(keyframes)?;
         let start = map.end();
         Ok((map, start))
+    }
+
+    /// The junction network of the path (built on first use, then cached).
+    pub fn network(&self) -> &Network {
+        self.network.get_or_init(|| Network::new(self))
     }
 
     /// The keyframe positions, goal first.

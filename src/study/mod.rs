@@ -352,6 +352,19 @@ fn fly_legs(
                     }
                 }
                 at = *end;
+                if let Some(direction) = step.then {
+                    // A committed launch: fly its shortcut without planning again.
+                    out.legs += 1;
+                    let Some(c) = fly_shortcut(&at, &step, direction) else {
+                        return Err(RunFailure::MissedMap { legs: out.legs });
+                    };
+                    out.dist_m += c.dist_m;
+                    out.shortcuts += 1;
+                    at = c.at;
+                    if let Some(t) = trace.as_deref_mut() {
+                        t.push(at.pos);
+                    }
+                }
             }
             Leg::Shortcut { direction } => {
                 let Some(c) = fly_shortcut(&at, &step, *direction) else {

@@ -1,0 +1,319 @@
+//! The project's default strategy: the paper's guarantee, chosen by cost.
+//!
+//! Every shortcut it flies is one the paper's rules accept from its launch point: a drift area
+//! closed by a valid ray-to-ray connection (exact predicates, planning margin, as in
+//! [`super::paper`]). What changes is *which* leg is flown. The candidates are
+//! * the paper's own leg from the current position;
+//! * following the shortest localized route home over the junction network
+//!   ([`super::network`]): the mapped path, with branch switches where it crosses itself;
+//! * following that route to a later *launch point* (one of its first nodes) and leaving the
+//!   path there (the paper's own suggested fix for long direct connections);
+//! * shortcuts aimed at *interim goals*: points of the goal's edge near the goal and the nodes
+//!   nearest home along the network, from the current position and from each launch point.
+//!
+//! Each shortcut candidate is scored by its **expected** total distance over the heading
+//! error, uniform in [-alpha, alpha], sampled at [`SAMPLES`] evenly spaced errors: the
+//! distance flown to the first crossing plus a cost-to-go from there, `min(U, 1.05 d)`, where
+//! `U` is the localized route distance home (a cost that can certainly be achieved) and `d` the
+//! straight distance (what shortcuts typically achieve: the study's mean ratio is ~1.05). The
+//! expectation, not the worst case, because the study's yardstick (and a user's fuel) is the
+//! mean distance; the worst case stays bounded because every candidate is safe and the route
+//! home is always a candidate. When the paper's leg is already within [`ACCEPT_RATIO`] of
+//! the direct distance, the search is skipped: that keeps the median step as fast as the
+//! paper's.
+//!
+//! **Progress rule** (convergence): except for the paper's own leg from the current position,
+//! a shortcut candidate counts only if every sampled landing is strictly closer to the goal
+//! than the vehicle is when it decides. A launch (follow to a later point, then a shortcut) is
+//! one decision: the step answers the follow leg with the shortcut in [`Step::then`], and the
+//! vehicle flies it from the launch point without planning again. So every decision either
+//! follows the shortest route home, or ends strictly closer to the goal, or is the paper's.
+
+use super::cone::{Cone, ConeVerdict, scan};
+use super::flight::first_crossing;
+use super::{
+    BarrierInfo, Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, UnitDir, paper,
+};
+
+/// Heading errors sampled per shortcut candidate (evenly spaced, both extremes included).
+pub const SAMPLES: usize = 7;
+
+/// The paper's leg is taken without search when its expected distance is within this factor
+/// of the direct distance.
+pub const ACCEPT_RATIO: f64 = 1.02;
+
+/// Launch points considered along the route home (its first nodes).
+pub const LAUNCH_POINTS: usize = 8;
+
+/// Nodes nearest home (by route distance) used as interim goals.
+pub const AIM_NODES: usize = 6;
+
+/// Cost-to-go factor on the straight distance from a crossing point.
+const SHORTCUT_RATIO_ESTIMATE: f64 = 1.05;
+
+/// Fractions of the goal's first edge used as interim goals.
+const GOAL_EDGE_FRACTIONS: [f64; 4] = [0.05, 0.15, 0.3, 0.6];
+
+/// Tunables of the strategy (the defaults are what `homeward` flies).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Params {
+    /// See [`ACCEPT_RATIO`].
+    pub accept_ratio: f64,
+    /// Cost-to-go factor on the straight distance from a crossing point.
+    pub shortcut_ratio_estimate: f64,
+    /// See [`LAUNCH_POINTS`].
+    pub launch_points: usize,
+    /// See [`AIM_NODES`].
+    pub aim_nodes: usize,
+    /// Heading errors sampled per candidate.
+    pub samples: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            accept_ratio: ACCEPT_RATIO,
+            shortcut_ratio_estimate: SHORTCUT_RATIO_ESTIMATE,
+            launch_points: LAUNCH_POINTS,
+            aim_nodes: AIM_NODES,
+            samples: SAMPLES,
+        }
+    }
+}
+
+struct Candidate {
+    /// Expected total distance, metres.
+    cost_m: f64,
+    step: Step,
+}
+
+/// Expected cost-to-go from a map position, metres.
+fn cost_to_go(map: &MappedPath, at: &PathPos, p: &Params) -> f64 {
+    let route = map.network().dist_home_m(map, at);
+    route.min(p.shortcut_ratio_estimate * at.pos.dist(map.goal()))
+}
+
+/// Scores a shortcut from `launch` along `dir`: `None` unless a valid ray-to-ray connection
+/// closes its drift area (and every sampled ray crosses the map).
+fn score(
+    map: &MappedPath,
+    launch: &PathPos,
+    dir: UnitDir,
+    drift: DriftBound,
+    p: &Params,
+    progress_m: f64,
+) -> Option<(f64, BarrierInfo)> {
+    let cone = Cone::new(
+        launch.pos,
+        dir,
+        drift.planning_half_angle_rad(),
+        map.far_m(launch.pos),
+        map.snap_eps_m(),
+    );
+    let ConeVerdict::RayToRay(b) = scan(map, launch, &cone, true, None) else {
+        return None;
+    };
+    let info = BarrierInfo {
+        from_t: b.from_t.min(b.to_t),
+        to_t: b.from_t.max(b.to_t),
+        close: b.close,
+        goal_connected: b.goal_connected,
+    };
+    Some((expected_m(map, launch, dir, drift, p, progress_m)?, info))
+}
+
+/// Expected distance of a shortcut already known to be safe: flown distance to the first
+/// crossing plus cost-to-go, averaged over evenly spaced heading errors. `None` if a sampled
+/// landing is not strictly closer to the goal than `progress_m` (the progress rule).
+fn expected_m(
+    map: &MappedPath,
+    launch: &PathPos,
+    dir: UnitDir,
+    drift: DriftBound,
+    p: &Params,
+    progress_m: f64,
+) -> Option<f64> {
+    let alpha = drift.alpha_rad();
+    let mut sum = 0.0;
+    let n = p.samples.max(2);
+    for k in 0..n {
+        let e = alpha * (2.0 * k as f64 / (n - 1) as f64 - 1.0);
+        let c = first_crossing(map, launch, dir.rotated(e))?;
+        if c.at.pos.dist(map.goal()) >= progress_m {
+            return None;
+        }
+        sum += c.dist_m + cost_to_go(map, &c.at, p);
+    }
+    Some(sum / n as f64)
+}
+
+/// One planning step of the default strategy from `at` (not the goal).
+pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, PlanError> {
+    step_with(map, at, drift, &Params::default())
+}
+
+/// [`step`] with explicit tunables.
+pub fn step_with(
+    map: &MappedPath,
+    at: &PathPos,
+    drift: DriftBound,
+    p: &Params,
+) -> Result<Step, PlanError> {
+    let goal = map.goal();
+    let s = at.pos;
+    let net = map.network();
+    let route_m = net.dist_home_m(map, at);
+    let route = net.route_nodes(map, at);
+    let follow_route = |upto: usize| -> (Vec<EnuM>, PathPos) {
+        let waypoints: Vec<EnuM> = route[..=upto].iter().map(|&u| net.node_at(u).pos).collect();
+        (waypoints, net.node_at(route[upto]))
+    };
+    let home = {
+        let (waypoints, _) = if route.is_empty() {
+            (Vec::new(), *at)
+        } else {
+            follow_route(route.len() - 1)
+        };
+        Candidate {
+            cost_m: route_m,
+            step: Step {
+                leg: Leg::Follow {
+                    waypoints,
+                    end: PathPos { pos: goal, seg: 0 },
+                },
+                case: Case::Route,
+                rotation_rad: 0.0,
+                cones_tried: 0,
+                barrier: None,
+                then: None,
+            },
+        }
+    };
+    let mut best = home;
+    let mut cones_tried = 0;
+    let goal_dir = (goal - s).direction();
+    let rotation_from_goal = |dir: UnitDir| goal_dir.map_or(0.0, |g| g.angle_to(dir.scaled(1.0)));
+
+    // The paper's leg.
+    let paper_step = paper::step(map, at, drift)?;
+    cones_tried += paper_step.cones_tried;
+    match &paper_step.leg {
+        Leg::Arrived => return Ok(paper_step),
+        Leg::Shortcut { direction } => {
+            // Safe by construction (possibly with pinned vertices): only its cost is needed.
+            if let Some(cost_m) = expected_m(map, at, *direction, drift, p, f64::INFINITY)
+                && cost_m < best.cost_m
+            {
+                best = Candidate {
+                    cost_m,
+                    step: paper_step.clone(),
+                };
+            }
+        }
+        Leg::Follow { .. } => {} // the route home is never longer than the paper's way home
+    }
+    let direct_m = s.dist(goal);
+    if best.cost_m <= p.accept_ratio * direct_m {
+        best.step.cones_tried = cones_tried;
+        return Ok(best.step);
+    }
+
+    // Interim goals: the goal, points of its first edge, the nodes nearest home.
+    let pts = map.points();
+    let mut aims: Vec<EnuM> = vec![goal];
+    if pts.len() > 1 {
+        aims.extend(
+            GOAL_EDGE_FRACTIONS
+                .iter()
+                .map(|&f| pts[0] + (pts[1] - pts[0]) * f),
+        );
+    }
+    let mut near: Vec<usize> = (1..net.node_count()).collect();
+    near.sort_by(|&a, &b| net.node_dist_m(a).total_cmp(&net.node_dist_m(b)));
+    aims.extend(near.iter().take(p.aim_nodes).map(|&u| net.node_at(u).pos));
+
+    // Progress rule for every candidate but the paper's own leg: each sampled landing must be
+    // strictly closer to the goal than the vehicle is now. Follow legs shorten the route home,
+    // shortcuts the straight distance: no leg sequence can cycle through the same choices.
+    let progress_m = direct_m * (1.0 - 1e-9);
+    // Launch points: here, then the first nodes of the route home.
+    let mut follow_m = 0.0;
+    let mut last = s;
+    for k in 0..=route.len().min(p.launch_points) {
+        let launch = if k == 0 {
+            *at
+        } else {
+            let p = net.node_at(route[k - 1]);
+            follow_m += last.dist(p.pos);
+            last = p.pos;
+            p
+        };
+        if follow_m >= best.cost_m || launch.pos.dist(goal) <= map.snap_eps_m() {
+            break;
+        }
+        if k > 0 {
+            // The paper's own leg from the launch point (rotations included).
+            if let Ok(Step {
+                leg: Leg::Shortcut { direction },
+                cones_tried: tried,
+                ..
+            }) = paper::step(map, &launch, drift)
+            {
+                cones_tried += tried;
+                if let Some(cost_m) = expected_m(map, &launch, direction, drift, p, progress_m)
+                    && follow_m + cost_m < best.cost_m
+                {
+                    let (waypoints, end) = follow_route(k - 1);
+                    best = Candidate {
+                        cost_m: follow_m + cost_m,
+                        step: Step {
+                            leg: Leg::Follow { waypoints, end },
+                            case: Case::Launch,
+                            rotation_rad: 0.0,
+                            cones_tried: 0,
+                            barrier: None,
+                            then: Some(direction),
+                        },
+                    };
+                }
+            }
+        }
+        for &aim in &aims {
+            let Some(dir) = (aim - launch.pos).direction() else {
+                continue;
+            };
+            cones_tried += 1;
+            let Some((cost_m, barrier)) = score(map, &launch, dir, drift, p, progress_m) else {
+                continue;
+            };
+            let total = follow_m + cost_m;
+            if total < best.cost_m {
+                best = Candidate {
+                    cost_m: total,
+                    step: if k == 0 {
+                        Step {
+                            leg: Leg::Shortcut { direction: dir },
+                            case: Case::RayToRay,
+                            rotation_rad: rotation_from_goal(dir),
+                            cones_tried: 0,
+                            barrier: Some(barrier),
+                            then: None,
+                        }
+                    } else {
+                        let (waypoints, end) = follow_route(k - 1);
+                        Step {
+                            leg: Leg::Follow { waypoints, end },
+                            case: Case::Launch,
+                            rotation_rad: 0.0,
+                            cones_tried: 0,
+                            barrier: Some(barrier),
+                            then: Some(dir),
+                        }
+                    },
+                };
+            }
+        }
+    }
+    best.step.cones_tried = cones_tried;
+    Ok(best.step)
+}
