@@ -29,6 +29,8 @@ enum Command {
     Plan,
     /// Planning-step latency over many random-walk flight paths: median, p90 and max.
     BenchStep(BenchStepArgs),
+    /// Every strategy on the three Table 1 data sets, as a Markdown table.
+    Compare(Table1Args),
 }
 
 #[derive(Args)]
@@ -51,7 +53,7 @@ struct BenchStepArgs {
     json: bool,
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 struct CommonStudyArgs {
     /// Random graphs per data set.
     #[arg(long, default_value_t = 1000)]
@@ -135,6 +137,7 @@ fn main() -> Result<()> {
         Command::Study(args) => cmd_study(args),
         Command::Table1(args) => cmd_table1(args),
         Command::BenchStep(args) => cmd_bench_step(args),
+        Command::Compare(args) => cmd_compare(args),
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
     }
@@ -436,6 +439,58 @@ fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
                 "{}",
                 serde_json::json!({"vertices": n, "maps": args.maps, "median_us": p50, "p90_us": p90, "max_us": max, "cones_p50": c50, "strategy": strategy.name()})
             )?;
+        }
+    }
+    Ok(())
+}
+
+fn cmd_compare(args: Table1Args) -> Result<()> {
+    let mut out = io::stdout().lock();
+    let c = &args.common;
+    writeln!(
+        out,
+        "Travel distance ratio, {} graphs x {} runs per data set, drift model {}, crossing {}, seeds {}..{} (`homeward compare`)\n",
+        c.graphs,
+        c.runs,
+        c.drift_model,
+        c.crossing,
+        c.seed,
+        c.seed.wrapping_add(2)
+    )?;
+    writeln!(
+        out,
+        "| strategy | data set | p50 | p95 | p99 | mean | max | failures | wall (s) |"
+    )?;
+    writeln!(out, "|---|---|---|---|---|---|---|---|---|")?;
+    for name in Strategy::NAMES {
+        for (i, &(n, x, p50, p95, p99)) in TABLE1.iter().enumerate() {
+            let mut common = CommonStudyArgs {
+                strategy: Some(name.to_string()),
+                ..c.clone()
+            };
+            common.json = false;
+            let mut cfg = config(&common, n, x)?;
+            cfg.seed = c.seed.wrapping_add(i as u64);
+            let (r, _) = run(&cfg, c.threads, &format!("{name} set {}", i + 1))?;
+            writeln!(
+                out,
+                "| {name} | {} ({n} / {x} m) | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {:.1} |",
+                i + 1,
+                r.p50,
+                r.p95,
+                r.p99,
+                r.mean,
+                r.max,
+                r.failures,
+                r.wall_s
+            )?;
+            if name == "paper" {
+                writeln!(
+                    out,
+                    "| (paper's Table 1) | {} | {p50:.3} | {p95:.3} | {p99:.3} | | | | |",
+                    i + 1
+                )?;
+            }
         }
     }
     Ok(())

@@ -1,8 +1,11 @@
 //! The project's default strategy: the paper's guarantee, chosen by cost.
 //!
-//! Every shortcut it flies is one the paper's rules accept from its launch point: a drift area
-//! closed by a valid ray-to-ray connection (exact predicates, planning margin, as in
-//! [`super::paper`]). What changes is *which* leg is flown. The candidates are
+//! Every shortcut it flies is safe by the paper's argument: its drift area is closed by a
+//! ray-to-ray connection (exact predicates, planning margin, as in [`super::paper`]), so every
+//! heading error in [-alpha, alpha] crosses the mapped path. The paper's *validity* rule
+//! (eq. 6 or connected to the goal) served its convergence proof; here convergence comes from
+//! the progress rule below instead, which admits pieces of path the paper would not use (a
+//! goal edge crossed steeply from a launch point next to it). The candidates are
 //! * the paper's own leg from the current position;
 //! * following the shortest localized route home over the junction network
 //!   ([`super::network`]): the mapped path, with branch switches where it crosses itself;
@@ -13,9 +16,9 @@
 //!
 //! Each shortcut candidate is scored by its **expected** total distance over the heading
 //! error, uniform in [-alpha, alpha], sampled at [`SAMPLES`] evenly spaced errors: the
-//! distance flown to the first crossing plus a cost-to-go from there, `min(U, 1.05 d)`, where
+//! distance flown to the first crossing plus a cost-to-go from there, `min(U, 1.01 d)`, where
 //! `U` is the localized route distance home (a cost that can certainly be achieved) and `d` the
-//! straight distance (what shortcuts typically achieve: the study's mean ratio is ~1.05). The
+//! straight distance (scaled by the median ratio the study measures for the rest of a homing, ~1.01). The
 //! expectation, not the worst case, because the study's yardstick (and a user's fuel) is the
 //! mean distance; the worst case stays bounded because every candidate is safe and the route
 //! home is always a candidate. When the paper's leg is already within [`ACCEPT_RATIO`] of
@@ -43,13 +46,13 @@ pub const SAMPLES: usize = 7;
 pub const ACCEPT_RATIO: f64 = 1.02;
 
 /// Launch points considered along the route home (its first nodes).
-pub const LAUNCH_POINTS: usize = 8;
+pub const LAUNCH_POINTS: usize = 4;
 
 /// Nodes nearest home (by route distance) used as interim goals.
-pub const AIM_NODES: usize = 6;
+pub const AIM_NODES: usize = 4;
 
 /// Cost-to-go factor on the straight distance from a crossing point.
-const SHORTCUT_RATIO_ESTIMATE: f64 = 1.05;
+const SHORTCUT_RATIO_ESTIMATE: f64 = 1.01;
 
 /// Fractions of the goal's first edge used as interim goals.
 const GOAL_EDGE_FRACTIONS: [f64; 4] = [0.05, 0.15, 0.3, 0.6];
@@ -102,6 +105,7 @@ fn score(
     drift: DriftBound,
     p: &Params,
     progress_m: f64,
+    bound_m: f64,
 ) -> Option<(f64, BarrierInfo)> {
     let cone = Cone::new(
         launch.pos,
@@ -110,7 +114,7 @@ fn score(
         map.far_m(launch.pos),
         map.snap_eps_m(),
     );
-    let ConeVerdict::RayToRay(b) = scan(map, launch, &cone, true, None) else {
+    let ConeVerdict::RayToRay(b) = scan(map, launch, &cone, false, None) else {
         return None;
     };
     let info = BarrierInfo {
@@ -119,12 +123,16 @@ fn score(
         close: b.close,
         goal_connected: b.goal_connected,
     };
-    Some((expected_m(map, launch, dir, drift, p, progress_m)?, info))
+    Some((
+        expected_m(map, launch, dir, drift, p, progress_m, bound_m)?,
+        info,
+    ))
 }
 
 /// Expected distance of a shortcut already known to be safe: flown distance to the first
 /// crossing plus cost-to-go, averaged over evenly spaced heading errors. `None` if a sampled
-/// landing is not strictly closer to the goal than `progress_m` (the progress rule).
+/// landing is not strictly closer to the goal than `progress_m` (the progress rule), or if
+/// the expectation is sure to exceed `bound_m` (the best candidate so far).
 fn expected_m(
     map: &MappedPath,
     launch: &PathPos,
@@ -132,6 +140,7 @@ fn expected_m(
     drift: DriftBound,
     p: &Params,
     progress_m: f64,
+    bound_m: f64,
 ) -> Option<f64> {
     let alpha = drift.alpha_rad();
     let mut sum = 0.0;
@@ -143,6 +152,9 @@ fn expected_m(
             return None;
         }
         sum += c.dist_m + cost_to_go(map, &c.at, p);
+        if sum >= bound_m * n as f64 {
+            return None; // every sample costs >= 0: the mean cannot come back under the bound
+        }
     }
     Some(sum / n as f64)
 }
@@ -201,7 +213,8 @@ pub fn step_with(
         Leg::Arrived => return Ok(paper_step),
         Leg::Shortcut { direction } => {
             // Safe by construction (possibly with pinned vertices): only its cost is needed.
-            if let Some(cost_m) = expected_m(map, at, *direction, drift, p, f64::INFINITY)
+            if let Some(cost_m) =
+                expected_m(map, at, *direction, drift, p, f64::INFINITY, best.cost_m)
                 && cost_m < best.cost_m
             {
                 best = Candidate {
@@ -260,8 +273,15 @@ pub fn step_with(
             }) = paper::step(map, &launch, drift)
             {
                 cones_tried += tried;
-                if let Some(cost_m) = expected_m(map, &launch, direction, drift, p, progress_m)
-                    && follow_m + cost_m < best.cost_m
+                if let Some(cost_m) = expected_m(
+                    map,
+                    &launch,
+                    direction,
+                    drift,
+                    p,
+                    progress_m,
+                    best.cost_m - follow_m,
+                ) && follow_m + cost_m < best.cost_m
                 {
                     let (waypoints, end) = follow_route(k - 1);
                     best = Candidate {
@@ -283,7 +303,15 @@ pub fn step_with(
                 continue;
             };
             cones_tried += 1;
-            let Some((cost_m, barrier)) = score(map, &launch, dir, drift, p, progress_m) else {
+            let Some((cost_m, barrier)) = score(
+                map,
+                &launch,
+                dir,
+                drift,
+                p,
+                progress_m,
+                best.cost_m - follow_m,
+            ) else {
                 continue;
             };
             let total = follow_m + cost_m;
@@ -314,6 +342,55 @@ pub fn step_with(
             }
         }
     }
+    // Launch points between nodes: a short way along the route, where leaving it may cross
+    // the goal's edges at a better angle (the paper's suggested re-plan after a distance).
+    for f in LAUNCH_FRACTIONS {
+        let along_m = f * direct_m;
+        if along_m >= best.cost_m {
+            break;
+        }
+        let Some((launch, passed)) = net.point_along(map, at, along_m) else {
+            break;
+        };
+        for &aim in &aims {
+            let Some(dir) = (aim - launch.pos).direction() else {
+                continue;
+            };
+            cones_tried += 1;
+            let Some((cost_m, barrier)) = score(
+                map,
+                &launch,
+                dir,
+                drift,
+                p,
+                progress_m,
+                best.cost_m - along_m,
+            ) else {
+                continue;
+            };
+            if along_m + cost_m < best.cost_m {
+                let mut waypoints: Vec<EnuM> = passed.iter().map(|&u| net.node_at(u).pos).collect();
+                waypoints.push(launch.pos);
+                best = Candidate {
+                    cost_m: along_m + cost_m,
+                    step: Step {
+                        leg: Leg::Follow {
+                            waypoints,
+                            end: launch,
+                        },
+                        case: Case::Launch,
+                        rotation_rad: 0.0,
+                        cones_tried: 0,
+                        barrier: Some(barrier),
+                        then: Some(dir),
+                    },
+                };
+            }
+        }
+    }
     best.step.cones_tried = cones_tried;
     Ok(best.step)
 }
+
+/// Launch points between route nodes, as fractions of the direct distance along the route.
+const LAUNCH_FRACTIONS: [f64; 4] = [0.1, 0.25, 0.5, 1.0];

@@ -39,6 +39,8 @@ pub struct Network {
     next: Vec<usize>,
     /// A segment each node lies on.
     node_seg: Vec<usize>,
+    /// The segment of the piece from each node to its `next` node.
+    next_seg: Vec<usize>,
 }
 
 /// Min-heap entry for Dijkstra.
@@ -104,17 +106,18 @@ impl Network {
             list.sort_by(|a, b| a.0.total_cmp(&b.0));
         }
         // Adjacency from the pieces between consecutive nodes of each segment.
-        let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); node_pos.len()];
-        for list in &seg_nodes {
+        let mut adj: Vec<Vec<(usize, f64, usize)>> = vec![Vec::new(); node_pos.len()];
+        for (j, list) in seg_nodes.iter().enumerate() {
             for w in list.windows(2) {
                 let (a, b) = (w[0].1, w[1].1);
                 let len = node_pos[a].dist(node_pos[b]);
-                adj[a].push((b, len));
-                adj[b].push((a, len));
+                adj[a].push((b, len, j));
+                adj[b].push((a, len, j));
             }
         }
         let mut dist_m = vec![f64::INFINITY; node_pos.len()];
         let mut next = vec![usize::MAX; node_pos.len()];
+        let mut next_seg = vec![0usize; node_pos.len()];
         let mut heap = BinaryHeap::new();
         dist_m[0] = 0.0;
         heap.push(Item(0.0, 0));
@@ -122,11 +125,12 @@ impl Network {
             if d > dist_m[u] {
                 continue;
             }
-            for &(v, len) in &adj[u] {
+            for &(v, len, j) in &adj[u] {
                 let nd = d + len;
                 if nd < dist_m[v] {
                     dist_m[v] = nd;
                     next[v] = u;
+                    next_seg[v] = j;
                     heap.push(Item(nd, v));
                 }
             }
@@ -137,6 +141,7 @@ impl Network {
             dist_m,
             next,
             node_seg,
+            next_seg,
         }
     }
 
@@ -191,6 +196,37 @@ impl Network {
             u = self.next[u];
         }
         out
+    }
+
+    /// The point `along_m` metres along the shortest route home from `at`, as a position on
+    /// the map, with the route nodes passed before it; `None` past the goal.
+    pub fn point_along(
+        &self,
+        map: &MappedPath,
+        at: &PathPos,
+        along_m: f64,
+    ) -> Option<(PathPos, Vec<usize>)> {
+        let nodes = self.route_nodes(map, at);
+        let mut from = *at;
+        let mut left_m = along_m;
+        for (k, &u) in nodes.iter().enumerate() {
+            let to = self.node_pos[u];
+            let len = from.pos.dist(to);
+            if left_m < len && len > 0.0 {
+                let pos = from.pos + (to - from.pos) * (left_m / len);
+                // The piece towards `u` lies on the segment of the previous node's step, or on
+                // the start's own segment for the first piece.
+                let seg = if k == 0 {
+                    at.seg
+                } else {
+                    self.next_seg[nodes[k - 1]]
+                };
+                return Some((PathPos { pos, seg }, nodes[..k].to_vec()));
+            }
+            left_m -= len;
+            from = self.node_at(u);
+        }
+        None
     }
 
     /// Node `u` as a position on the map.
