@@ -86,6 +86,9 @@ struct CommonStudyArgs {
     /// What relocalizes a flown shortcut: first (any mapped segment) or barrier.
     #[arg(long, default_value = "first")]
     crossing: String,
+    /// Kind of mapped paths: random (the paper's), lawnmower, mission, orbit.
+    #[arg(long, default_value = "random")]
+    family: String,
 }
 
 #[derive(Args)]
@@ -175,7 +178,15 @@ fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConf
             c.crossing
         )
     })?;
+    let family = study::GraphFamily::parse(&c.family).with_context(|| {
+        format!(
+            "--family: unknown {:?}; known: {}",
+            c.family,
+            study::GraphFamily::NAMES.join(", ")
+        )
+    })?;
     Ok(StudyConfig {
+        family,
         vertices,
         side_m,
         graphs: c.graphs,
@@ -233,7 +244,7 @@ fn print_row(out: &mut impl Write, r: &StudyReport) -> io::Result<()> {
 fn cmd_study(args: StudyArgs) -> Result<()> {
     let cfg = config(&args.common, args.vertices, args.side_m)?;
     if let Some(i) = args.dump_graph {
-        let pts = study::random_graph(cfg.seed, i, cfg.vertices, cfg.side_m);
+        let pts = study::family_graph(cfg.family, cfg.seed, i, cfg.vertices, cfg.side_m);
         let (last, kf) = pts.split_last().context("empty graph")?;
         let req = serde_json::json!({
             "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
@@ -245,7 +256,7 @@ fn cmd_study(args: StudyArgs) -> Result<()> {
         return Ok(());
     }
     if let Some(i) = args.trace_graph {
-        let pts = study::random_graph(cfg.seed, i, cfg.vertices, cfg.side_m);
+        let pts = study::family_graph(cfg.family, cfg.seed, i, cfg.vertices, cfg.side_m);
         let flights: Vec<_> = study::trace_graph(&cfg, i, args.trace_runs)
             .into_iter()
             .map(|(t, d)| serde_json::json!({"points": t.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(), "dist_m": d}))
@@ -449,9 +460,10 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
     let c = &args.common;
     writeln!(
         out,
-        "Travel distance ratio, {} graphs x {} runs per data set, drift model {}, crossing {}, seeds {}..{} (`homeward compare`)\n",
+        "Travel distance ratio, {} graphs x {} runs per data set, family {}, drift model {}, crossing {}, seeds {}..{} (`homeward compare`)\n",
         c.graphs,
         c.runs,
+        c.family,
         c.drift_model,
         c.crossing,
         c.seed,
@@ -484,7 +496,7 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
                 r.failures,
                 r.wall_s
             )?;
-            if name == "paper" {
+            if name == "paper" && c.family == "random" {
                 writeln!(
                     out,
                     "| (paper's Table 1) | {} | {p50:.3} | {p95:.3} | {p99:.3} | | | | |",

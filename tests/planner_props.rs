@@ -228,3 +228,20 @@ proptest! {
         prop_assert!(arrived, "no arrival");
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    /// The study's other families (surveys, missions, orbits): every strategy arrives safely.
+    #[test]
+    fn study_families_arrive_safely(
+        seed in any::<u64>(), family in 0usize..4, vertices in 2usize..30, homeward in any::<bool>(),
+        errors in error_strategy(),
+    ) {
+        let name = homeward::study::GraphFamily::NAMES[family];
+        let fam = homeward::study::GraphFamily::parse(name).expect("known family");
+        let pts = homeward::study::family_graph(fam, seed, 0, vertices, 500.0);
+        let strategy = if homeward { Planner::Homeward } else { Planner::Paper };
+        check_homing(strategy, pts, 0.05f64.atan().to_degrees(), &errors)?;
+    }
+}

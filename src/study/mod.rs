@@ -174,6 +174,8 @@ pub struct StudyConfig {
     pub strategy: Strategy,
     /// How shortcuts are flown.
     pub flight: FlightModel,
+    /// What kind of mapped paths are drawn.
+    pub family: GraphFamily,
 }
 
 /// Why a run did not reach the goal.
@@ -418,11 +420,137 @@ fn draw_vertices(rng: &mut impl Rng, vertices: usize, side_m: f64) -> Vec<EnuM> 
         .collect()
 }
 
+/// Kinds of mapped paths the study draws. The first keyframe is home (the goal), the last
+/// the GPS-loss point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GraphFamily {
+    /// The paper's: `vertices` points uniform in the square, joined in the order drawn.
+    Random,
+    /// A survey: out from home to a random rectangle in the square, back-and-forth passes
+    /// over it (`vertices / 2` passes), the GPS lost at a random point of the last pass.
+    Lawnmower,
+    /// A waypoint mission with turns: legs of 10-30 % of the side, heading changing by up to
+    /// 120 degrees at each waypoint, kept inside the square; lost at the last waypoint.
+    Mission,
+    /// An orbit: out to a point of interest, then around it on a circle of 10-25 % of the
+    /// side (`vertices - 2` keyframes on up to 1.5 turns); lost on the circle.
+    Orbit,
+}
+
+impl GraphFamily {
+    /// Names accepted by [`GraphFamily::parse`].
+    pub const NAMES: [&'static str; 4] = ["random", "lawnmower", "mission", "orbit"];
+
+    /// From a name.
+    pub fn parse(name: &str) -> Option<Self> {
+        Some(match name {
+            "random" => Self::Random,
+            "lawnmower" => Self::Lawnmower,
+            "mission" => Self::Mission,
+            "orbit" => Self::Orbit,
+            _ => return None,
+        })
+    }
+
+    /// The family's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Random => "random",
+            Self::Lawnmower => "lawnmower",
+            Self::Mission => "mission",
+            Self::Orbit => "orbit",
+        }
+    }
+
+    /// Draws one path of about `vertices` keyframes in a square of side `side_m`.
+    pub fn draw(self, rng: &mut impl Rng, vertices: usize, side_m: f64) -> Vec<EnuM> {
+        let vertices = vertices.max(2);
+        let inside = |p: EnuM| EnuM::new(p.x.clamp(0.0, side_m), p.y.clamp(0.0, side_m));
+        match self {
+            Self::Random => draw_vertices(rng, vertices, side_m),
+            Self::Lawnmower => {
+                let home = EnuM::new(rng.gen_range(0.0..side_m), rng.gen_range(0.0..side_m));
+                let w = rng.gen_range(0.3..0.7) * side_m;
+                let h = rng.gen_range(0.3..0.7) * side_m;
+                let corner = EnuM::new(
+                    rng.gen_range(0.0..side_m - w),
+                    rng.gen_range(0.0..side_m - h),
+                );
+                let passes = (vertices / 2).max(2);
+                let mut out = vec![home];
+                for k in 0..passes {
+                    let y = corner.y + h * k as f64 / (passes - 1) as f64;
+                    let (x0, x1) = if k % 2 == 0 {
+                        (corner.x, corner.x + w)
+                    } else {
+                        (corner.x + w, corner.x)
+                    };
+                    out.push(EnuM::new(x0, y));
+                    if k + 1 == passes {
+                        out.push(EnuM::new(x0 + (x1 - x0) * rng.gen_range(0.1..1.0), y));
+                    } else {
+                        out.push(EnuM::new(x1, y));
+                    }
+                }
+                out
+            }
+            Self::Mission => {
+                let mut p = EnuM::new(rng.gen_range(0.0..side_m), rng.gen_range(0.0..side_m));
+                let mut heading = rng.gen_range(0.0..std::f64::consts::TAU);
+                let mut out = vec![p];
+                for _ in 1..vertices {
+                    heading += rng.gen_range(-120f64.to_radians()..120f64.to_radians());
+                    let len = rng.gen_range(0.1..0.3) * side_m;
+                    let next = inside(p + EnuM::new(heading.sin(), heading.cos()) * len);
+                    if next == p {
+                        heading += std::f64::consts::PI;
+                        continue;
+                    }
+                    p = next;
+                    out.push(p);
+                }
+                if out.len() < 2 {
+                    out.push(inside(p + EnuM::new(1.0, 1.0) * (0.1 * side_m)));
+                }
+                out
+            }
+            Self::Orbit => {
+                let home = EnuM::new(rng.gen_range(0.0..side_m), rng.gen_range(0.0..side_m));
+                let r = rng.gen_range(0.1..0.25) * side_m;
+                let centre = EnuM::new(rng.gen_range(r..side_m - r), rng.gen_range(r..side_m - r));
+                let n = vertices.saturating_sub(2).max(3);
+                let turns = rng.gen_range(0.5..1.5);
+                let a0 = rng.gen_range(0.0..std::f64::consts::TAU);
+                let sense = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+                let mut out = vec![home];
+                for k in 0..=n {
+                    let a = a0 + sense * std::f64::consts::TAU * turns * k as f64 / n as f64;
+                    out.push(centre + EnuM::new(a.cos(), a.sin()) * r);
+                }
+                out
+            }
+        }
+    }
+}
+
+/// Graph `index` of a study of `family` (see [`random_graph`] for the paper's family).
+pub fn family_graph(
+    family: GraphFamily,
+    seed: u64,
+    index: usize,
+    vertices: usize,
+    side_m: f64,
+) -> Vec<EnuM> {
+    let mut rng = graph_rng(seed, index);
+    family.draw(&mut rng, vertices, side_m)
+}
+
 /// The flights of graph `index` of a study, as flown by [`run_study`] (same random draws):
 /// for each of the first `runs` runs, the points flown through and the distance.
 pub fn trace_graph(cfg: &StudyConfig, index: usize, runs: usize) -> Vec<(Vec<EnuM>, Option<f64>)> {
     let mut rng = graph_rng(cfg.seed, index);
-    let pts = draw_vertices(&mut rng, cfg.vertices, cfg.side_m);
+    let pts = cfg.family.draw(&mut rng, cfg.vertices, cfg.side_m);
     let Ok(map) = MappedPath::new(pts) else {
         return Vec::new();
     };
@@ -468,7 +596,7 @@ pub struct GraphResult {
 
 fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
     let mut rng = graph_rng(cfg.seed, index);
-    let pts = draw_vertices(&mut rng, cfg.vertices, cfg.side_m);
+    let pts = cfg.family.draw(&mut rng, cfg.vertices, cfg.side_m);
     let direct_m = pts[0].dist(pts[pts.len() - 1]);
     let mut res = GraphResult {
         graph: index,
@@ -527,6 +655,8 @@ fn run_graph(cfg: &StudyConfig, index: usize) -> GraphResult {
 pub struct StudyReport {
     /// Strategy name.
     pub strategy: String,
+    /// Graph family.
+    pub family: String,
     /// Heading-error model of the flown shortcuts.
     pub drift_model: String,
     /// What relocalizes a flown shortcut.
@@ -623,6 +753,7 @@ pub fn run_study(
         .sum();
     let report = StudyReport {
         strategy: cfg.strategy.name().to_string(),
+        family: cfg.family.name().to_string(),
         drift_model: cfg.flight.drift.name().to_string(),
         crossing: cfg.flight.crossing.name().to_string(),
         vertices: cfg.vertices,
@@ -673,6 +804,7 @@ mod tests {
             seed: 7,
             strategy: Strategy::Paper,
             flight: FlightModel::default(),
+            family: GraphFamily::Random,
         };
         let (a, ga) = run_study(&cfg, 1, &|| {}).unwrap();
         let (b, gb) = run_study(&cfg, 2, &|| {}).unwrap();
