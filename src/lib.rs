@@ -7,7 +7,11 @@
 //! * [`study`]: the Monte-Carlo study of the paper's section 5.1 (Table 1), parallel and
 //!   deterministic for a seed.
 //! * [`plan_service`]: `homeward plan`, the JSON-lines planning service.
+//! * [`geo`]: WGS84 positions and the local ENU frame anchored at home.
+//! * [`daemon`]: the daemon's pure parts: configuration, GPS-loss detection.
 
+pub mod daemon;
+pub mod geo;
 pub mod plan_service;
 pub mod planner;
 pub mod study;

@@ -31,6 +31,12 @@ enum Command {
     BenchStep(BenchStepArgs),
     /// Every strategy on the three Table 1 data sets, as a Markdown table.
     Compare(Table1Args),
+    /// Check a configuration file: every problem is listed with its key and value.
+    CheckConfig {
+        /// The file (TOML).
+        #[arg(default_value = "config/homeward.toml")]
+        path: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -141,6 +147,7 @@ fn main() -> Result<()> {
         Command::Table1(args) => cmd_table1(args),
         Command::BenchStep(args) => cmd_bench_step(args),
         Command::Compare(args) => cmd_compare(args),
+        Command::CheckConfig { path } => cmd_check_config(&path),
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
     }
@@ -506,4 +513,21 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn cmd_check_config(path: &std::path::Path) -> Result<()> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    match homeward::daemon::config::parse(&text) {
+        Ok(_) => {
+            println!("{}: ok", path.display());
+            Ok(())
+        }
+        Err(errors) => {
+            for e in &errors {
+                eprintln!("{}: {e}", path.display());
+            }
+            bail!("{}: {} problem(s)", path.display(), errors.len())
+        }
+    }
 }

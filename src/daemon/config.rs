@@ -1,0 +1,413 @@
+//! The daemon's configuration (`config/homeward.toml`): parsed with serde, unknown keys
+//! refused (a typo must not fall back to a default in flight), then validated as a whole,
+//! every error naming its key and the bad value.
+
+use super::detector::DetectorConfig;
+use crate::planner::{DriftBound, Strategy};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// The whole configuration. Every section and key has a default; see `config/homeward.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// `[link]`: the MAVLink connection.
+    pub link: LinkConfig,
+    /// `[gps_loss]`: when the GPS counts as lost.
+    pub gps_loss: DetectorConfig,
+    /// `[homing]`: whether and how the daemon flies home.
+    pub homing: HomingConfig,
+    /// `[mapping]`: the keyframe map.
+    pub mapping: MappingConfig,
+    /// `[estimator]`: where the position comes from during the outage.
+    pub estimator: EstimatorConfig,
+}
+
+/// `[link]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT` or `serial:DEVICE:BAUD`.
+    pub connection: String,
+    /// Our MAVLink system id (normally the vehicle's).
+    pub source_system: u8,
+    /// Our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
+    pub source_component: u8,
+    /// The autopilot's system id.
+    pub target_system: u8,
+    /// The autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1).
+    pub target_component: u8,
+    /// Our HEARTBEAT rate, Hz.
+    pub heartbeat_hz: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        Self {
+            connection: "udpin:0.0.0.0:14540".into(),
+            source_system: 1,
+            source_component: 191,
+            target_system: 1,
+            target_component: 1,
+            heartbeat_hz: 1.0,
+        }
+    }
+}
+
+/// What to do on reaching home.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AtHome {
+    /// Land (PX4 AUTO.LAND, ArduPilot LAND).
+    Land,
+    /// Hold position over home.
+    Loiter,
+    /// Give control back to the autopilot's own mode (position hold).
+    HandBack,
+}
+
+/// What to do when GPS comes back during homing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnGpsRecovery {
+    /// Keep flying the homing to the end.
+    Finish,
+    /// Hand back to the autopilot's return-to-launch.
+    Rtl,
+}
+
+/// `[homing]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HomingConfig {
+    /// Take control on GPS loss at all (still only when armed and airborne).
+    pub enabled: bool,
+    /// Maximal angular drift of the estimator, degrees (the planner's alpha).
+    pub alpha_deg: f64,
+    /// Planner strategy (`homeward`, `paper`, `retrace`, `retrace-pruned`).
+    pub strategy: String,
+    /// Homing altitude above home, metres.
+    pub altitude_m: f64,
+    /// Horizontal speed while homing, m/s.
+    pub speed_m_s: f64,
+    /// Setpoint stream rate, Hz (PX4 needs >= 2 Hz; 10 Hz or more recommended).
+    pub setpoint_hz: f64,
+    /// At home: `land`, `loiter` or `hand-back`.
+    pub at_home: AtHome,
+    /// GPS back mid-homing: `finish` or `rtl`.
+    pub on_gps_recovery: OnGpsRecovery,
+}
+
+impl Default for HomingConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            alpha_deg: 10.0,
+            strategy: Strategy::DEFAULT.name().into(),
+            altitude_m: 30.0,
+            speed_m_s: 5.0,
+            setpoint_hz: 20.0,
+            at_home: AtHome::Land,
+            on_gps_recovery: OnGpsRecovery::Finish,
+        }
+    }
+}
+
+/// `[mapping]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappingConfig {
+    /// Distance between keyframes of the geometric map, metres.
+    pub keyframe_spacing_m: f64,
+    /// Where the map and flight records are kept.
+    pub state_dir: PathBuf,
+}
+
+impl Default for MappingConfig {
+    fn default() -> Self {
+        Self {
+            keyframe_spacing_m: 5.0,
+            state_dir: PathBuf::from("/var/lib/homeward"),
+        }
+    }
+}
+
+/// Position source during the outage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EstimatorSource {
+    /// Visual odometry and relocalization against the keyframe map.
+    Vision,
+    /// SIMULATION ONLY: odometry computed by the SITL fake from its ground truth. Accepted
+    /// only together with `simulation = true`.
+    SitlOdometry,
+}
+
+/// `[estimator]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// `vision`, or (simulation only) `sitl-odometry`.
+    pub source: EstimatorSource,
+    /// This configuration drives a simulation; required for simulation-only sources.
+    pub simulation: bool,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self {
+            source: EstimatorSource::Vision,
+            simulation: false,
+        }
+    }
+}
+
+/// One problem of a configuration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{key} = {value}: {problem}")]
+pub struct ConfigError {
+    /// Dotted key, e.g. `homing.alpha_deg`.
+    pub key: String,
+    /// The value found.
+    pub value: String,
+    /// What is wrong with it.
+    pub problem: String,
+}
+
+/// Parses TOML text: syntax and types first (unknown keys are errors), then [`Config::validate`].
+pub fn parse(text: &str) -> Result<Config, Vec<ConfigError>> {
+    let cfg: Config = toml::from_str(text).map_err(|e| {
+        vec![ConfigError {
+            key: "(file)".into(),
+            value: String::new(),
+            problem: e.to_string(),
+        }]
+    })?;
+    let errors = cfg.validate();
+    if errors.is_empty() {
+        Ok(cfg)
+    } else {
+        Err(errors)
+    }
+}
+
+/// `serial:DEV:BAUD` or `KIND:HOST:PORT` with a known kind and a port number.
+fn connection_problem(c: &str) -> Option<String> {
+    let parts: Vec<&str> = c.split(':').collect();
+    match parts.as_slice() {
+        ["serial", dev, baud] if !dev.is_empty() => match baud.parse::<u32>() {
+            Ok(b) if b > 0 => None,
+            _ => Some(format!("baud rate {baud:?} is not a positive number")),
+        },
+        [kind @ ("udpin" | "udpout" | "tcpout" | "tcpin"), host, port] if !host.is_empty() => {
+            match port.parse::<u16>() {
+                Ok(_) => None,
+                Err(_) => Some(format!("port {port:?} of {kind} is not a number 0-65535")),
+            }
+        }
+        _ => Some(
+            "expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT or serial:DEVICE:BAUD"
+                .into(),
+        ),
+    }
+}
+
+impl Config {
+    /// Every problem of the configuration (empty: valid).
+    pub fn validate(&self) -> Vec<ConfigError> {
+        let mut errors = Vec::new();
+        let mut check = |ok: bool, key: &str, value: String, problem: &str| {
+            if !ok {
+                errors.push(ConfigError {
+                    key: key.into(),
+                    value,
+                    problem: problem.into(),
+                });
+            }
+        };
+        let l = &self.link;
+        if let Some(p) = connection_problem(&l.connection) {
+            check(false, "link.connection", format!("{:?}", l.connection), &p);
+        }
+        check(
+            l.source_system >= 1,
+            "link.source_system",
+            l.source_system.to_string(),
+            "must be 1-255",
+        );
+        check(
+            l.target_system >= 1,
+            "link.target_system",
+            l.target_system.to_string(),
+            "must be 1-255",
+        );
+        check(
+            l.heartbeat_hz.is_finite() && (0.2..=10.0).contains(&l.heartbeat_hz),
+            "link.heartbeat_hz",
+            l.heartbeat_hz.to_string(),
+            "must be within 0.2-10 Hz",
+        );
+        let g = &self.gps_loss;
+        check(
+            (2..=6).contains(&g.min_fix_type),
+            "gps_loss.min_fix_type",
+            g.min_fix_type.to_string(),
+            "must be 2 (2D) to 6 (RTK fixed)",
+        );
+        for (key, v, lo, hi) in [
+            ("gps_loss.debounce_s", g.debounce_s, 0.0, 10.0),
+            ("gps_loss.timeout_s", g.timeout_s, 0.1, 10.0),
+            ("gps_loss.max_eph_m", g.max_eph_m, 0.1, 100.0),
+            ("gps_loss.max_speed_m_s", g.max_speed_m_s, 0.5, 100.0),
+            ("gps_loss.jump_margin_m", g.jump_margin_m, 0.0, 1000.0),
+            ("gps_loss.recovery_s", g.recovery_s, 0.0, 600.0),
+        ] {
+            check(
+                v.is_finite() && v >= lo && v <= hi,
+                key,
+                v.to_string(),
+                &format!("must be within {lo}-{hi}"),
+            );
+        }
+        let h = &self.homing;
+        if let Err(e) = DriftBound::from_deg(h.alpha_deg) {
+            check(
+                false,
+                "homing.alpha_deg",
+                h.alpha_deg.to_string(),
+                &e.to_string(),
+            );
+        }
+        if let Err(e) = h.strategy.parse::<Strategy>() {
+            check(
+                false,
+                "homing.strategy",
+                format!("{:?}", h.strategy),
+                &e.to_string(),
+            );
+        }
+        check(
+            h.altitude_m.is_finite() && (2.0..=500.0).contains(&h.altitude_m),
+            "homing.altitude_m",
+            h.altitude_m.to_string(),
+            "must be within 2-500 m",
+        );
+        check(
+            h.speed_m_s.is_finite() && h.speed_m_s > 0.0 && h.speed_m_s <= 30.0,
+            "homing.speed_m_s",
+            h.speed_m_s.to_string(),
+            "must be within (0, 30] m/s",
+        );
+        check(
+            h.setpoint_hz.is_finite() && (2.0..=100.0).contains(&h.setpoint_hz),
+            "homing.setpoint_hz",
+            h.setpoint_hz.to_string(),
+            "must be within 2-100 Hz (PX4 leaves OFFBOARD below 2 Hz)",
+        );
+        let m = &self.mapping;
+        check(
+            m.keyframe_spacing_m.is_finite() && (0.1..=500.0).contains(&m.keyframe_spacing_m),
+            "mapping.keyframe_spacing_m",
+            m.keyframe_spacing_m.to_string(),
+            "must be within 0.1-500 m",
+        );
+        check(
+            !m.state_dir.as_os_str().is_empty(),
+            "mapping.state_dir",
+            format!("{:?}", m.state_dir),
+            "must name a directory",
+        );
+        let e = &self.estimator;
+        check(
+            e.source != EstimatorSource::SitlOdometry || e.simulation,
+            "estimator.source",
+            "\"sitl-odometry\"".into(),
+            "is a simulation-only source: it needs estimator.simulation = true and must never fly",
+        );
+        errors
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_config_is_valid_and_equals_the_defaults() {
+        let text = include_str!("../../config/homeward.toml");
+        let cfg = parse(text).unwrap_or_else(|e| panic!("{e:?}"));
+        assert_eq!(cfg, Config::default());
+        assert_eq!(cfg.estimator.source, EstimatorSource::Vision);
+    }
+
+    #[test]
+    fn an_empty_file_gives_the_defaults() {
+        assert_eq!(parse("").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn errors_name_the_key_and_the_value() {
+        let cases = [
+            ("[homing]\nalpha_deg = 95.0\n", "homing.alpha_deg", "95"),
+            (
+                "[homing]\nstrategy = \"fastest\"\n",
+                "homing.strategy",
+                "fastest",
+            ),
+            (
+                "[link]\nconnection = \"udp:1.2.3.4\"\n",
+                "link.connection",
+                "udp:1.2.3.4",
+            ),
+            (
+                "[link]\nconnection = \"serial:/dev/ttyS0:fast\"\n",
+                "link.connection",
+                "fast",
+            ),
+            (
+                "[gps_loss]\ndebounce_s = -1.0\n",
+                "gps_loss.debounce_s",
+                "-1",
+            ),
+            ("[homing]\nsetpoint_hz = 1.0\n", "homing.setpoint_hz", "1"),
+            (
+                "[estimator]\nsource = \"sitl-odometry\"\n",
+                "estimator.source",
+                "sitl-odometry",
+            ),
+        ];
+        for (text, key, value) in cases {
+            let errs = parse(text).expect_err(text);
+            let msg = errs
+                .iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>()
+                .join("; ");
+            assert!(
+                msg.contains(key) && msg.contains(value),
+                "{text:?} -> {msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn unknown_keys_are_refused_by_name() {
+        let errs = parse("[homing]\naltitude = 30.0\n").expect_err("typo");
+        assert!(errs[0].problem.contains("altitude"), "{errs:?}");
+        let errs = parse("[homig]\n").expect_err("typo");
+        assert!(errs[0].problem.contains("homig"), "{errs:?}");
+    }
+
+    #[test]
+    fn all_errors_are_reported_at_once() {
+        let errs = parse("[homing]\nalpha_deg = 0.0\nspeed_m_s = 99.0\n").expect_err("two");
+        assert_eq!(errs.len(), 2, "{errs:?}");
+    }
+
+    #[test]
+    fn the_simulation_source_needs_the_simulation_flag() {
+        let cfg =
+            parse("[estimator]\nsource = \"sitl-odometry\"\nsimulation = true\n").expect("sitl");
+        assert_eq!(cfg.estimator.source, EstimatorSource::SitlOdometry);
+    }
+}
