@@ -1,10 +1,12 @@
-//! The daemon's pure parts (no IO, no clock of their own): the configuration and the
-//! GPS-loss detector. The MAVLink link, the flight state machine and the leg executor come
-//! next (issue 4).
+//! The daemon's pure parts (no IO, no clock of their own): the configuration, the GPS-loss
+//! detector and the flight state machine. The MAVLink link and the leg executor that wire
+//! them to an autopilot come next (issue 4).
 //!
 //! # Layout
 //! * [`config`]: `config/homeward.toml`, parsed and validated.
 //! * [`detector`]: GPS-loss detection from GPS_RAW_INT.
+//! * [`fsm`]: when to take control, keep it, and give it back.
 
 pub mod config;
 pub mod detector;
+pub mod fsm;
