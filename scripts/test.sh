@@ -19,7 +19,9 @@ else
   cargo test --no-fail-fast
 fi
 
-echo "== Python SITL tests"
+echo "== Python SITL tests (fakes, and the daemon against them)"
+cargo build --quiet --bin homeward
+export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
   python3 -m pytest -q tests/sitl

@@ -31,6 +31,16 @@ enum Command {
     BenchStep(BenchStepArgs),
     /// Every strategy on the three Table 1 data sets, as a Markdown table.
     Compare(Table1Args),
+    /// The daemon, monitor only for now: MAVLink link, GPS-loss detection, state machine;
+    /// reports JSON lines on stdout and never commands the vehicle.
+    Run {
+        /// Configuration file.
+        #[arg(long, default_value = "config/homeward.toml")]
+        config: PathBuf,
+        /// Override link.connection.
+        #[arg(long)]
+        connection: Option<String>,
+    },
     /// Check a configuration file: every problem is listed with its key and value.
     CheckConfig {
         /// The file (TOML).
@@ -148,6 +158,7 @@ fn main() -> Result<()> {
         Command::BenchStep(args) => cmd_bench_step(args),
         Command::Compare(args) => cmd_compare(args),
         Command::CheckConfig { path } => cmd_check_config(&path),
+        Command::Run { config, connection } => cmd_run(&config, connection),
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
     }
@@ -530,4 +541,39 @@ fn cmd_check_config(path: &std::path::Path) -> Result<()> {
             bail!("{}: {} problem(s)", path.display(), errors.len())
         }
     }
+}
+
+fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut cfg = homeward::daemon::config::parse(&text).map_err(|errors| {
+        anyhow::anyhow!(
+            "{}: {}",
+            path.display(),
+            errors
+                .iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>()
+                .join("; ")
+        )
+    })?;
+    if let Some(c) = connection {
+        cfg.link.connection = c;
+        let errors = cfg.validate();
+        if !errors.is_empty() {
+            bail!(
+                "--connection: {}",
+                errors
+                    .iter()
+                    .map(ToString::to_string)
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            );
+        }
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
+    rt.block_on(homeward::daemon::link::run(cfg))
 }

@@ -6,7 +6,9 @@
 //! * [`config`]: `config/homeward.toml`, parsed and validated.
 //! * [`detector`]: GPS-loss detection from GPS_RAW_INT.
 //! * [`fsm`]: when to take control, keep it, and give it back.
+//! * [`link`]: `homeward run`: the MAVLink link and the monitor (no commands to the vehicle yet).
 
 pub mod config;
 pub mod detector;
 pub mod fsm;
+pub mod link;
