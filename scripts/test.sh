@@ -20,7 +20,7 @@ else
 fi
 
 echo "== Python SITL tests (fakes, and the daemon against them)"
-cargo build --quiet --bin homeward
+cargo build --quiet --profile test --bin homeward
 export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.

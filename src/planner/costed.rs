@@ -286,14 +286,7 @@ pub fn step_with(
                     let (waypoints, end) = follow_route(k - 1);
                     best = Candidate {
                         cost_m: follow_m + cost_m,
-                        step: Step {
-                            leg: Leg::Follow { waypoints, end },
-                            case: Case::Launch,
-                            rotation_rad: 0.0,
-                            cones_tried: 0,
-                            barrier: None,
-                            then: Some(direction),
-                        },
+                        step: launch_step(waypoints, end, None, direction),
                     };
                 }
             }
@@ -329,14 +322,7 @@ pub fn step_with(
                         }
                     } else {
                         let (waypoints, end) = follow_route(k - 1);
-                        Step {
-                            leg: Leg::Follow { waypoints, end },
-                            case: Case::Launch,
-                            rotation_rad: 0.0,
-                            cones_tried: 0,
-                            barrier: Some(barrier),
-                            then: Some(dir),
-                        }
+                        launch_step(waypoints, end, Some(barrier), dir)
                     },
                 };
             }
@@ -373,23 +359,30 @@ pub fn step_with(
                 waypoints.push(launch.pos);
                 best = Candidate {
                     cost_m: along_m + cost_m,
-                    step: Step {
-                        leg: Leg::Follow {
-                            waypoints,
-                            end: launch,
-                        },
-                        case: Case::Launch,
-                        rotation_rad: 0.0,
-                        cones_tried: 0,
-                        barrier: Some(barrier),
-                        then: Some(dir),
-                    },
+                    step: launch_step(waypoints, launch, Some(barrier), dir),
                 };
             }
         }
     }
     best.step.cones_tried = cones_tried;
     Ok(best.step)
+}
+
+/// A follow leg to a launch point, with the shortcut committed from there.
+fn launch_step(
+    waypoints: Vec<EnuM>,
+    end: PathPos,
+    barrier: Option<BarrierInfo>,
+    then: UnitDir,
+) -> Step {
+    Step {
+        leg: Leg::Follow { waypoints, end },
+        case: Case::Launch,
+        rotation_rad: 0.0,
+        cones_tried: 0,
+        barrier,
+        then: Some(then),
+    }
 }
 
 /// Launch points between route nodes, as fractions of the direct distance along the route.

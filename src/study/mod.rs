@@ -96,15 +96,16 @@ impl DriftModel {
             }
             Self::ExtremeLeft => alpha,
             Self::ExtremeRight => -alpha,
-            Self::Gaussian => {
-                // Box-Muller, clipped.
-                let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
-                let u2: f64 = rng.gen_range(0.0..1.0);
-                let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-                (z * alpha / 3.0).clamp(-alpha, alpha)
-            }
+            Self::Gaussian => (standard_normal(rng) * alpha / 3.0).clamp(-alpha, alpha),
         }
     }
+}
+
+/// A standard normal draw (Box-Muller).
+fn standard_normal(rng: &mut impl Rng) -> f64 {
+    let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.gen_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// Which contact with the map relocalizes a flown shortcut.
@@ -300,10 +301,7 @@ fn fly_wandering(
             seg: usize::MAX, // off the map: no segment to ignore
         };
         flown_m += step_m;
-        let u1: f64 = rng.gen_range(f64::MIN_POSITIVE..1.0);
-        let u2: f64 = rng.gen_range(0.0..1.0);
-        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-        error_rad += z * alpha / 5.0;
+        error_rad += standard_normal(rng) * alpha / 5.0;
         // Reflect at the bounds.
         if error_rad > alpha {
             error_rad = 2.0 * alpha - error_rad;
