@@ -166,3 +166,15 @@ fn bad_input_gives_typed_errors() {
         Err(PlanError::UnknownStrategy(_))
     ));
 }
+
+/// Found by `study_families_arrive_safely`: an orbit flown 1.5 turns crosses itself; with the
+/// heading error always at -alpha the paper's legs zigzag between the two crossing edges in
+/// ever smaller steps towards the junction (312 legs). The progress rule stops the creep.
+#[test]
+fn orbit_junction_creep_regression() {
+    use homeward::study::{GraphFamily, family_graph};
+    let map = MappedPath::new(family_graph(GraphFamily::Orbit, 4593382715518930004, 0, 27, 500.0)).expect("map");
+    let alpha = drift().alpha_rad();
+    let out = fly_home_with(&map, map.end(), Strategy::Homeward, drift(), || -alpha).expect("arrives");
+    assert!(out.legs <= 100, "{} legs", out.legs);
+}

@@ -45,6 +45,10 @@ pub const SAMPLES: usize = 7;
 /// of the direct distance.
 pub const ACCEPT_RATIO: f64 = 1.02;
 
+/// Share of the straight distance to the goal every shortcut must win, at every sampled
+/// heading error (see the progress rule in [`step_with`]).
+pub const PROGRESS_FRACTION: f64 = 0.001;
+
 /// Launch points considered along the route home (its first nodes).
 pub const LAUNCH_POINTS: usize = 4;
 
@@ -206,6 +210,14 @@ pub fn step_with(
     let goal_dir = (goal - s).direction();
     let rotation_from_goal = |dir: UnitDir| goal_dir.map_or(0.0, |g| g.angle_to(dir.scaled(1.0)));
 
+    // Progress rule, for every shortcut (the paper's own leg included): each sampled landing
+    // must be closer to the goal than the vehicle is now by PROGRESS_FRACTION of the distance.
+    // Follow legs shorten the route home, shortcuts the straight distance by a fixed share: no
+    // leg sequence can cycle, nor creep towards a junction in ever smaller steps (as the
+    // paper's rule alone does between two crossing edges).
+    let direct_m = s.dist(goal);
+    let progress_m = direct_m * (1.0 - PROGRESS_FRACTION);
+
     // The paper's leg.
     let paper_step = paper::step(map, at, drift)?;
     cones_tried += paper_step.cones_tried;
@@ -213,8 +225,7 @@ pub fn step_with(
         Leg::Arrived => return Ok(paper_step),
         Leg::Shortcut { direction } => {
             // Safe by construction (possibly with pinned vertices): only its cost is needed.
-            if let Some(cost_m) =
-                expected_m(map, at, *direction, drift, p, f64::INFINITY, best.cost_m)
+            if let Some(cost_m) = expected_m(map, at, *direction, drift, p, progress_m, best.cost_m)
                 && cost_m < best.cost_m
             {
                 best = Candidate {
@@ -225,7 +236,6 @@ pub fn step_with(
         }
         Leg::Follow { .. } => {} // the route home is never longer than the paper's way home
     }
-    let direct_m = s.dist(goal);
     if best.cost_m <= p.accept_ratio * direct_m {
         best.step.cones_tried = cones_tried;
         return Ok(best.step);
@@ -245,10 +255,6 @@ pub fn step_with(
     near.sort_by(|&a, &b| net.node_dist_m(a).total_cmp(&net.node_dist_m(b)));
     aims.extend(near.iter().take(p.aim_nodes).map(|&u| net.node_at(u).pos));
 
-    // Progress rule for every candidate but the paper's own leg: each sampled landing must be
-    // strictly closer to the goal than the vehicle is now. Follow legs shorten the route home,
-    // shortcuts the straight distance: no leg sequence can cycle through the same choices.
-    let progress_m = direct_m * (1.0 - 1e-9);
     // Launch points: here, then the first nodes of the route home.
     let mut follow_m = 0.0;
     let mut last = s;
