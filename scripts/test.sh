@@ -12,6 +12,12 @@ echo "== cargo clippy --all-targets -- -D warnings"
 cargo clippy --quiet --all-targets -- -D warnings
 
 echo "== Rust tests"
+# Property tests explore new random cases on every local run; in CI they use a fixed seed so
+# that a landing never hangs on a rare draw (a counterexample found locally becomes a named
+# regression test: see tests/planner_degenerate.rs).
+if [ "${CI:-}" = true ] && [ -z "${PROPTEST_RNG_SEED:-}" ]; then
+  export PROPTEST_RNG_SEED=20261213
+fi
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --no-fail-fast --cargo-quiet
   cargo test --quiet --doc
