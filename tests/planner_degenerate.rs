@@ -173,8 +173,16 @@ fn bad_input_gives_typed_errors() {
 #[test]
 fn orbit_junction_creep_regression() {
     use homeward::study::{GraphFamily, family_graph};
-    let map = MappedPath::new(family_graph(GraphFamily::Orbit, 4593382715518930004, 0, 27, 500.0)).expect("map");
+    let map = MappedPath::new(family_graph(
+        GraphFamily::Orbit,
+        4593382715518930004,
+        0,
+        27,
+        500.0,
+    ))
+    .expect("map");
     let alpha = drift().alpha_rad();
-    let out = fly_home_with(&map, map.end(), Strategy::Homeward, drift(), || -alpha).expect("arrives");
+    let out =
+        fly_home_with(&map, map.end(), Strategy::Homeward, drift(), || -alpha).expect("arrives");
     assert!(out.legs <= 100, "{} legs", out.legs);
 }
