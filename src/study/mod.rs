@@ -340,7 +340,7 @@ fn fly_legs(
         if step.case == Case::Fallback {
             out.fallbacks += 1;
         }
-        match &step.leg {
+        let shortcut = match &step.leg {
             Leg::Arrived => return Ok(out),
             Leg::Follow { waypoints, end } => {
                 let mut last = at.pos;
@@ -352,30 +352,24 @@ fn fly_legs(
                     }
                 }
                 at = *end;
-                if let Some(direction) = step.then {
-                    // A committed launch: fly its shortcut without planning again.
+                if step.then.is_some() {
+                    // A committed launch: its shortcut is flown without planning again, as a
+                    // leg of its own.
                     out.legs += 1;
-                    let Some(c) = fly_shortcut(&at, &step, direction) else {
-                        return Err(RunFailure::MissedMap { legs: out.legs });
-                    };
-                    out.dist_m += c.dist_m;
-                    out.shortcuts += 1;
-                    at = c.at;
-                    if let Some(t) = trace.as_deref_mut() {
-                        t.push(at.pos);
-                    }
                 }
+                step.then
             }
-            Leg::Shortcut { direction } => {
-                let Some(c) = fly_shortcut(&at, &step, *direction) else {
-                    return Err(RunFailure::MissedMap { legs: out.legs });
-                };
-                out.dist_m += c.dist_m;
-                out.shortcuts += 1;
-                at = c.at;
-                if let Some(t) = trace.as_deref_mut() {
-                    t.push(at.pos);
-                }
+            Leg::Shortcut { direction } => Some(*direction),
+        };
+        if let Some(direction) = shortcut {
+            let Some(c) = fly_shortcut(&at, &step, direction) else {
+                return Err(RunFailure::MissedMap { legs: out.legs });
+            };
+            out.dist_m += c.dist_m;
+            out.shortcuts += 1;
+            at = c.at;
+            if let Some(t) = trace.as_deref_mut() {
+                t.push(at.pos);
             }
         }
         out.legs += 1;
