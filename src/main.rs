@@ -575,5 +575,5 @@ fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    rt.block_on(homeward::daemon::link::run(cfg))
+    rt.block_on(homeward::daemon::run::run(cfg))
 }

@@ -1,5 +1,5 @@
 //! The flight state machine's safety rules on random event sequences (proptest):
-//! control is requested only while armed, airborne and enabled; after the pilot takes over,
+//! control is requested only while armed, airborne, enabled and ready; after the pilot takes over,
 //! never again until the vehicle disarms.
 
 use homeward::daemon::fsm::{Command, Event, Fsm, FsmConfig, Mode, Phase};
@@ -20,6 +20,8 @@ fn event() -> impl Strategy<Value = Event> {
         any::<bool>().prop_map(Event::GpsLost),
         any::<bool>().prop_map(|accepted| Event::ModeAck { accepted }),
         Just(Event::ArrivedHome),
+        Just(Event::HomingFailed),
+        any::<bool>().prop_map(Event::Ready),
         Just(Event::Tick),
     ]
 }
@@ -32,7 +34,7 @@ proptest! {
         events in prop::collection::vec((event(), 0.0..2.0f64), 1..80), enabled in any::<bool>(),
     ) {
         let mut f = Fsm::new(FsmConfig { enabled, ..FsmConfig::default() });
-        let (mut armed, mut airborne) = (false, false);
+        let (mut armed, mut airborne, mut ready) = (false, false, false);
         let mut yielded = false;
         let mut t = 0.0;
         for (e, dt) in events {
@@ -44,9 +46,12 @@ proptest! {
                 armed = a;
                 airborne = b;
             }
+            if let Event::Ready(r) = e {
+                ready = r;
+            }
             let cmds = f.step(e, t);
             if cmds.contains(&Command::RequestControl) {
-                prop_assert!(enabled && armed && airborne, "control requested while enabled={enabled} armed={armed} airborne={airborne}");
+                prop_assert!(enabled && ready && armed && airborne, "control requested while enabled={enabled} ready={ready} armed={armed} airborne={airborne}");
                 prop_assert!(!yielded, "control requested again after the pilot took over");
             }
             if f.phase() == Phase::Yielded {

@@ -39,6 +39,10 @@ pub struct LinkConfig {
     pub target_component: u8,
     /// Our HEARTBEAT rate, Hz.
     pub heartbeat_hz: f64,
+    /// Nothing from the autopilot for this long: the link is lost and is reopened, seconds.
+    pub link_timeout_s: f64,
+    /// Rate requested for GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE, Hz.
+    pub telemetry_hz: f64,
 }
 
 impl Default for LinkConfig {
@@ -50,6 +54,8 @@ impl Default for LinkConfig {
             target_system: 1,
             target_component: 1,
             heartbeat_hz: 1.0,
+            link_timeout_s: 3.0,
+            telemetry_hz: 20.0,
         }
     }
 }
@@ -151,6 +157,8 @@ pub struct EstimatorConfig {
     pub source: EstimatorSource,
     /// This configuration drives a simulation; required for simulation-only sources.
     pub simulation: bool,
+    /// `[estimator.sitl]`: settings of the simulation-only source (inert otherwise).
+    pub sitl: SitlOdometrySettings,
 }
 
 impl Default for EstimatorConfig {
@@ -158,6 +166,39 @@ impl Default for EstimatorConfig {
         Self {
             source: EstimatorSource::Vision,
             simulation: false,
+            sitl: SitlOdometrySettings::default(),
+        }
+    }
+}
+
+/// `[estimator.sitl]`: the SIMULATION-ONLY odometry source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SitlOdometrySettings {
+    /// Where the fake autopilot's `--truth-udp` datagrams arrive (HOST:PORT).
+    pub truth_udp: String,
+    /// Constant heading error of the simulated odometry, degrees (within +-alpha to respect
+    /// the drift bound; beyond it to test the daemon's fault handling).
+    pub heading_error_deg: f64,
+    /// Scale error of the simulated odometry (0.02: 2 % long).
+    pub scale_error: f64,
+    /// A fix happens within this distance of the mapped path, metres.
+    pub reloc_radius_m: f64,
+    /// Noise of a fix (one sigma), metres.
+    pub fix_noise_m: f64,
+    /// Noise seed.
+    pub seed: u64,
+}
+
+impl Default for SitlOdometrySettings {
+    fn default() -> Self {
+        Self {
+            truth_udp: "127.0.0.1:14601".into(),
+            heading_error_deg: 8.0,
+            scale_error: 0.0,
+            reloc_radius_m: 2.0,
+            fix_noise_m: 0.3,
+            seed: 0,
         }
     }
 }
@@ -247,6 +288,18 @@ impl Config {
             l.heartbeat_hz.to_string(),
             "must be within 0.2-10 Hz",
         );
+        check(
+            l.link_timeout_s.is_finite() && (0.5..=60.0).contains(&l.link_timeout_s),
+            "link.link_timeout_s",
+            l.link_timeout_s.to_string(),
+            "must be within 0.5-60 s",
+        );
+        check(
+            l.telemetry_hz.is_finite() && (1.0..=100.0).contains(&l.telemetry_hz),
+            "link.telemetry_hz",
+            l.telemetry_hz.to_string(),
+            "must be within 1-100 Hz",
+        );
         let g = &self.gps_loss;
         check(
             (2..=6).contains(&g.min_fix_type),
@@ -324,6 +377,40 @@ impl Config {
             "\"sitl-odometry\"".into(),
             "is a simulation-only source: it needs estimator.simulation = true and must never fly",
         );
+        let s = &e.sitl;
+        check(
+            s.heading_error_deg.is_finite() && s.heading_error_deg.abs() < 90.0,
+            "estimator.sitl.heading_error_deg",
+            s.heading_error_deg.to_string(),
+            "must be within (-90, 90) degrees",
+        );
+        check(
+            s.scale_error.is_finite() && s.scale_error.abs() < 0.5,
+            "estimator.sitl.scale_error",
+            s.scale_error.to_string(),
+            "must be within (-0.5, 0.5)",
+        );
+        for (key, v) in [
+            ("estimator.sitl.reloc_radius_m", s.reloc_radius_m),
+            ("estimator.sitl.fix_noise_m", s.fix_noise_m),
+        ] {
+            check(
+                v.is_finite() && (0.0..=100.0).contains(&v),
+                key,
+                v.to_string(),
+                "must be within 0-100 m",
+            );
+        }
+        if e.source == EstimatorSource::SitlOdometry
+            && s.truth_udp.parse::<std::net::SocketAddr>().is_err()
+        {
+            check(
+                false,
+                "estimator.sitl.truth_udp",
+                format!("{:?}", s.truth_udp),
+                "must be HOST:PORT with a numeric address, e.g. 127.0.0.1:14601",
+            );
+        }
         errors
     }
 }

@@ -3,15 +3,22 @@
 //! MAVLink; tests drive it directly.
 //!
 //! Safety rules, in order:
-//! 1. Never take control unless armed, airborne and `homing.enabled`.
+//! 1. Never take control unless armed, airborne, `homing.enabled`, and ready (a map that is a
+//!    way home and a position source for the outage: taking control without them would make
+//!    things worse).
 //! 2. Yield at once to a mode change by the pilot or the ground station while homing, and do
 //!    not take control again in that flight (until disarmed).
 //! 3. The control mode (PX4 OFFBOARD, ArduPilot GUIDED) is requested only with the setpoint
 //!    stream already running (PX4 refuses OFFBOARD without one, and leaves it when it stops),
 //!    so hold setpoints stream whenever a takeover is possible.
 //! 4. A refused mode request is retried a few times, then Homeward gives up and says so.
-//! 5. For a short grace after the switch, HEARTBEATs showing the old mode are ignored (they
-//!    may still be in flight, as MAVSDK's offboard plugin observes).
+//! 5. Control counts as taken on the autopilot's COMMAND_ACK (ACCEPTED) or a HEARTBEAT in
+//!    the control mode, whichever comes first. For a short grace after that, HEARTBEATs
+//!    showing the old mode are ignored (they may still be in flight, as MAVSDK's offboard
+//!    plugin observes).
+//! 6. If the leg executor cannot go on (the drift bound was broken, the planner failed), the
+//!    vehicle is handed back with Land: without GPS and without a trusted estimate, landing
+//!    where it is beats flying on.
 
 use super::config::{AtHome, OnGpsRecovery};
 use std::fmt;
@@ -57,6 +64,10 @@ pub enum Event {
     },
     /// The leg executor reached home.
     ArrivedHome,
+    /// The leg executor cannot go on.
+    HomingFailed,
+    /// Whether homing is possible at all (a usable map and a position source).
+    Ready(bool),
     /// Time passes (steady rate).
     Tick,
 }
@@ -155,6 +166,8 @@ pub struct Fsm {
     gps_lost: bool,
     /// The hold stream is running.
     holding: bool,
+    /// A usable map and position source exist.
+    ready: bool,
 }
 
 impl Fsm {
@@ -168,6 +181,7 @@ impl Fsm {
             mode: None,
             gps_lost: false,
             holding: false,
+            ready: false,
         }
     }
 
@@ -177,7 +191,7 @@ impl Fsm {
     }
 
     fn may_take_over(&self) -> bool {
-        self.cfg.enabled && self.armed && self.airborne
+        self.cfg.enabled && self.ready && self.armed && self.airborne
     }
 
     fn set_phase(&mut self, p: Phase, out: &mut Vec<Command>, why: &str) {
@@ -248,11 +262,28 @@ impl Fsm {
                 }
             }
             Event::ModeAck { accepted } => {
-                if !accepted && let Phase::Requesting { .. } = self.phase {
-                    // Retried on the next tick after retry_s.
-                    out.push(Command::Say("Homeward: control mode refused".into()));
+                if let Phase::Requesting { .. } = self.phase {
+                    if accepted {
+                        out.push(Command::StartHoming);
+                        self.set_phase(
+                            Phase::Homing { since_s: now_s },
+                            &mut out,
+                            "control confirmed",
+                        );
+                    } else {
+                        // Retried on the next tick after retry_s.
+                        out.push(Command::Say("Homeward: control mode refused".into()));
+                    }
                 }
             }
+            Event::HomingFailed => {
+                if let Phase::Homing { .. } = self.phase {
+                    out.push(Command::StopHoming);
+                    out.push(Command::HandBack(HandBackMode::Land));
+                    self.set_phase(Phase::HandedBack, &mut out, "homing failed: landing");
+                }
+            }
+            Event::Ready(ready) => self.ready = ready,
             Event::ArrivedHome => {
                 if let Phase::Homing { .. } = self.phase {
                     out.push(Command::StopHoming);
@@ -318,6 +349,40 @@ mod tests {
 
     const OTHER: Mode = Mode::Other(3);
 
+    fn ready_fsm(cfg: FsmConfig) -> Fsm {
+        let mut f = Fsm::new(cfg);
+        f.step(Event::Ready(true), 0.0);
+        f
+    }
+
+    #[test]
+    fn no_takeover_without_a_way_home() {
+        let mut f = Fsm::new(FsmConfig::default());
+        let c = flying(&mut f, 0.0);
+        assert!(!has(&c, &Command::HoldSetpoints(true)));
+        let c = f.step(Event::GpsLost(true), 1.0);
+        assert!(!has(&c, &Command::RequestControl), "{c:?}");
+        // The map becomes usable: the takeover goes ahead.
+        let c = f.step(Event::Ready(true), 2.0);
+        assert!(has(&c, &Command::RequestControl), "{c:?}");
+    }
+
+    #[test]
+    fn an_accepted_ack_confirms_control_and_a_failure_lands() {
+        let mut f = ready_fsm(FsmConfig::default());
+        flying(&mut f, 0.0);
+        f.step(Event::GpsLost(true), 1.0);
+        let c = f.step(Event::ModeAck { accepted: true }, 1.05);
+        assert!(has(&c, &Command::StartHoming), "{c:?}");
+        assert!(matches!(f.phase(), Phase::Homing { .. }));
+        // A stale HEARTBEAT with the old mode inside the grace is ignored.
+        flying(&mut f, 1.5);
+        assert!(matches!(f.phase(), Phase::Homing { .. }));
+        let c = f.step(Event::HomingFailed, 3.0);
+        assert!(has(&c, &Command::HandBack(HandBackMode::Land)), "{c:?}");
+        assert_eq!(f.phase(), Phase::HandedBack);
+    }
+
     fn flying(f: &mut Fsm, t: f64) -> Vec<Command> {
         f.step(
             Event::Vehicle {
@@ -335,7 +400,7 @@ mod tests {
 
     #[test]
     fn no_takeover_on_the_ground_or_disarmed_or_disabled() {
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         f.step(
             Event::Vehicle {
                 armed: true,
@@ -347,7 +412,7 @@ mod tests {
         let c = f.step(Event::GpsLost(true), 0.1);
         assert!(!has(&c, &Command::RequestControl));
         assert_eq!(f.phase(), Phase::Monitoring);
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         f.step(
             Event::Vehicle {
                 armed: false,
@@ -360,7 +425,7 @@ mod tests {
             &f.step(Event::GpsLost(true), 0.1),
             &Command::RequestControl
         ));
-        let mut f = Fsm::new(FsmConfig {
+        let mut f = ready_fsm(FsmConfig {
             enabled: false,
             ..FsmConfig::default()
         });
@@ -373,7 +438,7 @@ mod tests {
 
     #[test]
     fn takeover_streams_first_requests_control_and_homes_on_confirmation() {
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         let c = flying(&mut f, 0.0);
         assert!(has(&c, &Command::HoldSetpoints(true)), "{c:?}");
         let c = f.step(Event::GpsLost(true), 10.0);
@@ -392,7 +457,7 @@ mod tests {
 
     #[test]
     fn a_refused_request_is_retried_then_given_up() {
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         flying(&mut f, 0.0);
         f.step(Event::GpsLost(true), 1.0);
         let mut requests = 1;
@@ -413,7 +478,7 @@ mod tests {
 
     #[test]
     fn a_pilot_mode_change_yields_and_is_never_overridden_in_that_flight() {
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         flying(&mut f, 0.0);
         f.step(Event::GpsLost(true), 1.0);
         f.step(
@@ -451,7 +516,7 @@ mod tests {
 
     #[test]
     fn at_home_and_on_gps_recovery() {
-        let mut f = Fsm::new(FsmConfig::default());
+        let mut f = ready_fsm(FsmConfig::default());
         flying(&mut f, 0.0);
         f.step(Event::GpsLost(true), 1.0);
         f.step(
@@ -464,7 +529,7 @@ mod tests {
         );
         let c = f.step(Event::ArrivedHome, 50.0);
         assert!(has(&c, &Command::HandBack(HandBackMode::Land)), "{c:?}");
-        let mut f = Fsm::new(FsmConfig {
+        let mut f = ready_fsm(FsmConfig {
             on_gps_recovery: OnGpsRecovery::Rtl,
             ..FsmConfig::default()
         });

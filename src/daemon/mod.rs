@@ -1,14 +1,25 @@
-//! The daemon's pure parts (no IO, no clock of their own): the configuration, the GPS-loss
-//! detector and the flight state machine. The MAVLink link and the leg executor that wire
-//! them to an autopilot come next (issue 4).
+//! The daemon, `homeward run`: pure parts (configuration, detector, state machine, executor,
+//! map, message builders) and the IO that wires them to an autopilot.
 //!
 //! # Layout
 //! * [`config`]: `config/homeward.toml`, parsed and validated.
 //! * [`detector`]: GPS-loss detection from GPS_RAW_INT.
-//! * [`fsm`]: when to take control, keep it, and give it back.
-//! * [`link`]: `homeward run`: the MAVLink link and the monitor (no commands to the vehicle yet).
+//! * [`fsm`]: when to take control, keep it, and give it back (pure step function).
+//! * [`vehicle`]: the vehicle's state folded from its messages (pure).
+//! * [`map`]: the keyframe map's geometry, persisted crash-safely.
+//! * [`estimator`]: the position-source interface for outages, and the SITL-only source.
+//! * [`executor`]: planner legs to velocity setpoints (pure).
+//! * [`mav`]: the messages sent, per flavour (pure builders).
+//! * [`link`]: the MAVLink connection, its reader task, reconnecting.
+//! * [`run`]: the event loop that ties them together.
 
 pub mod config;
 pub mod detector;
+pub mod estimator;
+pub mod executor;
 pub mod fsm;
 pub mod link;
+pub mod map;
+pub mod mav;
+pub mod run;
+pub mod vehicle;

@@ -1,0 +1,488 @@
+//! Leg execution: turns the planner's legs into velocity setpoints, from the position
+//! estimate. Pure (no IO, no clock): the control loop calls it at the setpoint rate.
+//!
+//! * A **follow** leg is flown localized along its waypoints (the camera sees mapped ground
+//!   all along); at its end the planner is asked again, from that map position (or, for a
+//!   committed launch, the planned shortcut starts at once).
+//! * A **shortcut** is flown along its direction *in the estimate's frame*: that is what the
+//!   drift bound is about (the true track is within alpha of it). It ends at the first
+//!   relocalization once the vehicle has left its start ([`ExecutorConfig::leave_m`]); the
+//!   fix is snapped onto the mapped path and the planner asked again from there.
+//! * A shortcut longer than the map's far bound without a fix means the guarantee failed
+//!   (the estimator broke its drift bound): a [`Progress::Fault`], and the daemon hands back.
+//! * With GPS back mid-homing (`on_gps_recovery = "finish"`), the vehicle is localized
+//!   everywhere and flies straight home.
+//!
+//! Frame: home ENU, metres; the setpoint's vertical part is "up".
+
+use super::estimator::nearest_on_map;
+use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy, UnitDir};
+
+/// Tunables.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExecutorConfig {
+    /// Horizontal speed, m/s.
+    pub speed_m_s: f64,
+    /// Homing height above home, metres.
+    pub altitude_m: f64,
+    /// Planner strategy.
+    pub strategy: Strategy,
+    /// Drift bound.
+    pub drift: DriftBound,
+    /// A follow waypoint (not the last) counts as passed within this, metres.
+    pub waypoint_accept_m: f64,
+    /// Home (the last waypoint) counts as reached within this, metres.
+    pub arrive_m: f64,
+    /// A shortcut ends at a fix only after this much flown on it, metres.
+    pub leave_m: f64,
+    /// Climb/descent gain, 1/s, and limit, m/s.
+    pub alt_gain_1_s: f64,
+    /// Vertical speed limit, m/s.
+    pub max_vz_m_s: f64,
+}
+
+/// A setpoint: horizontal velocity (ENU) and vertical speed (up), m/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setpoint {
+    /// East, north, m/s.
+    pub vel_m_s: EnuM,
+    /// Up, m/s.
+    pub up_m_s: f64,
+}
+
+/// The leg being flown.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActiveLeg {
+    /// Along mapped waypoints; `then` is a committed shortcut from the end.
+    Follow {
+        /// Remaining waypoints.
+        waypoints: Vec<EnuM>,
+        /// Next waypoint index.
+        next: usize,
+        /// End position on the map.
+        end: PathPos,
+        /// Committed shortcut after it.
+        then: Option<UnitDir>,
+    },
+    /// A direction through unmapped area.
+    Shortcut {
+        /// Direction in the estimate's frame.
+        direction: UnitDir,
+        /// Flown on this leg, metres.
+        flown_m: f64,
+        /// Fault beyond this, metres.
+        max_m: f64,
+    },
+    /// GPS is back: straight home.
+    Direct,
+    /// At home: hold there.
+    Home,
+}
+
+impl ActiveLeg {
+    /// Short name for reports.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ActiveLeg::Follow { .. } => "follow",
+            ActiveLeg::Shortcut { .. } => "shortcut",
+            ActiveLeg::Direct => "direct (GPS)",
+            ActiveLeg::Home => "home",
+        }
+    }
+}
+
+/// What happened in a step, for the operator and the flight record.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Progress {
+    /// A new leg started (`case`: the planner's case name, or why).
+    Leg {
+        /// The leg kind.
+        kind: &'static str,
+        /// The planner's case (or "committed", "gps").
+        case: &'static str,
+        /// Shortcut direction, if any.
+        direction: Option<UnitDir>,
+        /// Where it was planned from.
+        from: EnuM,
+    },
+    /// Home reached.
+    Arrived,
+    /// The leg cannot go on (the message says why); the daemon must hand back.
+    Fault(String),
+}
+
+/// The executor.
+#[derive(Debug, Clone)]
+pub struct Executor {
+    cfg: ExecutorConfig,
+    map: MappedPath,
+    leg: ActiveLeg,
+    last_pos: Option<EnuM>,
+    /// Distance flown while homing (by the estimate), metres.
+    pub flown_m: f64,
+    /// Plans asked for.
+    pub plans: usize,
+}
+
+impl Executor {
+    /// Plans the first leg from the GPS-loss point `at` (joined to the map's last point, as
+    /// the paper's model has it). `points`: home first.
+    pub fn start(
+        cfg: ExecutorConfig,
+        points: Vec<EnuM>,
+        at: EnuM,
+    ) -> Result<(Self, Vec<Progress>), PlanError> {
+        let (map, pos) = MappedPath::with_gps_loss_point(points, at)?;
+        let mut ex = Self {
+            cfg,
+            map,
+            leg: ActiveLeg::Home,
+            last_pos: Some(at),
+            flown_m: 0.0,
+            plans: 0,
+        };
+        let mut out = Vec::new();
+        ex.plan(&pos, at, &mut out)?;
+        Ok((ex, out))
+    }
+
+    /// The map in use (with the GPS-loss point).
+    pub fn map(&self) -> &MappedPath {
+        &self.map
+    }
+
+    /// The leg being flown.
+    pub fn leg(&self) -> &ActiveLeg {
+        &self.leg
+    }
+
+    fn plan(
+        &mut self,
+        pos: &PathPos,
+        from: EnuM,
+        out: &mut Vec<Progress>,
+    ) -> Result<(), PlanError> {
+        self.plans += 1;
+        let step = self.cfg.strategy.step(&self.map, pos, self.cfg.drift)?;
+        let case = step.case.name();
+        match step.leg {
+            Leg::Arrived => {
+                self.leg = ActiveLeg::Home;
+                out.push(Progress::Arrived);
+            }
+            Leg::Follow { waypoints, end } => {
+                self.leg = ActiveLeg::Follow {
+                    waypoints,
+                    next: 0,
+                    end,
+                    then: step.then,
+                };
+                out.push(Progress::Leg {
+                    kind: "follow",
+                    case,
+                    direction: None,
+                    from,
+                });
+            }
+            Leg::Shortcut { direction } => {
+                self.start_shortcut(direction, from, case, out);
+            }
+        }
+        Ok(())
+    }
+
+    fn start_shortcut(
+        &mut self,
+        direction: UnitDir,
+        from: EnuM,
+        case: &'static str,
+        out: &mut Vec<Progress>,
+    ) {
+        // The crossing is certain within the map's far bound from the start; beyond it with a
+        // margin, something broke the drift bound.
+        let max_m = 1.2 * self.map.far_m(from) + 20.0;
+        self.leg = ActiveLeg::Shortcut {
+            direction,
+            flown_m: 0.0,
+            max_m,
+        };
+        out.push(Progress::Leg {
+            kind: "shortcut",
+            case,
+            direction: Some(direction),
+            from,
+        });
+    }
+
+    /// A relocalization at `fix`: ends a shortcut that has left its start (and plans the
+    /// next leg from the fix, snapped onto the map). Otherwise nothing to do.
+    pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
+        let mut out = Vec::new();
+        if let ActiveLeg::Shortcut { flown_m, .. } = self.leg
+            && flown_m >= self.cfg.leave_m
+        {
+            let (seg, q, _) = nearest_on_map(&self.map, fix);
+            match self.map.locate_on_edge(seg, q) {
+                Ok(pos) => {
+                    if let Err(e) = self.plan(&pos, q, &mut out) {
+                        out.push(Progress::Fault(format!("planner: {e}")));
+                    }
+                }
+                Err(e) => out.push(Progress::Fault(format!("snapping the fix: {e}"))),
+            }
+        }
+        out
+    }
+
+    /// GPS is back and homing goes on: straight home from here.
+    pub fn gps_back(&mut self) -> Vec<Progress> {
+        if self.leg == ActiveLeg::Home {
+            return Vec::new();
+        }
+        self.leg = ActiveLeg::Direct;
+        vec![Progress::Leg {
+            kind: "direct (GPS)",
+            case: "gps",
+            direction: None,
+            from: self.last_pos.unwrap_or(EnuM::new(0.0, 0.0)),
+        }]
+    }
+
+    fn vertical(&self, alt_up_m: f64) -> f64 {
+        (self.cfg.alt_gain_1_s * (self.cfg.altitude_m - alt_up_m))
+            .clamp(-self.cfg.max_vz_m_s, self.cfg.max_vz_m_s)
+    }
+
+    fn towards(&self, pos: EnuM, target: EnuM, slow_down: bool) -> EnuM {
+        let d = target - pos;
+        let dist = d.norm();
+        if dist < 1e-6 {
+            return EnuM::new(0.0, 0.0);
+        }
+        let speed = if slow_down {
+            self.cfg.speed_m_s.min(0.6 * dist)
+        } else {
+            self.cfg.speed_m_s
+        };
+        d * (speed / dist)
+    }
+
+    /// The setpoint for the estimate `pos` (and the height `alt_up_m` above home), with what
+    /// happened on the way.
+    pub fn step(&mut self, pos: EnuM, alt_up_m: f64) -> (Setpoint, Vec<Progress>) {
+        let mut out = Vec::new();
+        if let Some(last) = self.last_pos {
+            let d = pos.dist(last);
+            self.flown_m += d;
+            if let ActiveLeg::Shortcut { flown_m, .. } = &mut self.leg {
+                *flown_m += d;
+            }
+        }
+        self.last_pos = Some(pos);
+        let home = self.map.goal();
+        // Waypoints passed, end of a follow leg: next leg.
+        if let ActiveLeg::Follow {
+            waypoints,
+            next,
+            end,
+            then,
+        } = &mut self.leg
+        {
+            while *next + 1 < waypoints.len()
+                && pos.dist(waypoints[*next]) <= self.cfg.waypoint_accept_m
+            {
+                *next += 1;
+            }
+            let done = match waypoints.last() {
+                None => true,
+                Some(&w) => {
+                    let accept = if w == home {
+                        self.cfg.arrive_m
+                    } else {
+                        self.cfg.waypoint_accept_m
+                    };
+                    *next + 1 == waypoints.len() && pos.dist(w) <= accept
+                }
+            };
+            if done {
+                let (end, then) = (*end, *then);
+                match then {
+                    Some(dir) => self.start_shortcut(dir, end.pos, "committed", &mut out),
+                    None => {
+                        if let Err(e) = self.plan(&end, end.pos, &mut out) {
+                            out.push(Progress::Fault(format!("planner: {e}")));
+                        }
+                    }
+                }
+            }
+        }
+        if let ActiveLeg::Shortcut { flown_m, max_m, .. } = self.leg
+            && flown_m > max_m
+        {
+            out.push(Progress::Fault(format!(
+                "shortcut flown {flown_m:.0} m without crossing the mapped path (bound {max_m:.0} m): the drift bound was broken"
+            )));
+            self.leg = ActiveLeg::Home;
+        }
+        if self.leg == ActiveLeg::Direct && pos.dist(home) <= self.cfg.arrive_m {
+            self.leg = ActiveLeg::Home;
+            out.push(Progress::Arrived);
+        }
+        let vel = match &self.leg {
+            ActiveLeg::Follow {
+                waypoints, next, ..
+            } => match waypoints.get(*next) {
+                Some(&target) => self.towards(pos, target, *next + 1 == waypoints.len()),
+                None => EnuM::new(0.0, 0.0),
+            },
+            ActiveLeg::Shortcut { direction, .. } => direction.scaled(self.cfg.speed_m_s),
+            ActiveLeg::Direct | ActiveLeg::Home => self.towards(pos, home, true),
+        };
+        (
+            Setpoint {
+                vel_m_s: vel,
+                up_m_s: self.vertical(alt_up_m),
+            },
+            out,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> ExecutorConfig {
+        ExecutorConfig {
+            speed_m_s: 5.0,
+            altitude_m: 30.0,
+            strategy: Strategy::Paper,
+            drift: DriftBound::from_deg(10.0).unwrap(),
+            waypoint_accept_m: 2.0,
+            arrive_m: 1.0,
+            leave_m: 5.0,
+            alt_gain_1_s: 0.5,
+            max_vz_m_s: 1.5,
+        }
+    }
+
+    /// Flies the executor with a perfect estimate and a constant heading error `err_rad`
+    /// on shortcuts (the true track turned from the commanded one); a fix when the true
+    /// track crosses the map. Returns the legs and the final position.
+    fn fly(points: Vec<EnuM>, at: EnuM, err_rad: f64) -> (Vec<Progress>, EnuM, Executor) {
+        let (mut ex, mut log) = Executor::start(cfg(), points.clone(), at).unwrap();
+        let mut truth = at;
+        let mut est = at;
+        let dt = 0.05;
+        for _ in 0..20_000 {
+            let (sp, p) = ex.step(est, 30.0);
+            log.extend(p.clone());
+            if log
+                .iter()
+                .any(|p| matches!(p, Progress::Arrived | Progress::Fault(_)))
+            {
+                break;
+            }
+            let shortcut = matches!(ex.leg(), ActiveLeg::Shortcut { .. });
+            let v = if shortcut {
+                let (s, c) = (-err_rad).sin_cos();
+                EnuM::new(
+                    c * sp.vel_m_s.x - s * sp.vel_m_s.y,
+                    s * sp.vel_m_s.x + c * sp.vel_m_s.y,
+                )
+            } else {
+                sp.vel_m_s
+            };
+            let next = truth + v * dt;
+            est = est + sp.vel_m_s * dt;
+            if shortcut {
+                // A fix when the true step crosses a mapped segment.
+                let crosses = ex.map().points().windows(2).any(|w| {
+                    let o = crate::planner::geom::orient;
+                    o(w[0], w[1], truth) * o(w[0], w[1], next) < 0.0
+                        && o(truth, next, w[0]) * o(truth, next, w[1]) < 0.0
+                });
+                truth = next;
+                if crosses {
+                    est = truth;
+                    log.extend(ex.on_fix(truth));
+                }
+            } else {
+                truth = next;
+                est = truth;
+            }
+        }
+        (log, truth, ex)
+    }
+
+    #[test]
+    fn follow_legs_reach_home() {
+        // A straight map: the planner follows it home (direct case) or shortcuts along it.
+        let pts = vec![EnuM::new(0.0, 0.0), EnuM::new(0.0, 50.0)];
+        let (log, truth, _) = fly(pts, EnuM::new(0.0, 60.0), 0.0);
+        assert!(log.contains(&Progress::Arrived), "{log:?}");
+        assert!(truth.norm() <= 1.0, "{truth:?}");
+    }
+
+    #[test]
+    fn shortcuts_at_the_drift_extremes_come_home() {
+        // An L: north 100 m, then west 100 m; GPS lost at the end.
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        for err_deg in [-10.0f64, -5.0, 0.0, 5.0, 10.0] {
+            let (log, truth, ex) = fly(pts.clone(), EnuM::new(-100.0, 100.0), err_deg.to_radians());
+            assert!(log.contains(&Progress::Arrived), "{err_deg}: {log:?}");
+            assert!(truth.norm() <= 1.0, "{err_deg}: {truth:?}");
+            assert!(
+                log.iter().any(|p| matches!(
+                    p,
+                    Progress::Leg {
+                        kind: "shortcut",
+                        ..
+                    }
+                )),
+                "{err_deg}: {log:?}"
+            );
+            // Shorter than retracing (200 m).
+            assert!(ex.flown_m < 195.0, "{err_deg}: flown {}", ex.flown_m);
+        }
+    }
+
+    #[test]
+    fn a_shortcut_without_crossing_is_a_fault_not_a_fly_away() {
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        // 60 degrees of heading error: far beyond alpha, so the crossing can be missed.
+        let (log, _, _) = fly(pts, EnuM::new(-100.0, 100.0), 60f64.to_radians());
+        assert!(
+            log.iter()
+                .any(|p| matches!(p, Progress::Fault(m) if m.contains("drift bound"))),
+            "{log:?}"
+        );
+    }
+
+    #[test]
+    fn gps_back_flies_straight_home_and_height_is_held() {
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(-100.0, 100.0)).unwrap();
+        let p = ex.gps_back();
+        assert!(matches!(p[0], Progress::Leg { case: "gps", .. }));
+        let (sp, _) = ex.step(EnuM::new(-100.0, 100.0), 20.0);
+        let dir = sp.vel_m_s * (1.0 / sp.vel_m_s.norm());
+        assert!((dir.x - (-dir.y)).abs() < 1e-9 && dir.x > 0.0, "{sp:?}");
+        assert!((sp.vel_m_s.norm() - 5.0).abs() < 1e-9);
+        assert!((sp.up_m_s - 1.5).abs() < 1e-12, "climbs to 30 m: {sp:?}");
+        let (_, p) = ex.step(EnuM::new(0.5, 0.0), 30.0);
+        assert_eq!(p, vec![Progress::Arrived]);
+    }
+}

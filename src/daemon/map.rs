@@ -1,0 +1,370 @@
+//! The keyframe map, geometric part: where the vehicle was while GPS was good, in the local
+//! ENU frame anchored at home, kept on disk so a restart mid-flight keeps it.
+//!
+//! # Storage
+//! `STATE_DIR/map.jsonl`: a header line (`{"homeward_map":1,"home":{...}}`), then one line
+//! per keyframe, appended and `fdatasync`ed as it is made (at 5 m spacing and 10 m/s, two
+//! small writes a second). A crash can only cut the last line short; the reader skips a line
+//! it cannot parse (and says so), and the writer starts a fresh line after a cut one. A map
+//! whose home differs from the autopilot's by more than [`SAME_HOME_M`] is archived
+//! (`map-<unix seconds>.jsonl`) rather than reused, and so is the map of a finished flight
+//! when the vehicle arms again.
+//!
+//! # Memory
+//! A keyframe is about 100 bytes here (the vision part adds its descriptors elsewhere): at
+//! 5 m spacing, 20 KiB per km. No culling is needed for the geometry.
+
+use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
+use crate::planner::EnuM;
+use serde::{Deserialize, Serialize};
+use std::fs::{File, OpenOptions};
+use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+/// A stored map is reused only if its home is within this of the autopilot's, metres.
+pub const SAME_HOME_M: f64 = 2.0;
+
+/// One keyframe: a pose while GPS was good.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Keyframe {
+    /// Unix time, seconds.
+    pub wall_s: f64,
+    /// WGS84 position (altitude AMSL).
+    pub position: LatLonDeg,
+    /// The same in the home frame.
+    pub enu: Enu3M,
+    /// Attitude (yaw 0 = north, clockwise), radians.
+    pub roll_rad: f64,
+    /// Pitch, radians.
+    pub pitch_rad: f64,
+    /// Yaw, radians.
+    pub yaw_rad: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    homeward_map: u32,
+    home: LatLonDeg,
+    created_wall_s: f64,
+}
+
+/// What opening the store found.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct OpenReport {
+    /// Keyframes loaded from disk.
+    pub loaded: usize,
+    /// Lines skipped as unreadable (a crash cuts the last one short).
+    pub skipped_lines: usize,
+    /// A previous map was archived here (different home, or a new flight).
+    pub archived: Option<PathBuf>,
+}
+
+/// The keyframe map and its file.
+#[derive(Debug)]
+pub struct KeyframeMap {
+    frame: LocalFrame,
+    spacing_m: f64,
+    keyframes: Vec<Keyframe>,
+    dir: PathBuf,
+    file: File,
+}
+
+fn map_path(dir: &Path) -> PathBuf {
+    dir.join("map.jsonl")
+}
+
+fn archive(dir: &Path, wall_s: f64) -> io::Result<PathBuf> {
+    let mut to = dir.join(format!("map-{}.jsonl", wall_s as u64));
+    let mut n = 1;
+    while to.exists() {
+        to = dir.join(format!("map-{}-{n}.jsonl", wall_s as u64));
+        n += 1;
+    }
+    std::fs::rename(map_path(dir), &to)?;
+    Ok(to)
+}
+
+fn sync_dir(dir: &Path) {
+    // Makes a created or renamed file's directory entry durable; not all filesystems allow it.
+    if let Ok(d) = File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
+impl KeyframeMap {
+    /// Opens the map of `dir` for `home`: loads it if it belongs to the same home, else
+    /// archives it and starts an empty one. Creates `dir` if missing.
+    pub fn open(
+        dir: &Path,
+        home: LatLonDeg,
+        spacing_m: f64,
+        wall_s: f64,
+    ) -> io::Result<(Self, OpenReport)> {
+        std::fs::create_dir_all(dir)?;
+        let frame = LocalFrame::new(home);
+        let path = map_path(dir);
+        let mut report = OpenReport::default();
+        let mut keyframes = Vec::new();
+        if path.exists() {
+            match Self::read(&path) {
+                Ok((h, kfs, skipped)) if frame.horizontal_dist_m(&h.home, &home) <= SAME_HOME_M => {
+                    keyframes = kfs;
+                    report.loaded = keyframes.len();
+                    report.skipped_lines = skipped;
+                }
+                _ => report.archived = Some(archive(dir, wall_s)?),
+            }
+        }
+        let fresh = keyframes.is_empty() && report.loaded == 0;
+        let mut file = OpenOptions::new()
+            .create(true)
+            .read(true)
+            .append(true)
+            .open(&path)?;
+        if fresh && file.metadata()?.len() == 0 {
+            let header = Header {
+                homeward_map: 1,
+                home,
+                created_wall_s: wall_s,
+            };
+            writeln!(file, "{}", serde_json::to_string(&header)?)?;
+            file.sync_data()?;
+            sync_dir(dir);
+        } else {
+            // A crash may have cut the last line: start on a fresh one.
+            let len = file.metadata()?.len();
+            if len > 0 {
+                let mut last = [0u8; 1];
+                file.seek(SeekFrom::Start(len - 1))?;
+                file.read_exact(&mut last)?;
+                if last[0] != b'\n' {
+                    file.write_all(b"\n")?;
+                    file.sync_data()?;
+                }
+            }
+        }
+        Ok((
+            Self {
+                frame,
+                spacing_m,
+                keyframes,
+                dir: dir.to_path_buf(),
+                file,
+            },
+            report,
+        ))
+    }
+
+    /// Reads a map file: header, keyframes, lines skipped.
+    fn read(path: &Path) -> io::Result<(Header, Vec<Keyframe>, usize)> {
+        let mut lines = BufReader::new(File::open(path)?).lines();
+        let header: Header = match lines.next() {
+            Some(Ok(l)) => serde_json::from_str(&l)
+                .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("header: {e}")))?,
+            _ => return Err(io::Error::new(io::ErrorKind::InvalidData, "no header")),
+        };
+        let mut kfs = Vec::new();
+        let mut skipped = 0;
+        for line in lines {
+            match line.map(|l| serde_json::from_str::<Keyframe>(&l)) {
+                Ok(Ok(k)) if k.position.is_valid() => kfs.push(k),
+                _ => skipped += 1,
+            }
+        }
+        Ok((header, kfs, skipped))
+    }
+
+    /// Starts the map of a new flight: archives the current one (if it has keyframes).
+    pub fn new_flight(&mut self, home: LatLonDeg, wall_s: f64) -> io::Result<OpenReport> {
+        let had = !self.keyframes.is_empty();
+        let moved = self.frame.horizontal_dist_m(&self.frame.origin(), &home) > SAME_HOME_M;
+        if !had && !moved {
+            return Ok(OpenReport::default());
+        }
+        let dir = self.dir.clone();
+        let archived = archive(&dir, wall_s)?;
+        let (fresh, mut report) = Self::open(&dir, home, self.spacing_m, wall_s)?;
+        *self = fresh;
+        report.archived = Some(archived);
+        Ok(report)
+    }
+
+    /// Offers a pose: it becomes a keyframe if it is at least the spacing (horizontally) from
+    /// the last one. Returns the keyframe made. The write is durable when this returns.
+    pub fn offer(
+        &mut self,
+        position: LatLonDeg,
+        attitude_rad: [f64; 3],
+        wall_s: f64,
+    ) -> io::Result<Option<Keyframe>> {
+        if !position.is_valid() {
+            return Ok(None);
+        }
+        let enu = self.frame.to_enu(&position);
+        if let Some(last) = self.keyframes.last()
+            && last.enu.horizontal().dist(enu.horizontal()) < self.spacing_m - 1e-3
+        {
+            return Ok(None);
+        }
+        let k = Keyframe {
+            wall_s,
+            position,
+            enu,
+            roll_rad: attitude_rad[0],
+            pitch_rad: attitude_rad[1],
+            yaw_rad: attitude_rad[2],
+        };
+        writeln!(self.file, "{}", serde_json::to_string(&k)?)?;
+        self.file.sync_data()?;
+        self.keyframes.push(k);
+        Ok(Some(k))
+    }
+
+    /// The keyframes, in flight order.
+    pub fn keyframes(&self) -> &[Keyframe] {
+        &self.keyframes
+    }
+
+    /// The home frame.
+    pub fn frame(&self) -> &LocalFrame {
+        &self.frame
+    }
+
+    /// The mapped path for the planner: home first, then the keyframes (horizontal, repeated
+    /// points dropped). `None` if the map cannot be trusted as a way home: no keyframe, or the
+    /// first keyframe farther than `max(2 x spacing, 10 m)` from home (the daemon started
+    /// mid-flight without the earlier map, so the piece from home is not mapped).
+    pub fn planner_points(&self) -> Option<Vec<EnuM>> {
+        let first = self.keyframes.first()?;
+        if first.enu.horizontal().norm() > (2.0 * self.spacing_m).max(10.0) {
+            return None;
+        }
+        let mut pts = vec![EnuM::new(0.0, 0.0)];
+        for k in &self.keyframes {
+            let p = k.enu.horizontal();
+            if pts.last().is_none_or(|q| q.dist(p) > 1e-3) {
+                pts.push(p);
+            }
+        }
+        Some(pts)
+    }
+
+    /// Why [`Self::planner_points`] is `None`, for the operator.
+    pub fn unusable_reason(&self) -> Option<String> {
+        match self.keyframes.first() {
+            None => Some("map empty (no keyframe with good GPS yet)".into()),
+            Some(k) if self.planner_points().is_none() => Some(format!(
+                "map starts {:.0} m from home (started mid-flight without the earlier map)",
+                k.enu.horizontal().norm()
+            )),
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HOME: LatLonDeg = LatLonDeg {
+        lat_deg: 47.397742,
+        lon_deg: 8.545594,
+        alt_m: 488.0,
+    };
+
+    fn north_of_home(m: f64) -> LatLonDeg {
+        LocalFrame::new(HOME).to_geodetic(&Enu3M {
+            east_m: 0.0,
+            north_m: m,
+            up_m: 30.0,
+        })
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("homeward-map-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn spacing_and_reload_after_a_restart() {
+        let dir = tmp("reload");
+        let (mut m, r) = KeyframeMap::open(&dir, HOME, 5.0, 100.0).unwrap();
+        assert_eq!(r, OpenReport::default());
+        for i in 0..=40 {
+            m.offer(north_of_home(f64::from(i)), [0.0; 3], 100.0 + f64::from(i))
+                .unwrap();
+        }
+        // 0, 5, 10, ..., 40 m.
+        assert_eq!(m.keyframes().len(), 9);
+        let pts = m.planner_points().unwrap();
+        assert_eq!(
+            pts.len(),
+            9,
+            "home and the first keyframe coincide: {pts:?}"
+        );
+        drop(m);
+        let (m2, r2) = KeyframeMap::open(&dir, HOME, 5.0, 200.0).unwrap();
+        assert_eq!(r2.loaded, 9);
+        assert_eq!(r2.skipped_lines, 0);
+        assert!((m2.keyframes()[8].enu.north_m - 40.0).abs() < 0.01);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_line_cut_by_a_crash_is_skipped_and_appending_goes_on() {
+        let dir = tmp("cut");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        for i in 0..3 {
+            m.offer(north_of_home(10.0 * f64::from(i)), [0.0; 3], 0.0)
+                .unwrap();
+        }
+        drop(m);
+        // Simulate a crash in the middle of writing a line.
+        let mut f = OpenOptions::new()
+            .append(true)
+            .open(map_path(&dir))
+            .unwrap();
+        f.write_all(b"{\"wall_s\":1.0,\"posit").unwrap();
+        drop(f);
+        let (mut m, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        assert_eq!((r.loaded, r.skipped_lines), (3, 1));
+        m.offer(north_of_home(30.0), [0.0; 3], 0.0).unwrap();
+        drop(m);
+        let (m, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        assert_eq!((r.loaded, r.skipped_lines), (4, 1));
+        assert!((m.keyframes()[3].enu.north_m - 30.0).abs() < 0.01);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn another_home_or_a_new_flight_archives_the_map() {
+        let dir = tmp("archive");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 1000.0).unwrap();
+        m.offer(north_of_home(0.0), [0.0; 3], 0.0).unwrap();
+        drop(m);
+        let elsewhere = north_of_home(50.0);
+        let (m, r) = KeyframeMap::open(&dir, elsewhere, 5.0, 2000.0).unwrap();
+        assert_eq!(r.loaded, 0);
+        assert!(r.archived.as_ref().is_some_and(|p| p.exists()));
+        assert!(m.keyframes().is_empty());
+        let (mut m, _) = KeyframeMap::open(&dir, elsewhere, 5.0, 2000.0).unwrap();
+        m.offer(elsewhere, [0.0; 3], 0.0).unwrap();
+        let r = m.new_flight(elsewhere, 3000.0).unwrap();
+        assert!(r.archived.is_some());
+        assert!(m.keyframes().is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_map_that_does_not_start_at_home_is_not_a_way_home() {
+        let dir = tmp("midflight");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        assert!(m.unusable_reason().unwrap().contains("empty"));
+        m.offer(north_of_home(200.0), [0.0; 3], 0.0).unwrap();
+        assert!(m.planner_points().is_none());
+        assert!(m.unusable_reason().unwrap().contains("200 m from home"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

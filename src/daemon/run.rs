@@ -1,0 +1,1054 @@
+//! `homeward run`: the daemon. One task owns the state; it merges every input (MAVLink
+//! messages from the link's reader, the control tick, a slow housekeeping tick, the
+//! heartbeat, signals) into one `select!` and reacts in plain methods.
+//!
+//! What it does, in order of a flight:
+//! 1. Links to the autopilot, sends HEARTBEAT as an onboard controller, requests the streams
+//!    it needs, learns the flavour, tracks armed / airborne / mode / home.
+//! 2. While GPS is good and the vehicle flies: keyframes of the geometric map, on disk.
+//! 3. GPS lost (the detector): the outage starts; the position source takes over from the
+//!    last good position; its estimate is fed to the autopilot (VISION_POSITION_ESTIMATE; on
+//!    ArduPilot also MAV_CMD_SET_EKF_SOURCE_SET 2, and the feed runs from boot because
+//!    ArduPilot's VisOdom pre-arm check wants it).
+//! 4. The flight state machine ([`Fsm`]) decides about control; the leg executor
+//!    ([`Executor`]) flies the planner's legs as velocity setpoints.
+//!
+//! Every event is a JSON line on stdout and in `STATE_DIR/events.jsonl` (the flight record).
+
+use super::config::{Config, EstimatorSource, OnGpsRecovery};
+use super::detector::{Detector, GpsHealth, GpsSample};
+use super::estimator::{Estimate, Output, PositionSource, SitlOdometryConfig, SitlOdometryUdp};
+use super::executor::{Executor, ExecutorConfig, Progress, Setpoint};
+use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
+use super::link::{Incoming, Link};
+use super::map::KeyframeMap;
+use super::mav::{self, ARDUPILOT_PARAMS, Target, Wanted};
+use super::vehicle::{Flavour, NedM, VehicleState};
+use crate::geo::LatLonDeg;
+use crate::planner::{DriftBound, EnuM, Strategy};
+use anyhow::{Context, Result};
+use mavlink::MavHeader;
+use mavlink::dialects::ardupilotmega::{GpsFixType, MavCmd, MavMessage, MavResult, MavSeverity};
+use serde_json::{Value, json};
+use std::fs::File;
+use std::io::Write;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Messages requested from the autopilot: (id, rate or `None` for the telemetry rate, name).
+const STREAMS: [(u32, Option<f32>, &str); 6] = [
+    (24, Some(5.0), "GPS_RAW_INT"),
+    (33, None, "GLOBAL_POSITION_INT"),
+    (32, None, "LOCAL_POSITION_NED"),
+    (30, None, "ATTITUDE"),
+    (245, Some(2.0), "EXTENDED_SYS_STATE"),
+    (242, Some(0.5), "HOME_POSITION"),
+];
+
+fn wall_s() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn health_name(h: &GpsHealth) -> &'static str {
+    match h {
+        GpsHealth::Healthy => "healthy",
+        GpsHealth::Suspect { .. } => "suspect",
+        GpsHealth::Lost { .. } => "lost",
+        GpsHealth::Recovering { .. } => "recovering",
+    }
+}
+
+/// The outage in progress.
+#[derive(Debug, Clone, Copy)]
+struct Outage {
+    /// Daemon time the GPS was declared lost.
+    lost_s: f64,
+}
+
+/// ArduPilot's EKF source set, as the daemon wants it and as acknowledged.
+#[derive(Debug, Clone, Copy)]
+struct SourceSet {
+    wanted: u8,
+    acked: bool,
+    sent_s: f64,
+    attempts: u32,
+}
+
+/// The start-up parameter check (ArduPilot).
+#[derive(Debug, Default)]
+struct ParamCheck {
+    asked_s: Option<f64>,
+    answered: Vec<String>,
+    reported: bool,
+}
+
+/// Figures of a homing, for the summary.
+#[derive(Debug, Default, Clone, Copy)]
+struct HomingStats {
+    lost_s: Option<f64>,
+    control_s: Option<f64>,
+    legs: usize,
+    fixes: usize,
+}
+
+struct Daemon {
+    cfg: Config,
+    link: Link,
+    target: Target,
+    started: Instant,
+    vehicle: VehicleState,
+    detector: Detector,
+    health: GpsHealth,
+    fsm: Fsm,
+    phase: Phase,
+    map: Option<KeyframeMap>,
+    /// Armed state at the previous HEARTBEAT (`None` before the first).
+    was_armed: Option<bool>,
+    source: Option<Box<dyn PositionSource>>,
+    outage: Option<Outage>,
+    estimate: Option<Estimate>,
+    /// Last position while GPS was healthy (home frame) and when.
+    last_good: Option<(EnuM, f64)>,
+    executor: Option<Executor>,
+    hold: bool,
+    /// The autopilot's local NED minus our home-frame NED (EKF origin vs home), metres.
+    ned_offset: Option<(f64, f64)>,
+    source_set: Option<SourceSet>,
+    params: ParamCheck,
+    streams_requested_s: Option<f64>,
+    last_gps_s: Option<f64>,
+    last_heard_s: Option<f64>,
+    link_up: bool,
+    last_reconnect_s: f64,
+    ready: bool,
+    control_requested: bool,
+    stats: HomingStats,
+    last_progress_s: f64,
+    last_watchdog_s: f64,
+    records: Option<File>,
+    /// Events for the state machine posted while handling another.
+    fsm_queue: Vec<Event>,
+}
+
+/// Runs the daemon until SIGTERM or Ctrl-C.
+pub async fn run(cfg: Config) -> Result<()> {
+    let header = MavHeader {
+        system_id: u32::from(cfg.link.source_system),
+        component_id: cfg.link.source_component,
+        sequence: 0,
+    };
+    let link = loop {
+        match Link::connect(&cfg.link.connection, header).await {
+            Ok(l) => break l,
+            Err(e) => {
+                tracing::warn!(error = %e, connection = %cfg.link.connection, "cannot open the link; retrying in 1 s");
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = tokio::signal::ctrl_c() => return Ok(()),
+                }
+            }
+        }
+    };
+    let mut d = Daemon::new(cfg, link).context("daemon set-up")?;
+    d.main_loop().await
+}
+
+enum Wake {
+    Stop,
+    Heartbeat,
+    Control,
+    Slow,
+    Link(Option<Incoming>),
+}
+
+impl Daemon {
+    fn new(cfg: Config, link: Link) -> Result<Self> {
+        let source: Option<Box<dyn PositionSource>> = match cfg.estimator.source {
+            EstimatorSource::Vision => None,
+            EstimatorSource::SitlOdometry => {
+                let s = &cfg.estimator.sitl;
+                let src = SitlOdometryUdp::bind(
+                    &s.truth_udp,
+                    SitlOdometryConfig {
+                        heading_error_rad: s.heading_error_deg.to_radians(),
+                        scale_error: s.scale_error,
+                        reloc_radius_m: s.reloc_radius_m,
+                        fix_noise_m: s.fix_noise_m,
+                        fix_interval_s: 1.0,
+                        seed: s.seed,
+                    },
+                )
+                .with_context(|| format!("estimator.sitl.truth_udp {:?}", s.truth_udp))?;
+                Some(Box::new(src))
+            }
+        };
+        let records = std::fs::create_dir_all(&cfg.mapping.state_dir)
+            .and_then(|()| {
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(cfg.mapping.state_dir.join("events.jsonl"))
+            })
+            .map_err(|e| {
+                tracing::warn!(error = %e, dir = ?cfg.mapping.state_dir, "no flight record");
+            })
+            .ok();
+        let fsm = Fsm::new(FsmConfig {
+            enabled: cfg.homing.enabled,
+            at_home: cfg.homing.at_home,
+            on_gps_recovery: cfg.homing.on_gps_recovery,
+            ..FsmConfig::default()
+        });
+        Ok(Self {
+            target: Target {
+                system: cfg.link.target_system,
+                component: cfg.link.target_component,
+            },
+            detector: Detector::new(cfg.gps_loss),
+            health: GpsHealth::Healthy,
+            phase: fsm.phase(),
+            fsm,
+            cfg,
+            link,
+            started: Instant::now(),
+            vehicle: VehicleState::default(),
+            map: None,
+            was_armed: None,
+            source,
+            outage: None,
+            estimate: None,
+            last_good: None,
+            executor: None,
+            hold: false,
+            ned_offset: None,
+            source_set: None,
+            params: ParamCheck::default(),
+            streams_requested_s: None,
+            last_gps_s: None,
+            last_heard_s: None,
+            link_up: false,
+            last_reconnect_s: 0.0,
+            ready: false,
+            control_requested: false,
+            stats: HomingStats::default(),
+            last_progress_s: f64::NEG_INFINITY,
+            last_watchdog_s: f64::NEG_INFINITY,
+            records,
+            fsm_queue: Vec::new(),
+        })
+    }
+
+    fn now(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    fn emit(&mut self, mut v: Value) {
+        v["t_s"] = json!(self.now());
+        v["wall_s"] = json!(wall_s());
+        println!("{v}");
+        if let Some(f) = &mut self.records
+            && writeln!(f, "{v}").is_err()
+        {
+            self.records = None;
+        }
+    }
+
+    async fn say(&mut self, severity: MavSeverity, text: &str) {
+        self.link.send(&mav::statustext(severity, text)).await;
+    }
+
+    async fn main_loop(&mut self) -> Result<()> {
+        let mut heartbeat =
+            tokio::time::interval(Duration::from_secs_f64(1.0 / self.cfg.link.heartbeat_hz));
+        let mut control =
+            tokio::time::interval(Duration::from_secs_f64(1.0 / self.cfg.homing.setpoint_hz));
+        control.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut slow = tokio::time::interval(Duration::from_secs(1));
+        let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("SIGTERM handler")?;
+        let source = self.source.as_ref().map(|s| s.name());
+        self.emit(json!({
+            "event": "started", "connection": self.cfg.link.connection,
+            "estimator": source, "homing_enabled": self.cfg.homing.enabled,
+        }));
+        if source.is_none() && self.cfg.homing.enabled {
+            self.emit(json!({"event": "warning", "text": "no position source for GPS outages (the vision pipeline is not built yet): mapping and monitoring only, control will not be taken"}));
+        }
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+        loop {
+            let wake = tokio::select! {
+                _ = tokio::signal::ctrl_c() => Wake::Stop,
+                _ = sigterm.recv() => Wake::Stop,
+                _ = heartbeat.tick() => Wake::Heartbeat,
+                _ = control.tick() => Wake::Control,
+                _ = slow.tick() => Wake::Slow,
+                m = self.link.recv() => Wake::Link(m),
+            };
+            match wake {
+                Wake::Stop => break,
+                Wake::Heartbeat => {
+                    let active = matches!(self.phase, Phase::Homing { .. });
+                    self.link.send(&mav::heartbeat(active)).await;
+                }
+                Wake::Control => self.on_control_tick().await,
+                Wake::Slow => self.on_slow_tick().await,
+                Wake::Link(Some(Incoming::Message(h, m))) => {
+                    if h.system_id == u32::from(self.target.system)
+                        && h.component_id == self.target.component
+                    {
+                        self.on_message(*m).await;
+                    }
+                }
+                Wake::Link(Some(Incoming::Closed(why))) => {
+                    self.emit(json!({"event": "link_closed", "reason": why}));
+                    self.reconnect().await;
+                }
+                Wake::Link(None) => {
+                    self.emit(json!({"event": "link_closed", "reason": "reader stopped"}));
+                    self.reconnect().await;
+                }
+            }
+            self.drain_fsm().await;
+        }
+        self.shutdown().await;
+        Ok(())
+    }
+
+    async fn reconnect(&mut self) {
+        self.last_reconnect_s = self.now();
+        match self.link.reconnect().await {
+            Ok(()) => self.emit(json!({"event": "reconnected"})),
+            Err(e) => {
+                let text = e.to_string();
+                self.emit(json!({"event": "reconnect_failed", "error": text}));
+                // Keep the loop alive with a link that reads nothing: a fresh attempt follows
+                // on the slow tick.
+            }
+        }
+    }
+
+    async fn shutdown(&mut self) {
+        if matches!(self.phase, Phase::Homing { .. } | Phase::Requesting { .. })
+            && let Some(f) = self.vehicle.flavour
+        {
+            // Stopped while in control (systemd stop, Ctrl-C): without GPS, landing where it
+            // is beats leaving the vehicle to an offboard-loss failsafe.
+            self.link
+                .send(&mav::set_mode(
+                    f,
+                    self.target,
+                    Wanted::HandBack(super::fsm::HandBackMode::Land),
+                ))
+                .await;
+            self.say(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Homeward stopped while homing: LAND",
+            )
+            .await;
+            self.emit(json!({"event": "stopped_while_homing", "handed_back": "land"}));
+        }
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+        self.emit(json!({"event": "stopped"}));
+    }
+
+    /// Queues an event for the state machine (handled by the next [`Self::fsm_event`] or
+    /// [`Self::drain_fsm`]; commands may post further events, so this cannot recurse).
+    fn post(&mut self, e: Event) {
+        self.fsm_queue.push(e);
+    }
+
+    /// Feeds the state machine and carries out its commands.
+    async fn fsm_event(&mut self, e: Event) {
+        self.post(e);
+        self.drain_fsm().await;
+    }
+
+    async fn drain_fsm(&mut self) {
+        while !self.fsm_queue.is_empty() {
+            let e = self.fsm_queue.remove(0);
+            self.fsm_step(e).await;
+        }
+    }
+
+    async fn fsm_step(&mut self, e: Event) {
+        let t = self.now();
+        let cmds = self.fsm.step(e, t);
+        for c in cmds {
+            self.execute(c).await;
+        }
+        let p = self.fsm.phase();
+        if p.to_string() != self.phase.to_string() {
+            self.phase = p;
+            let status = format!("phase: {p}");
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(&status)]);
+            self.emit(json!({
+                "event": "phase", "phase": p.to_string(), "armed": self.vehicle.armed,
+                "airborne": self.vehicle.airborne, "custom_mode": self.vehicle.custom_mode,
+            }));
+        }
+    }
+
+    async fn execute(&mut self, c: Command) {
+        let t = self.now();
+        match c {
+            Command::HoldSetpoints(on) => {
+                self.hold = on;
+                self.emit(json!({"event": "hold_stream", "on": on}));
+            }
+            Command::RequestControl => {
+                if let Some(f) = self.vehicle.flavour {
+                    self.control_requested = true;
+                    self.link
+                        .send(&mav::set_mode(f, self.target, Wanted::Control))
+                        .await;
+                    self.emit(
+                        json!({"event": "command", "command": "RequestControl", "executed": true}),
+                    );
+                }
+            }
+            Command::StartHoming => {
+                self.control_requested = false;
+                self.stats.control_s = Some(t);
+                self.start_homing().await;
+            }
+            Command::StopHoming => {
+                if let Some(ex) = self.executor.take() {
+                    let flown = ex.flown_m;
+                    let plans = ex.plans;
+                    let legs = self.stats.legs;
+                    self.emit(json!({"event": "homing_stopped", "flown_m": flown, "plans": plans, "legs": legs}));
+                }
+            }
+            Command::HandBack(mode) => {
+                if let Some(f) = self.vehicle.flavour {
+                    self.link
+                        .send(&mav::set_mode(f, self.target, Wanted::HandBack(mode)))
+                        .await;
+                    self.emit(json!({"event": "command", "command": format!("HandBack({mode:?})"), "executed": true}));
+                }
+            }
+            Command::Say(text) => {
+                self.say(MavSeverity::MAV_SEVERITY_NOTICE, &text).await;
+                self.emit(json!({"event": "say", "text": text}));
+            }
+        }
+    }
+
+    fn executor_config(&self) -> Option<ExecutorConfig> {
+        let h = &self.cfg.homing;
+        Some(ExecutorConfig {
+            speed_m_s: h.speed_m_s,
+            altitude_m: h.altitude_m,
+            strategy: h.strategy.parse::<Strategy>().ok()?,
+            drift: DriftBound::from_deg(h.alpha_deg).ok()?,
+            waypoint_accept_m: (0.5 * h.speed_m_s).max(2.0),
+            arrive_m: 1.0,
+            leave_m: (3.0 * self.cfg.estimator.sitl.reloc_radius_m).max(5.0),
+            alt_gain_1_s: 0.5,
+            max_vz_m_s: 1.5,
+        })
+    }
+
+    async fn start_homing(&mut self) {
+        let points = self.map.as_ref().and_then(KeyframeMap::planner_points);
+        let at = self.estimate.map(|e| e.position);
+        let (Some(points), Some(at), Some(cfg)) = (points, at, self.executor_config()) else {
+            self.emit(
+                json!({"event": "homing_failed", "reason": "no map or no estimate at takeover"}),
+            );
+            self.post(Event::HomingFailed);
+            return;
+        };
+        let lost = self.stats.lost_s;
+        let takeover_s = lost.map(|l| self.now() - l);
+        self.emit(json!({
+            "event": "homing_started", "from": [at.x, at.y], "keyframes": points.len(),
+            "control_after_loss_s": takeover_s, "strategy": self.cfg.homing.strategy,
+        }));
+        match Executor::start(cfg, points, at) {
+            Ok((ex, progress)) => {
+                self.executor = Some(ex);
+                self.on_progress(progress).await;
+            }
+            Err(e) => {
+                self.emit(json!({"event": "homing_failed", "reason": format!("planner: {e}")}));
+                self.post(Event::HomingFailed);
+            }
+        }
+    }
+
+    async fn on_progress(&mut self, progress: Vec<Progress>) {
+        for p in progress {
+            match p {
+                Progress::Leg {
+                    kind,
+                    case,
+                    direction,
+                    from,
+                } => {
+                    self.stats.legs += 1;
+                    let dist_home = from.norm();
+                    let heading_deg =
+                        direction.map(|d| d.x.atan2(d.y).to_degrees().rem_euclid(360.0));
+                    self.emit(json!({
+                        "event": "leg", "kind": kind, "case": case, "from": [from.x, from.y],
+                        "heading_deg": heading_deg, "home_m": dist_home,
+                    }));
+                    let text = match heading_deg {
+                        Some(h) => format!("Homeward: {kind} {h:.0} deg, home {dist_home:.0} m"),
+                        None => format!("Homeward: {kind}, home {dist_home:.0} m"),
+                    };
+                    self.say(MavSeverity::MAV_SEVERITY_INFO, &text).await;
+                }
+                Progress::Arrived => {
+                    let flown = self.executor.as_ref().map_or(0.0, |e| e.flown_m);
+                    let est = self.estimate.map(|e| [e.position.x, e.position.y]);
+                    let stats = self.stats;
+                    self.emit(json!({
+                        "event": "arrived", "flown_m": flown, "estimate": est,
+                        "legs": stats.legs, "fixes": stats.fixes,
+                        "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
+                    }));
+                    self.post(Event::ArrivedHome);
+                }
+                Progress::Fault(why) => {
+                    self.emit(json!({"event": "homing_failed", "reason": why}));
+                    self.say(
+                        MavSeverity::MAV_SEVERITY_CRITICAL,
+                        "Homeward: homing failed, LAND",
+                    )
+                    .await;
+                    self.post(Event::HomingFailed);
+                }
+            }
+        }
+    }
+
+    /// The position to fly by: the outage estimate, or the autopilot's (GPS) position.
+    fn position(&self) -> Option<EnuM> {
+        match (self.outage, self.estimate) {
+            (Some(_), Some(e)) => Some(e.position),
+            _ => self.vehicle.enu().map(|p| p.horizontal()),
+        }
+    }
+
+    fn height_up_m(&self) -> Option<f64> {
+        match self.vehicle.local {
+            Some(l) => Some(-l.position.down_m),
+            None => self.vehicle.global.map(|g| g.rel_alt_m),
+        }
+    }
+
+    fn time_boot_ms(&self) -> u32 {
+        (self.started.elapsed().as_millis() % u128::from(u32::MAX)) as u32
+    }
+
+    async fn on_control_tick(&mut self) {
+        let t = self.now();
+        let h = self.detector.on_tick(t);
+        self.on_health(h).await;
+        // Position source.
+        let outputs = match (&mut self.source, self.outage) {
+            (Some(s), Some(_)) => s.poll(t),
+            (Some(s), None) => {
+                s.poll(t); // keep its input drained
+                Vec::new()
+            }
+            _ => Vec::new(),
+        };
+        for o in outputs {
+            match o {
+                Output::Estimate(e) => self.estimate = Some(e),
+                Output::Fix(e) => {
+                    self.estimate = Some(e);
+                    self.stats.fixes += 1;
+                    if let Some(ex) = &mut self.executor {
+                        let p = ex.on_fix(e.position);
+                        if !p.is_empty() {
+                            self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "replanned": true}));
+                        }
+                        self.on_progress(p).await;
+                    }
+                }
+            }
+        }
+        // Setpoints.
+        let alt = self.height_up_m().unwrap_or(self.cfg.homing.altitude_m);
+        if let (Some(pos), Some(ex)) = (self.position(), &mut self.executor) {
+            let (sp, progress) = ex.step(pos, alt);
+            let ms = self.time_boot_ms();
+            self.link
+                .send(&mav::velocity_setpoint(self.target, ms, sp))
+                .await;
+            self.on_progress(progress).await;
+            if t - self.last_progress_s >= 10.0 {
+                self.last_progress_s = t;
+                let text = format!("Homeward: homing, {:.0} m to home", pos.norm());
+                self.say(MavSeverity::MAV_SEVERITY_INFO, &text).await;
+            }
+        } else if self.hold {
+            let ms = self.time_boot_ms();
+            let hold = Setpoint {
+                vel_m_s: EnuM::new(0.0, 0.0),
+                up_m_s: 0.0,
+            };
+            self.link
+                .send(&mav::velocity_setpoint(self.target, ms, hold))
+                .await;
+        }
+        self.feed_vision().await;
+        self.fsm_event(Event::Tick).await;
+        if t - self.last_watchdog_s >= 1.0 {
+            self.last_watchdog_s = t;
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+        }
+    }
+
+    /// VISION_POSITION_ESTIMATE: during an outage our estimate (in the autopilot's local
+    /// frame); on ArduPilot before it too, the autopilot's own position echoed (its VisOdom
+    /// pre-arm check and the source switch want the stream running; source set 1 ignores it).
+    async fn feed_vision(&mut self) {
+        let Some(flavour) = self.vehicle.flavour else {
+            return;
+        };
+        if self.source.is_none() || !self.cfg.homing.enabled {
+            return;
+        }
+        let Some(local) = self.vehicle.local else {
+            return;
+        };
+        let position = match (self.outage, self.estimate) {
+            (Some(_), Some(e)) => {
+                let (dn, de) = self.ned_offset.unwrap_or((0.0, 0.0));
+                NedM {
+                    north_m: e.position.y + dn,
+                    east_m: e.position.x + de,
+                    down_m: local.position.down_m,
+                }
+            }
+            (Some(_), None) => return,
+            (None, _) if flavour == Flavour::ArduPilot => local.position,
+            (None, _) => return,
+        };
+        let att = self
+            .vehicle
+            .attitude
+            .map_or([0.0; 3], |a| [a.roll_rad, a.pitch_rad, a.yaw_rad]);
+        let usec = self.started.elapsed().as_micros() as u64;
+        self.link
+            .send(&mav::vision_estimate(usec, position, att))
+            .await;
+    }
+
+    async fn on_health(&mut self, h: GpsHealth) {
+        let was_lost = self.health.is_lost();
+        let changed = health_name(&h) != health_name(&self.health);
+        self.health = h;
+        if changed {
+            self.emit(
+                json!({"event": "gps", "health": health_name(&h), "detail": format!("{h:?}")}),
+            );
+            let (sev, text) = match h {
+                GpsHealth::Lost { reason, .. } => (
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("Homeward: GPS lost ({reason})"),
+                ),
+                GpsHealth::Healthy => (
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "Homeward: GPS healthy".to_string(),
+                ),
+                _ => (MavSeverity::MAV_SEVERITY_DEBUG, String::new()),
+            };
+            if !text.is_empty() {
+                self.say(sev, &text).await;
+            }
+        }
+        if h.is_lost() != was_lost {
+            if h.is_lost() {
+                self.begin_outage().await;
+            } else {
+                self.end_outage().await;
+            }
+            self.fsm_event(Event::GpsLost(h.is_lost())).await;
+        }
+    }
+
+    async fn begin_outage(&mut self) {
+        let t = self.now();
+        self.stats = HomingStats {
+            lost_s: Some(t),
+            ..HomingStats::default()
+        };
+        self.outage = Some(Outage { lost_s: t });
+        let start = self
+            .last_good
+            .or_else(|| self.vehicle.enu().map(|p| (p.horizontal(), t)));
+        let (Some(src), Some((at, at_s))) = (&mut self.source, start) else {
+            self.emit(json!({"event": "outage", "estimator": null}));
+            return;
+        };
+        if let Some(pts) = self.map.as_ref().and_then(KeyframeMap::planner_points) {
+            src.set_map(&pts);
+        }
+        src.begin_outage(at, at_s, t);
+        self.estimate = Some(Estimate {
+            time_s: t,
+            position: at,
+            vel_m_s: EnuM::new(0.0, 0.0),
+            sigma_m: 0.5,
+            since_fix_m: 0.0,
+        });
+        let name = src.name();
+        self.emit(
+            json!({"event": "outage", "estimator": name, "from": [at.x, at.y], "good_at_s": at_s}),
+        );
+        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.cfg.homing.enabled {
+            self.want_source_set(2).await;
+        }
+    }
+
+    async fn end_outage(&mut self) {
+        let lasted = self.outage.map(|o| self.now() - o.lost_s);
+        self.outage = None;
+        if let Some(s) = &mut self.source {
+            s.end_outage();
+        }
+        self.estimate = None;
+        self.emit(json!({"event": "outage_over", "lasted_s": lasted}));
+        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.source_set.is_some() {
+            self.want_source_set(1).await;
+        }
+        if self.cfg.homing.on_gps_recovery == OnGpsRecovery::Finish
+            && let Some(ex) = &mut self.executor
+        {
+            let p = ex.gps_back();
+            self.on_progress(p).await;
+        }
+    }
+
+    async fn want_source_set(&mut self, set: u8) {
+        let t = self.now();
+        self.source_set = Some(SourceSet {
+            wanted: set,
+            acked: false,
+            sent_s: t,
+            attempts: 1,
+        });
+        self.link.send(&mav::ekf_source_set(self.target, set)).await;
+        self.emit(json!({"event": "ekf_source_set", "set": set}));
+    }
+
+    async fn on_slow_tick(&mut self) {
+        let t = self.now();
+        // Link loss and reconnect.
+        if self.link_up
+            && self
+                .last_heard_s
+                .is_some_and(|s| t - s > self.cfg.link.link_timeout_s)
+        {
+            self.link_up = false;
+            self.emit(json!({"event": "link_lost"}));
+        }
+        if !self.link_up
+            && self.last_heard_s.is_some()
+            && t - self.last_reconnect_s >= self.cfg.link.link_timeout_s
+        {
+            self.reconnect().await;
+        }
+        // Streams: (re)request until GPS_RAW_INT flows.
+        if self.vehicle.flavour.is_some()
+            && self.last_gps_s.is_none_or(|s| t - s > 3.0)
+            && self.streams_requested_s.is_none_or(|s| t - s > 3.0)
+        {
+            self.streams_requested_s = Some(t);
+            let telemetry = self.cfg.link.telemetry_hz as f32;
+            for (id, hz, _) in STREAMS {
+                self.link
+                    .send(&mav::message_interval(
+                        self.target,
+                        id,
+                        hz.unwrap_or(telemetry),
+                    ))
+                    .await;
+            }
+            self.emit(json!({"event": "streams_requested", "messages": STREAMS.iter().map(|s| s.2).collect::<Vec<_>>()}));
+        }
+        if self.vehicle.home.is_none() && self.vehicle.flavour.is_some() {
+            self.link
+                .send(&mav::message_interval(self.target, 242, 0.5))
+                .await;
+        }
+        // ArduPilot's source set: retry until acknowledged.
+        if let Some(ss) = self.source_set
+            && !ss.acked
+            && t - ss.sent_s >= 1.0
+        {
+            if ss.attempts < 5 {
+                self.source_set = Some(SourceSet {
+                    sent_s: t,
+                    attempts: ss.attempts + 1,
+                    ..ss
+                });
+                self.link
+                    .send(&mav::ekf_source_set(self.target, ss.wanted))
+                    .await;
+            } else {
+                self.source_set = Some(SourceSet { acked: true, ..ss });
+                self.emit(json!({"event": "warning", "text": format!("MAV_CMD_SET_EKF_SOURCE_SET {} not acknowledged", ss.wanted)}));
+            }
+        }
+        // ArduPilot's parameters for the vision hand-over.
+        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.source.is_some() {
+            match self.params.asked_s {
+                None => {
+                    self.params.asked_s = Some(t);
+                    for (name, _) in ARDUPILOT_PARAMS {
+                        self.link.send(&mav::param_request(self.target, name)).await;
+                    }
+                }
+                Some(a) if t - a > 5.0 && !self.params.reported => {
+                    self.params.reported = true;
+                    let missing: Vec<&str> = ARDUPILOT_PARAMS
+                        .iter()
+                        .map(|p| p.0)
+                        .filter(|n| !self.params.answered.iter().any(|a| a == n))
+                        .collect();
+                    if !missing.is_empty() {
+                        self.emit(json!({"event": "warning", "text": format!("parameters not readable (check them by hand): {}", missing.join(", "))}));
+                    }
+                }
+                _ => {}
+            }
+        }
+        self.update_ready().await;
+    }
+
+    async fn update_ready(&mut self) {
+        let map_ok = self
+            .map
+            .as_ref()
+            .is_some_and(|m| m.planner_points().is_some());
+        let ready = map_ok && self.source.is_some() && self.executor_config().is_some();
+        if ready != self.ready {
+            self.ready = ready;
+            let why = self
+                .map
+                .as_ref()
+                .and_then(KeyframeMap::unusable_reason)
+                .unwrap_or_default();
+            self.emit(json!({"event": "ready", "ready": ready, "why_not": why}));
+            self.fsm_event(Event::Ready(ready)).await;
+        }
+    }
+
+    async fn on_message(&mut self, m: MavMessage) {
+        let t = self.now();
+        self.last_heard_s = Some(t);
+        if !self.link_up {
+            self.link_up = true;
+            let (s, c) = (self.target.system, self.target.component);
+            self.emit(json!({"event": "link_up", "system": s, "component": c}));
+        }
+        let ch = self.vehicle.on_message(&m, t);
+        if let Some(why) = self.vehicle.rejected.pop() {
+            self.emit(json!({"event": "rejected", "reason": why}));
+        }
+        if ch.flavour
+            && let Some(f) = self.vehicle.flavour
+        {
+            self.emit(json!({"event": "autopilot", "flavour": format!("{f:?}")}));
+        }
+        if ch.home {
+            self.on_home().await;
+        }
+        match &m {
+            MavMessage::HEARTBEAT(_) => {
+                let armed = self.vehicle.armed;
+                if self.was_armed == Some(false) && armed {
+                    self.on_new_flight();
+                }
+                self.was_armed = Some(armed);
+                if let Some(mode) = self.vehicle.mode() {
+                    let e = Event::Vehicle {
+                        armed,
+                        airborne: self.vehicle.airborne,
+                        mode,
+                    };
+                    self.fsm_event(e).await;
+                }
+            }
+            MavMessage::EXTENDED_SYS_STATE(_) if ch.vehicle => {
+                if let Some(mode) = self.vehicle.mode() {
+                    let e = Event::Vehicle {
+                        armed: self.vehicle.armed,
+                        airborne: self.vehicle.airborne,
+                        mode,
+                    };
+                    self.fsm_event(e).await;
+                }
+            }
+            MavMessage::GPS_RAW_INT(g) => {
+                self.last_gps_s = Some(t);
+                let sample = GpsSample {
+                    time_s: t,
+                    fix_type: g.fix_type as u8,
+                    eph_m: (g.eph != u16::MAX).then(|| f64::from(g.eph) / 100.0),
+                    satellites: (g.satellites_visible != u8::MAX).then_some(g.satellites_visible),
+                    position: (g.fix_type as u8 >= GpsFixType::GPS_FIX_TYPE_2D_FIX as u8)
+                        .then(|| LatLonDeg::from_e7(g.lat, g.lon, g.alt))
+                        .filter(LatLonDeg::is_valid),
+                };
+                let h = self.detector.on_sample(&sample);
+                self.on_health(h).await;
+            }
+            MavMessage::GLOBAL_POSITION_INT(_) if ch.global => self.on_global(t).await,
+            MavMessage::COMMAND_ACK(a) => {
+                let accepted = a.result == MavResult::MAV_RESULT_ACCEPTED;
+                match a.command {
+                    MavCmd::MAV_CMD_DO_SET_MODE => {
+                        self.emit(json!({"event": "ack", "command": "DO_SET_MODE", "result": format!("{:?}", a.result)}));
+                        if self.control_requested {
+                            self.fsm_event(Event::ModeAck { accepted }).await;
+                        }
+                    }
+                    MavCmd::MAV_CMD_SET_EKF_SOURCE_SET => {
+                        self.emit(json!({"event": "ack", "command": "SET_EKF_SOURCE_SET", "result": format!("{:?}", a.result)}));
+                        if let Some(ss) = &mut self.source_set {
+                            ss.acked = true;
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            MavMessage::PARAM_VALUE(p) => {
+                let name = p
+                    .param_id
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string();
+                if let Some((_, want)) = ARDUPILOT_PARAMS.iter().find(|(n, _)| *n == name) {
+                    let ok = (p.param_value - want).abs() < 1e-3;
+                    self.emit(json!({"event": "param", "name": name, "value": p.param_value, "expected": want, "ok": ok}));
+                    if !ok {
+                        let text = format!("Homeward: {name} is {} (want {want})", p.param_value);
+                        self.say(MavSeverity::MAV_SEVERITY_WARNING, &text).await;
+                    }
+                    self.params.answered.push(name);
+                }
+            }
+            MavMessage::STATUSTEXT(s) => {
+                let text = s
+                    .text
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string();
+                self.emit(json!({"event": "autopilot_text", "severity": format!("{:?}", s.severity), "text": text}));
+            }
+            _ => {}
+        }
+    }
+
+    async fn on_home(&mut self) {
+        let Some(frame) = &self.vehicle.home else {
+            return;
+        };
+        let home = frame.origin();
+        let result = match &mut self.map {
+            Some(m) => m.new_flight(home, wall_s()),
+            None => KeyframeMap::open(
+                &self.cfg.mapping.state_dir,
+                home,
+                self.cfg.mapping.keyframe_spacing_m,
+                wall_s(),
+            )
+            .map(|(m, r)| {
+                self.map = Some(m);
+                r
+            }),
+        };
+        match result {
+            Ok(r) => {
+                let n = self.map.as_ref().map_or(0, |m| m.keyframes().len());
+                self.emit(json!({
+                    "event": "map", "home": [home.lat_deg, home.lon_deg, home.alt_m],
+                    "loaded": r.loaded, "skipped_lines": r.skipped_lines,
+                    "archived": r.archived.map(|p| p.display().to_string()), "keyframes": n,
+                }));
+            }
+            Err(e) => {
+                let text = format!("map in {:?}: {e}", self.cfg.mapping.state_dir);
+                self.emit(json!({"event": "error", "text": text}));
+            }
+        }
+        self.update_ready().await;
+    }
+
+    fn on_new_flight(&mut self) {
+        let Some(home) = self.vehicle.home.as_ref().map(|f| f.origin()) else {
+            return;
+        };
+        if let Some(m) = &mut self.map {
+            match m.new_flight(home, wall_s()) {
+                Ok(r) => {
+                    let archived = r.archived.map(|p| p.display().to_string());
+                    self.emit(json!({"event": "map", "new_flight": true, "archived": archived, "keyframes": 0}));
+                }
+                Err(e) => {
+                    let text = format!("new flight map: {e}");
+                    self.emit(json!({"event": "error", "text": text}));
+                }
+            }
+        }
+    }
+
+    async fn on_global(&mut self, t: f64) {
+        let Some(enu) = self.vehicle.enu() else {
+            return;
+        };
+        if self.health != GpsHealth::Healthy {
+            return;
+        }
+        self.last_good = Some((enu.horizontal(), t));
+        if let Some(l) = self.vehicle.local
+            && (t - l.time_s).abs() < 0.2
+        {
+            let (dn, de) = (
+                l.position.north_m - enu.north_m,
+                l.position.east_m - enu.east_m,
+            );
+            self.ned_offset = Some(match self.ned_offset {
+                None => (dn, de),
+                Some((n0, e0)) => (n0 + 0.05 * (dn - n0), e0 + 0.05 * (de - e0)),
+            });
+        }
+        if !(self.vehicle.armed && self.vehicle.airborne) {
+            return;
+        }
+        let (Some(map), Some(g)) = (&mut self.map, self.vehicle.global) else {
+            return;
+        };
+        let att = self
+            .vehicle
+            .attitude
+            .map_or([0.0; 3], |a| [a.roll_rad, a.pitch_rad, a.yaw_rad]);
+        match map.offer(g.position, att, wall_s()) {
+            Ok(Some(k)) => {
+                let n = map.keyframes().len();
+                if n == 1 || n % 20 == 0 {
+                    self.emit(json!({"event": "keyframe", "n": n, "enu": [k.enu.east_m, k.enu.north_m, k.enu.up_m]}));
+                }
+                if n <= 2 {
+                    self.update_ready().await;
+                }
+            }
+            Ok(None) => {}
+            Err(e) => {
+                let text = format!("keyframe not stored: {e}");
+                self.emit(json!({"event": "error", "text": text}));
+            }
+        }
+    }
+}

@@ -1,0 +1,381 @@
+//! What the daemon knows about the vehicle, folded from the autopilot's messages. Pure: a
+//! message and the receive time in, state out; the link task owns one.
+//!
+//! Frames: positions are kept as the autopilot reports them (WGS84 from GLOBAL_POSITION_INT,
+//! the autopilot's local NED from LOCAL_POSITION_NED); the local ENU frame anchored at home
+//! ([`LocalFrame`]) is made once HOME_POSITION is known.
+
+use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
+use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
+
+use super::fsm::Mode;
+
+/// The autopilot family, from HEARTBEAT.autopilot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flavour {
+    /// PX4: custom main mode in bits 16-23, OFFBOARD = 6.
+    Px4,
+    /// ArduPilot Copter: custom mode number, GUIDED = 4.
+    ArduPilot,
+}
+
+impl Flavour {
+    /// From HEARTBEAT.autopilot (`None` for anything else, e.g. a ground station).
+    pub fn from_heartbeat(a: MavAutopilot) -> Option<Self> {
+        match a {
+            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Self::Px4),
+            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Self::ArduPilot),
+            _ => None,
+        }
+    }
+
+    /// The state machine's view of a custom mode.
+    pub fn mode(self, custom_mode: u32) -> Mode {
+        let control = match self {
+            Self::Px4 => (custom_mode >> 16) & 0xff == 6,
+            Self::ArduPilot => custom_mode == 4,
+        };
+        if control {
+            Mode::Control
+        } else {
+            Mode::Other(custom_mode)
+        }
+    }
+
+    /// Short name for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Px4 => "px4",
+            Self::ArduPilot => "ardupilot",
+        }
+    }
+}
+
+/// A position in the autopilot's local NED frame (its EKF origin), metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NedM {
+    /// North, metres.
+    pub north_m: f64,
+    /// East, metres.
+    pub east_m: f64,
+    /// Down, metres.
+    pub down_m: f64,
+}
+
+/// The latest GLOBAL_POSITION_INT.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GlobalFix {
+    /// Receive time, daemon seconds.
+    pub time_s: f64,
+    /// Position (altitude AMSL).
+    pub position: LatLonDeg,
+    /// Height above home, metres.
+    pub rel_alt_m: f64,
+    /// Velocity north, east, down, m/s.
+    pub vel_ned_m_s: [f64; 3],
+}
+
+/// The latest ATTITUDE.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Attitude {
+    /// Receive time, daemon seconds.
+    pub time_s: f64,
+    /// Roll, pitch, yaw (0 = north, clockwise), radians.
+    pub roll_rad: f64,
+    /// Pitch, radians.
+    pub pitch_rad: f64,
+    /// Yaw, radians.
+    pub yaw_rad: f64,
+}
+
+/// The latest LOCAL_POSITION_NED.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalFix {
+    /// Receive time, daemon seconds.
+    pub time_s: f64,
+    /// Position in the autopilot's local frame.
+    pub position: NedM,
+}
+
+/// Everything the daemon tracks about the vehicle.
+#[derive(Debug, Clone, Default)]
+pub struct VehicleState {
+    /// Learnt from the first autopilot HEARTBEAT.
+    pub flavour: Option<Flavour>,
+    /// HEARTBEAT base_mode safety flag.
+    pub armed: bool,
+    /// HEARTBEAT custom_mode.
+    pub custom_mode: u32,
+    /// Landed state from EXTENDED_SYS_STATE (IN_AIR; TAKEOFF and LANDING count as airborne).
+    pub airborne: bool,
+    /// Home from HOME_POSITION, and the local frame anchored there.
+    pub home: Option<LocalFrame>,
+    /// The latest GLOBAL_POSITION_INT.
+    pub global: Option<GlobalFix>,
+    /// The latest LOCAL_POSITION_NED.
+    pub local: Option<LocalFix>,
+    /// The latest ATTITUDE.
+    pub attitude: Option<Attitude>,
+    /// Messages refused as malformed, by name (e.g. a latitude out of range).
+    pub rejected: Vec<String>,
+}
+
+/// What a message changed, for the caller's reactions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Changes {
+    /// Armed, airborne or mode changed (or the first HEARTBEAT arrived).
+    pub vehicle: bool,
+    /// The flavour was just learnt.
+    pub flavour: bool,
+    /// Home was set or moved by more than a metre.
+    pub home: bool,
+    /// A new global position.
+    pub global: bool,
+}
+
+impl VehicleState {
+    /// The state machine's view of the mode (`None` before the first HEARTBEAT).
+    pub fn mode(&self) -> Option<Mode> {
+        self.flavour.map(|f| f.mode(self.custom_mode))
+    }
+
+    /// The latest global position in the home frame.
+    pub fn enu(&self) -> Option<Enu3M> {
+        Some(self.home.as_ref()?.to_enu(&self.global?.position))
+    }
+
+    /// Folds one message from the autopilot in. A malformed message (a NaN, a latitude out of
+    /// range) is refused by name and changes nothing.
+    pub fn on_message(&mut self, msg: &MavMessage, now_s: f64) -> Changes {
+        let mut ch = Changes::default();
+        match msg {
+            MavMessage::HEARTBEAT(hb) => {
+                if self.flavour.is_none() {
+                    self.flavour = Flavour::from_heartbeat(hb.autopilot);
+                    ch.flavour = self.flavour.is_some();
+                    ch.vehicle = true;
+                }
+                let armed = hb
+                    .base_mode
+                    .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                ch.vehicle |= armed != self.armed || hb.custom_mode != self.custom_mode;
+                self.armed = armed;
+                self.custom_mode = hb.custom_mode;
+            }
+            MavMessage::EXTENDED_SYS_STATE(s) => {
+                let airborne = matches!(
+                    s.landed_state,
+                    MavLandedState::MAV_LANDED_STATE_IN_AIR
+                        | MavLandedState::MAV_LANDED_STATE_TAKEOFF
+                        | MavLandedState::MAV_LANDED_STATE_LANDING
+                );
+                ch.vehicle |= airborne != self.airborne;
+                self.airborne = airborne;
+            }
+            MavMessage::HOME_POSITION(h) => {
+                let p = LatLonDeg::from_e7(h.latitude, h.longitude, h.altitude);
+                if !p.is_valid() || (h.latitude == 0 && h.longitude == 0) {
+                    self.reject("HOME_POSITION: latitude/longitude out of range or unset");
+                    return ch;
+                }
+                let moved = self
+                    .home
+                    .as_ref()
+                    .is_none_or(|f| f.horizontal_dist_m(&f.origin(), &p) > 1.0);
+                if moved {
+                    self.home = Some(LocalFrame::new(p));
+                    ch.home = true;
+                }
+            }
+            MavMessage::GLOBAL_POSITION_INT(g) => {
+                let p = LatLonDeg::from_e7(g.lat, g.lon, g.alt);
+                if !p.is_valid() || (g.lat == 0 && g.lon == 0) {
+                    self.reject("GLOBAL_POSITION_INT: lat/lon out of range or unset");
+                    return ch;
+                }
+                self.global = Some(GlobalFix {
+                    time_s: now_s,
+                    position: p,
+                    rel_alt_m: f64::from(g.relative_alt) * 1e-3,
+                    vel_ned_m_s: [
+                        f64::from(g.vx) * 0.01,
+                        f64::from(g.vy) * 0.01,
+                        f64::from(g.vz) * 0.01,
+                    ],
+                });
+                ch.global = true;
+            }
+            MavMessage::LOCAL_POSITION_NED(l) => {
+                let v = [l.x, l.y, l.z];
+                if v.iter().any(|c| !c.is_finite()) {
+                    self.reject("LOCAL_POSITION_NED: x/y/z not finite");
+                    return ch;
+                }
+                self.local = Some(LocalFix {
+                    time_s: now_s,
+                    position: NedM {
+                        north_m: f64::from(l.x),
+                        east_m: f64::from(l.y),
+                        down_m: f64::from(l.z),
+                    },
+                });
+            }
+            MavMessage::ATTITUDE(a) => {
+                if ![a.roll, a.pitch, a.yaw].iter().all(|c| c.is_finite()) {
+                    self.reject("ATTITUDE: roll/pitch/yaw not finite");
+                    return ch;
+                }
+                self.attitude = Some(Attitude {
+                    time_s: now_s,
+                    roll_rad: f64::from(a.roll),
+                    pitch_rad: f64::from(a.pitch),
+                    yaw_rad: f64::from(a.yaw),
+                });
+            }
+            _ => {}
+        }
+        ch
+    }
+
+    fn reject(&mut self, why: &str) {
+        if self.rejected.len() < 100 {
+            self.rejected.push(why.to_string());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::ardupilotmega::{
+        EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA,
+        MavState, MavType, MavVtolState,
+    };
+
+    fn heartbeat(autopilot: MavAutopilot, armed: bool, custom_mode: u32) -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot,
+            base_mode: if armed {
+                MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                    | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            } else {
+                MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            },
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    #[test]
+    fn flavour_and_modes() {
+        let mut v = VehicleState::default();
+        let ch = v.on_message(
+            &heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, true, 6 << 16),
+            0.0,
+        );
+        assert!(ch.flavour && ch.vehicle);
+        assert_eq!(v.flavour, Some(Flavour::Px4));
+        assert_eq!(v.mode(), Some(Mode::Control));
+        assert!(v.armed);
+        // AUTO.MISSION (main 4, sub 4) is not ours.
+        v.on_message(
+            &heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, true, (4 << 16) | (4 << 24)),
+            1.0,
+        );
+        assert_eq!(v.mode(), Some(Mode::Other((4 << 16) | (4 << 24))));
+        assert_eq!(Flavour::ArduPilot.mode(4), Mode::Control);
+        assert_eq!(Flavour::ArduPilot.mode(3), Mode::Other(3));
+        // A ground station's heartbeat does not set the flavour.
+        let mut g = VehicleState::default();
+        g.on_message(
+            &heartbeat(MavAutopilot::MAV_AUTOPILOT_INVALID, false, 0),
+            0.0,
+        );
+        assert_eq!(g.flavour, None);
+    }
+
+    #[test]
+    fn landed_state_takeoff_and_landing_count_as_airborne() {
+        let mut v = VehicleState::default();
+        for (s, airborne) in [
+            (MavLandedState::MAV_LANDED_STATE_ON_GROUND, false),
+            (MavLandedState::MAV_LANDED_STATE_TAKEOFF, true),
+            (MavLandedState::MAV_LANDED_STATE_IN_AIR, true),
+            (MavLandedState::MAV_LANDED_STATE_LANDING, true),
+            (MavLandedState::MAV_LANDED_STATE_UNDEFINED, false),
+        ] {
+            v.on_message(
+                &MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                    vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                    landed_state: s,
+                }),
+                0.0,
+            );
+            assert_eq!(v.airborne, airborne, "{s:?}");
+        }
+    }
+
+    #[test]
+    fn malformed_positions_are_refused_by_name() {
+        let mut v = VehicleState::default();
+        let ch = v.on_message(
+            &MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                lat: 950_000_000,
+                lon: 85_000_000,
+                ..Default::default()
+            }),
+            0.0,
+        );
+        assert!(!ch.global && v.global.is_none());
+        assert!(
+            v.rejected[0].contains("GLOBAL_POSITION_INT"),
+            "{:?}",
+            v.rejected
+        );
+        v.on_message(
+            &MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+                latitude: 0,
+                longitude: 0,
+                ..Default::default()
+            }),
+            0.0,
+        );
+        assert!(v.home.is_none());
+        assert!(v.rejected[1].contains("HOME_POSITION"));
+    }
+
+    #[test]
+    fn positions_in_the_home_frame() {
+        let mut v = VehicleState::default();
+        let ch = v.on_message(
+            &MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+                latitude: 473_977_420,
+                longitude: 85_455_940,
+                altitude: 488_000,
+                ..Default::default()
+            }),
+            0.0,
+        );
+        assert!(ch.home);
+        // 0.001 degree of latitude north of home: about 111.2 m.
+        v.on_message(
+            &MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                lat: 473_987_420,
+                lon: 85_455_940,
+                alt: 518_000,
+                relative_alt: 30_000,
+                ..Default::default()
+            }),
+            1.0,
+        );
+        let p = v.enu().expect("home and position known");
+        assert!((p.north_m - 111.19).abs() < 0.1, "{p:?}");
+        assert!(
+            p.east_m.abs() < 0.01 && (p.up_m - 30.0).abs() < 0.01,
+            "{p:?}"
+        );
+        assert_eq!(v.global.map(|g| g.rel_alt_m), Some(30.0));
+    }
+}
