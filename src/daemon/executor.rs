@@ -16,6 +16,7 @@
 //! Frame: home ENU, metres; the setpoint's vertical part is "up".
 
 use super::estimator::nearest_on_map;
+use crate::planner::flight::first_crossing;
 use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy, UnitDir};
 
 /// Tunables.
@@ -35,8 +36,10 @@ pub struct ExecutorConfig {
     pub arrive_m: f64,
     /// A shortcut ends at a fix only after this much flown on it, metres.
     pub leave_m: f64,
-    /// Climb/descent gain, 1/s, and limit, m/s.
+    /// Climb/descent gain, 1/s.
     pub alt_gain_1_s: f64,
+    /// Gain steering back onto a shortcut's line, 1/s.
+    pub line_gain_1_s: f64,
     /// Vertical speed limit, m/s.
     pub max_vz_m_s: f64,
 }
@@ -64,14 +67,18 @@ pub enum ActiveLeg {
         /// Committed shortcut after it.
         then: Option<UnitDir>,
     },
-    /// A direction through unmapped area.
+    /// A direction through unmapped area, flown as the line from where it was planned.
     Shortcut {
+        /// Where it was planned (the line's origin), estimate frame.
+        origin: EnuM,
         /// Direction in the estimate's frame.
         direction: UnitDir,
         /// Flown on this leg, metres.
         flown_m: f64,
         /// Fault beyond this, metres.
         max_m: f64,
+        /// A fix ends the leg only after this much flown, metres.
+        leave_m: f64,
     },
     /// GPS is back: straight home.
     Direct,
@@ -163,6 +170,11 @@ impl Executor {
         out: &mut Vec<Progress>,
     ) -> Result<(), PlanError> {
         self.plans += 1;
+        if pos.pos.dist(self.map.goal()) <= self.cfg.arrive_m {
+            self.leg = ActiveLeg::Home;
+            out.push(Progress::Arrived);
+            return Ok(());
+        }
         let step = self.cfg.strategy.step(&self.map, pos, self.cfg.drift)?;
         let case = step.case.name();
         match step.leg {
@@ -185,7 +197,7 @@ impl Executor {
                 });
             }
             Leg::Shortcut { direction } => {
-                self.start_shortcut(direction, from, case, out);
+                self.start_shortcut(direction, pos, case, out);
             }
         }
         Ok(())
@@ -194,17 +206,29 @@ impl Executor {
     fn start_shortcut(
         &mut self,
         direction: UnitDir,
-        from: EnuM,
+        at: &PathPos,
         case: &'static str,
         out: &mut Vec<Progress>,
     ) {
-        // The crossing is certain within the map's far bound from the start; beyond it with a
-        // margin, something broke the drift bound.
-        let max_m = 1.2 * self.map.far_m(from) + 20.0;
+        let from = at.pos;
+        // Fixes near the start are the mapped ground the leg leaves: a fix ends the leg only
+        // after leave_m, or half the shortest crossing distance over the drift extremes when
+        // the leg is shorter than that.
+        let a = self.cfg.drift.alpha_rad();
+        let shortest_m = [-a, 0.0, a]
+            .iter()
+            .filter_map(|&e| first_crossing(&self.map, at, direction.rotated(e)).map(|c| c.dist_m))
+            .fold(f64::INFINITY, f64::min);
+        let leave_m = self.cfg.leave_m.min(0.5 * shortest_m);
+        // The crossing is certain before the ray leaves the map's bounding box; beyond that
+        // (with a margin for the turn onto the line), something broke the drift bound.
+        let max_m = self.map.reach_from(from) + 2.0 * self.cfg.leave_m + 20.0;
         self.leg = ActiveLeg::Shortcut {
+            origin: from,
             direction,
             flown_m: 0.0,
             max_m,
+            leave_m,
         };
         out.push(Progress::Leg {
             kind: "shortcut",
@@ -218,8 +242,10 @@ impl Executor {
     /// next leg from the fix, snapped onto the map). Otherwise nothing to do.
     pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
         let mut out = Vec::new();
-        if let ActiveLeg::Shortcut { flown_m, .. } = self.leg
-            && flown_m >= self.cfg.leave_m
+        if let ActiveLeg::Shortcut {
+            flown_m, leave_m, ..
+        } = self.leg
+            && flown_m >= leave_m
         {
             let (seg, q, _) = nearest_on_map(&self.map, fix);
             match self.map.locate_on_edge(seg, q) {
@@ -267,6 +293,19 @@ impl Executor {
         d * (speed / dist)
     }
 
+    /// Velocity along the line `origin + t * dir`, steering back onto it: the vehicle turns
+    /// and brakes when a leg starts, and the drift bound is about the line, not about a
+    /// direction flown from wherever the turn ended.
+    fn along_line(&self, pos: EnuM, origin: EnuM, dir: UnitDir) -> EnuM {
+        let off = pos - origin;
+        let left = EnuM::new(-dir.y, dir.x);
+        let cross_m = off.dot(left);
+        let speed = self.cfg.speed_m_s;
+        let correction = (-self.cfg.line_gain_1_s * cross_m).clamp(-0.8 * speed, 0.8 * speed);
+        let along = (speed * speed - correction * correction).sqrt();
+        dir.scaled(along) + left * correction
+    }
+
     /// The setpoint for the estimate `pos` (and the height `alt_up_m` above home), with what
     /// happened on the way.
     pub fn step(&mut self, pos: EnuM, alt_up_m: f64) -> (Setpoint, Vec<Progress>) {
@@ -307,7 +346,7 @@ impl Executor {
             if done {
                 let (end, then) = (*end, *then);
                 match then {
-                    Some(dir) => self.start_shortcut(dir, end.pos, "committed", &mut out),
+                    Some(dir) => self.start_shortcut(dir, &end, "committed", &mut out),
                     None => {
                         if let Err(e) = self.plan(&end, end.pos, &mut out) {
                             out.push(Progress::Fault(format!("planner: {e}")));
@@ -335,7 +374,9 @@ impl Executor {
                 Some(&target) => self.towards(pos, target, *next + 1 == waypoints.len()),
                 None => EnuM::new(0.0, 0.0),
             },
-            ActiveLeg::Shortcut { direction, .. } => direction.scaled(self.cfg.speed_m_s),
+            ActiveLeg::Shortcut {
+                origin, direction, ..
+            } => self.along_line(pos, *origin, *direction),
             ActiveLeg::Direct | ActiveLeg::Home => self.towards(pos, home, true),
         };
         (
@@ -362,6 +403,7 @@ mod tests {
             arrive_m: 1.0,
             leave_m: 5.0,
             alt_gain_1_s: 0.5,
+            line_gain_1_s: 0.5,
             max_vz_m_s: 1.5,
         }
     }

@@ -446,6 +446,7 @@ impl Daemon {
             arrive_m: 1.0,
             leave_m: (3.0 * self.cfg.estimator.sitl.reloc_radius_m).max(5.0),
             alt_gain_1_s: 0.5,
+            line_gain_1_s: 0.5,
             max_vz_m_s: 1.5,
         })
     }
@@ -540,6 +541,18 @@ impl Daemon {
         }
     }
 
+    /// Hold setpoints go out only where they cannot disturb the flight: PX4 stores them
+    /// outside OFFBOARD (its entry needs the stream), but ArduPilot acts on them at once in
+    /// GUIDED (a zero velocity would cancel a takeover or a companion's own GUIDED flight),
+    /// so there they wait for our mode request.
+    fn hold_allowed(&self) -> bool {
+        match self.vehicle.flavour {
+            Some(Flavour::Px4) => true,
+            Some(Flavour::ArduPilot) => !matches!(self.phase, Phase::Monitoring),
+            None => false,
+        }
+    }
+
     fn time_boot_ms(&self) -> u32 {
         (self.started.elapsed().as_millis() % u128::from(u32::MAX)) as u32
     }
@@ -587,7 +600,7 @@ impl Daemon {
                 let text = format!("Homeward: homing, {:.0} m to home", pos.norm());
                 self.say(MavSeverity::MAV_SEVERITY_INFO, &text).await;
             }
-        } else if self.hold {
+        } else if self.hold && self.hold_allowed() {
             let ms = self.time_boot_ms();
             let hold = Setpoint {
                 vel_m_s: EnuM::new(0.0, 0.0),
