@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
-# The main job on built-in defaults: the paper's Table 1 (section 5.1), reproduced by the
-# Monte-Carlo study and printed next to the paper's figures. Extra arguments go to
-# `homeward table1` (e.g. --strategy retrace, --json, --graphs 200).
+# The main job on built-in defaults: the SITL demo. The fake autopilot (PX4 flavour) flies a
+# mission, its GPS fix is cut far from home, `homeward run` takes over and brings it home on
+# shortcuts; the summary is measured on the fake's ground truth (distance flown vs direct,
+# error at home, takeover time). About 2 minutes in real time.
+#   bash scripts/run.sh [--flavour ardupilot] [--json] [--keep DIR]
+# The paper's Table 1 study: ./target/release/homeward table1 (see README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-cargo build --release --quiet
-exec ./target/release/homeward table1 "$@"
+cargo build --release --quiet --bin homeward
+export HOMEWARD_BIN="$PWD/target/release/homeward"
+exec python3 sitl/homing_run.py demo "$@"

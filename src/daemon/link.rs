@@ -25,7 +25,8 @@ pub enum Incoming {
 /// An open connection and its reader task.
 pub struct Link {
     address: String,
-    conn: Arc<AsyncConnection<MavMessage>>,
+    /// `None` while closed (after a failure, until the next reconnect).
+    conn: Option<Arc<AsyncConnection<MavMessage>>>,
     reader: JoinHandle<()>,
     rx: mpsc::Receiver<Incoming>,
     header: MavHeader,
@@ -70,17 +71,28 @@ fn spawn_reader(
     })
 }
 
+type Opened = (
+    Arc<AsyncConnection<MavMessage>>,
+    JoinHandle<()>,
+    mpsc::Receiver<Incoming>,
+);
+
+async fn open(address: &str) -> std::io::Result<Opened> {
+    let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
+    conn.set_protocol_version(MavlinkVersion::V2);
+    let conn = Arc::new(conn);
+    let (tx, rx) = mpsc::channel(1024);
+    let reader = spawn_reader(conn.clone(), tx);
+    Ok((conn, reader, rx))
+}
+
 impl Link {
     /// Opens `address` (`udpin:`, `udpout:`, `tcpout:`, `serial:DEV:BAUD`) and starts reading.
     pub async fn connect(address: &str, header: MavHeader) -> std::io::Result<Self> {
-        let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
-        conn.set_protocol_version(MavlinkVersion::V2);
-        let conn = Arc::new(conn);
-        let (tx, rx) = mpsc::channel(1024);
-        let reader = spawn_reader(conn.clone(), tx);
+        let (conn, reader, rx) = open(address).await?;
         Ok(Self {
             address: address.to_string(),
-            conn,
+            conn: Some(conn),
             reader,
             rx,
             header,
@@ -88,24 +100,49 @@ impl Link {
         })
     }
 
-    /// Closes and reopens the connection (after a link loss).
+    /// Whether a connection is open (false after [`Self::close`] or a failed reconnect).
+    pub fn is_open(&self) -> bool {
+        self.conn.is_some()
+    }
+
+    /// Closes the connection: the reader stops, sends are dropped, `recv` waits until a
+    /// [`Self::reconnect`].
+    pub async fn close(&mut self) {
+        let old = std::mem::replace(&mut self.reader, tokio::spawn(async {}));
+        old.abort();
+        let _ = old.await;
+        // Our handle on the old connection goes too: a `udpin` socket must be closed before
+        // its port can be bound again.
+        self.conn = None;
+    }
+
+    /// Closes and reopens the connection (after a link loss). On failure the link stays
+    /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
-        self.reader.abort();
-        let _ = (&mut self.reader).await;
-        let fresh = Self::connect(&self.address, self.header).await?;
-        *self = fresh;
+        self.close().await;
+        let (conn, reader, rx) = open(&self.address).await?;
+        self.conn = Some(conn);
+        let _ = std::mem::replace(&mut self.reader, reader);
+        self.rx = rx;
         Ok(())
     }
 
-    /// The next incoming item (cancel-safe). `None` if the reader has stopped.
+    /// The next incoming item (cancel-safe). `None` if the reader has stopped. Waits forever
+    /// while the link is closed.
     pub async fn recv(&mut self) -> Option<Incoming> {
+        if self.conn.is_none() {
+            return std::future::pending().await;
+        }
         self.rx.recv().await
     }
 
-    /// Sends a message; failures (no peer yet on `udpin`, a full buffer) are logged, not
-    /// fatal: the daemon keeps going and the link-loss logic decides about reconnecting.
+    /// Sends a message; failures (no peer yet on `udpin`, a full buffer, a closed link) are
+    /// logged, not fatal: the daemon keeps going and the link-loss logic reconnects.
     pub async fn send(&self, msg: &MavMessage) -> bool {
-        match self.conn.send(&self.header, msg).await {
+        let Some(conn) = &self.conn else {
+            return false;
+        };
+        match conn.send(&self.header, msg).await {
             Ok(_) => true,
             Err(e) => {
                 tracing::debug!(error = %e, "send failed");

@@ -301,12 +301,13 @@ impl Daemon {
                     }
                 }
                 Wake::Link(Some(Incoming::Closed(why))) => {
+                    // Reopened by the slow tick, at most every link_timeout_s.
                     self.emit(json!({"event": "link_closed", "reason": why}));
-                    self.reconnect().await;
+                    self.link.close().await;
                 }
                 Wake::Link(None) => {
                     self.emit(json!({"event": "link_closed", "reason": "reader stopped"}));
-                    self.reconnect().await;
+                    self.link.close().await;
                 }
             }
             self.drain_fsm().await;
@@ -559,8 +560,12 @@ impl Daemon {
 
     async fn on_control_tick(&mut self) {
         let t = self.now();
-        let h = self.detector.on_tick(t);
-        self.on_health(h).await;
+        // GPS_RAW_INT missing counts against the GPS only while the rest of the link talks:
+        // a silent link is a link problem (handled as such), not a GPS failure.
+        if self.last_heard_s.is_some_and(|s| t - s < 0.5) {
+            let h = self.detector.on_tick(t);
+            self.on_health(h).await;
+        }
         // Position source.
         let outputs = match (&mut self.source, self.outage) {
             (Some(s), Some(_)) => s.poll(t),
@@ -763,8 +768,7 @@ impl Daemon {
             self.link_up = false;
             self.emit(json!({"event": "link_lost"}));
         }
-        if !self.link_up
-            && self.last_heard_s.is_some()
+        if (!self.link.is_open() || (!self.link_up && self.last_heard_s.is_some()))
             && t - self.last_reconnect_s >= self.cfg.link.link_timeout_s
         {
             self.reconnect().await;

@@ -1,0 +1,391 @@
+#!/usr/bin/env python3
+"""Runs `homeward run` against the fake autopilot and reports what happened, from the
+fake's ground truth (not from what the daemon believes).
+
+Used by the main job (the SITL demo: ``python3 sitl/homing_run.py demo``), by
+``scripts/bench-daemon`` and by the SITL tests (``tests/sitl/test_daemon.py``), so all three
+measure the same way.
+
+Time bases: the fake's ``t_s`` (truth records, scenario events) starts with its process; the
+daemon's events carry ``wall_s``. Takeover latency is measured on the fake's clock alone:
+the first truth record in the control mode (PX4 OFFBOARD, ArduPilot GUIDED) after the
+scheduled GPS failure, minus the failure time and the daemon's debounce.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+REPO = Path(__file__).resolve().parents[1]
+FAKE = REPO / "sitl" / "fake_autopilot.py"
+CONTROL_MODES = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+LAND_MODES = {"AUTO.LAND", "LAND"}
+
+
+def default_binary() -> Path:
+    env = os.environ.get("HOMEWARD_BIN")
+    if env:
+        return Path(env)
+    for p in (REPO / "target" / "release" / "homeward", REPO / "target" / "debug" / "homeward"):
+        if p.exists():
+            return p
+    return REPO / "target" / "debug" / "homeward"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    return json.dumps(str(v))
+
+
+def write_config(path: Path, sections: dict[str, dict[str, Any]]) -> None:
+    lines = []
+    for name, keys in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {toml_value(v)}" for k, v in keys.items()]
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def demo_scenario(cut_s: float = 40.0) -> dict:
+    """The main job's flight: out along a street, a turn, GPS jammed away from home."""
+    return {
+        "description": "homeward demo: mission with turns, GPS fix lost far from home",
+        "takeoff_alt_m": 20,
+        "cruise_speed_m_s": 8,
+        "wind": {"e_m_s": 2.0, "n_m_s": -1.0, "gust_std_m_s": 0.3, "gust_tau_s": 3},
+        "auto": {"arm_at_s": 1, "takeoff": True, "mission": True},
+        "mission": [
+            {"e_m": 0, "n_m": 120},
+            {"e_m": -120, "n_m": 120},
+            {"e_m": -120, "n_m": 40},
+        ],
+        "events": [{"t_s": cut_s, "event": "gps_fail", "kind": "fix_drop"}],
+    }
+
+
+def short_scenario(cut_s: float = 24.0, extra_events: Optional[list] = None, takeoff_alt_m: float = 10) -> dict:
+    """A short L for the tests: 60 m north, 60 m west, GPS cut near the corner's end."""
+    return {
+        "description": "short L, GPS fix drop",
+        "takeoff_alt_m": takeoff_alt_m,
+        "cruise_speed_m_s": 8,
+        "auto": {"arm_at_s": 1, "takeoff": True, "mission": True},
+        "mission": [{"e_m": 0, "n_m": 60}, {"e_m": -60, "n_m": 60}],
+        "events": [{"t_s": cut_s, "event": "gps_fail", "kind": "fix_drop"}] + list(extra_events or []),
+    }
+
+
+@dataclass
+class Flight:
+    flavour: str
+    scenario: dict
+    duration_s: float
+    config: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Overrides of the daemon's SITL configuration, by section."""
+    stop_when: Optional[Callable[[list[dict]], bool]] = None
+    """Checked on every daemon event; the flight ends `linger_s` after it returns true."""
+    linger_s: float = 3.0
+    restart_daemon_at_s: Optional[float] = None
+    """Kill the daemon with SIGKILL at this fake time and start it again (same state dir)."""
+    start_daemon: bool = True
+    fake_args: list[str] = field(default_factory=list)
+    binary: Path = field(default_factory=default_binary)
+
+
+@dataclass
+class Result:
+    flavour: str
+    events: list[dict]
+    """Daemon events of every daemon process, in order."""
+    truth: list[dict]
+    cut_s: Optional[float]
+    debounce_s: float
+    daemon_cpu_s: float
+    daemon_wall_s: float
+    daemon_max_rss_kib: int
+    daemon_exit_codes: list[int]
+    workdir: Path
+
+    def first(self, **match: Any) -> Optional[dict]:
+        return next((e for e in self.events if all(e.get(k) == v for k, v in match.items())), None)
+
+    def all(self, **match: Any) -> list[dict]:
+        return [e for e in self.events if all(e.get(k) == v for k, v in match.items())]
+
+    def control_truth_s(self) -> Optional[float]:
+        mode = CONTROL_MODES[self.flavour]
+        after = self.cut_s if self.cut_s is not None else 0.0
+        return next((r["t_s"] for r in self.truth if r["t_s"] >= after and r["mode"] == mode), None)
+
+    def takeover_s(self) -> Optional[float]:
+        """Control mode in the truth, after the GPS cut plus the debounce."""
+        c = self.control_truth_s()
+        if c is None or self.cut_s is None:
+            return None
+        return c - (self.cut_s + self.debounce_s)
+
+    def landed_record(self) -> Optional[dict]:
+        """The truth where the vehicle was handed to a landing mode (after the cut)."""
+        after = self.cut_s or 0.0
+        return next((r for r in self.truth if r["t_s"] >= after and r["mode"] in LAND_MODES), None)
+
+    def home_error_m(self) -> Optional[float]:
+        """Horizontal distance from home at the end of the landing (or the last record)."""
+        start = self.landed_record()
+        if start is None:
+            return None
+        later = [r for r in self.truth if r["t_s"] >= start["t_s"]]
+        on_ground = next((r for r in later if r["landed_state"] == "ON_GROUND"), None)
+        r = on_ground or later[-1]
+        return math.hypot(r["x_e_m"], r["y_n_m"])
+
+    def flown_m(self) -> Optional[tuple[float, float]]:
+        """(true distance flown from takeover to the landing hand-back, straight distance
+        from the takeover position to home)."""
+        c = self.control_truth_s()
+        land = self.landed_record()
+        if c is None or land is None:
+            return None
+        seg = [r for r in self.truth if c <= r["t_s"] <= land["t_s"]]
+        if len(seg) < 2:
+            return None
+        d = sum(math.hypot(b["x_e_m"] - a["x_e_m"], b["y_n_m"] - a["y_n_m"]) for a, b in zip(seg, seg[1:]))
+        return d, math.hypot(seg[0]["x_e_m"], seg[0]["y_n_m"])
+
+    def summary(self) -> dict:
+        flown = self.flown_m()
+        land = self.landed_record()
+        c = self.control_truth_s()
+        cpu = 100.0 * self.daemon_cpu_s / self.daemon_wall_s if self.daemon_wall_s > 0 else None
+        return {
+            "flavour": self.flavour,
+            "takeover_s": self.takeover_s(),
+            "flown_m": flown[0] if flown else None,
+            "direct_m": flown[1] if flown else None,
+            "flown_over_direct": (flown[0] / flown[1]) if flown and flown[1] > 0 else None,
+            "homing_s": (land["t_s"] - c) if land and c is not None else None,
+            "home_error_m": self.home_error_m(),
+            "legs": len(self.all(event="leg")),
+            "fixes": next((e.get("fixes") for e in self.events if e["event"] == "arrived"), None),
+            "cpu_pct": cpu,
+            "rss_mib": self.daemon_max_rss_kib / 1024.0,
+        }
+
+
+class _Daemon:
+    """One daemon process, its stdout read by a thread, its CPU and memory sampled."""
+
+    def __init__(self, binary: Path, config: Path, sink: list[dict], lock: threading.Lock, on_event: Callable[[], None]) -> None:
+        self.proc = subprocess.Popen(
+            [str(binary), "run", "--config", str(config)],
+            stdout=subprocess.PIPE,
+            stderr=open(config.parent / "daemon.err", "a"),
+            text=True,
+            env={**os.environ, "RUST_BACKTRACE": "0"},
+        )
+        self.started = time.monotonic()
+        self.cpu_s = 0.0
+        self.max_rss_kib = 0
+        self._tick = os.sysconf("SC_CLK_TCK")
+
+        def read() -> None:
+            assert self.proc.stdout is not None
+            for line in self.proc.stdout:
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    ev = json.loads(line)
+                except json.JSONDecodeError:
+                    ev = {"event": "unparsable_output", "line": line}
+                with lock:
+                    sink.append(ev)
+                on_event()
+
+        self.reader = threading.Thread(target=read, daemon=True)
+        self.reader.start()
+
+    def sample(self) -> None:
+        try:
+            stat = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            self.cpu_s = (int(stat[11]) + int(stat[12])) / self._tick
+            for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    self.max_rss_kib = max(self.max_rss_kib, int(line.split()[1]))
+        except (OSError, IndexError, ValueError):
+            pass
+
+    def stop(self, kill: bool = False) -> int:
+        if self.proc.poll() is None:
+            if kill:
+                self.proc.kill()
+            else:
+                self.proc.terminate()
+        try:
+            rc = self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self.reader.join(timeout=2)
+        return rc
+
+
+def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
+    """Flies `flight` in real time and returns the daemon's events and the truth."""
+    own = workdir is None
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="homeward-sitl-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    mav_port, truth_port = free_udp_port(), free_udp_port()
+    cfg = {
+        "link": {"connection": f"udpin:127.0.0.1:{mav_port}"},
+        "homing": {"altitude_m": float(flight.scenario.get("takeoff_alt_m", 30)), "speed_m_s": 8.0},
+        "mapping": {"state_dir": str(workdir / "state")},
+        "estimator": {"source": "sitl-odometry", "simulation": True},
+        "estimator.sitl": {"truth_udp": f"127.0.0.1:{truth_port}"},
+    }
+    for sec, keys in flight.config.items():
+        cfg.setdefault(sec, {}).update(keys)
+    config_path = workdir / "homeward.toml"
+    write_config(config_path, cfg)
+    scenario_path = workdir / "scenario.json"
+    scenario_path.write_text(json.dumps(flight.scenario))
+    truth_path = workdir / "truth.jsonl"
+    cut = next((e["t_s"] for e in flight.scenario.get("events", []) if e["event"] == "gps_fail"), None)
+    debounce = float(cfg.get("gps_loss", {}).get("debounce_s", 0.5))
+
+    events: list[dict] = []
+    lock = threading.Lock()
+    stop_at: list[float] = []
+
+    def check() -> None:
+        if flight.stop_when and not stop_at:
+            with lock:
+                snapshot = list(events)
+            if flight.stop_when(snapshot):
+                stop_at.append(time.monotonic() + flight.linger_s)
+
+    daemons: list[_Daemon] = []
+    if flight.start_daemon:
+        daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
+        time.sleep(0.3)
+    spawn = time.monotonic()
+    fake = subprocess.Popen(
+        [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", f"udpout:127.0.0.1:{mav_port}",
+         "--scenario", str(scenario_path), "--truth-log", str(truth_path), "--truth-log-hz", "10",
+         "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "20",
+         "--duration-s", str(flight.duration_s), *flight.fake_args],
+        stdout=subprocess.DEVNULL,
+        stderr=open(workdir / "fake.log", "w"),
+    )
+    restarted = flight.restart_daemon_at_s is None
+    codes: list[int] = []
+    try:
+        while fake.poll() is None:
+            time.sleep(0.1)
+            for d in daemons[-1:]:
+                d.sample()
+            if not restarted and time.monotonic() - spawn >= flight.restart_daemon_at_s:
+                restarted = True
+                codes.append(daemons[-1].stop(kill=True))
+                with lock:
+                    events.append({"event": "test_daemon_killed"})
+                daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
+            if stop_at and time.monotonic() >= stop_at[0]:
+                break
+    finally:
+        if fake.poll() is None:
+            fake.terminate()
+            try:
+                fake.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                fake.kill()
+        for d in daemons[-1:]:
+            d.sample()
+        codes += [d.stop() for d in daemons[len(codes):]]
+    truth = []
+    if truth_path.exists():
+        for line in truth_path.read_text().splitlines():
+            try:
+                truth.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass  # the last line may be cut when the fake is stopped
+    result = Result(
+        flavour=flight.flavour,
+        events=events,
+        truth=truth,
+        cut_s=cut,
+        debounce_s=debounce,
+        daemon_cpu_s=sum(d.cpu_s for d in daemons),
+        daemon_wall_s=sum(time.monotonic() - d.started for d in daemons[:1]),
+        daemon_max_rss_kib=max((d.max_rss_kib for d in daemons), default=0),
+        daemon_exit_codes=codes,
+        workdir=workdir,
+    )
+    if own and os.environ.get("HOMEWARD_KEEP_SITL") is None:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return result
+
+
+def arrived(events: list[dict]) -> bool:
+    return any(e["event"] in ("arrived", "homing_failed") for e in events)
+
+
+def landed(events: list[dict]) -> bool:
+    return any(e["event"] == "phase" and e.get("phase") == "monitoring" and not e.get("armed", True) for e in events)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["demo"], help="demo: the README's main job")
+    ap.add_argument("--flavour", choices=["px4", "ardupilot"], default="px4")
+    ap.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    ap.add_argument("--keep", type=Path, help="keep the run's files (config, truth, state) here")
+    args = ap.parse_args()
+    if not default_binary().exists():
+        print(f"homeward binary not found ({default_binary()}); build it first", file=sys.stderr)
+        return 2
+    scenario = demo_scenario()
+    print(f"SITL demo ({args.flavour}): mission of {len(scenario['mission'])} waypoints, GPS fix lost at "
+          f"t = {scenario['events'][0]['t_s']:.0f} s; the daemon maps, takes over and brings the vehicle home "
+          "(real time, about 2 minutes)...", file=sys.stderr, flush=True)
+    r = fly(Flight(args.flavour, scenario, duration_s=170.0, stop_when=landed, linger_s=1.0), args.keep)
+    s = r.summary()
+    if args.json:
+        print(json.dumps(s))
+    else:
+        def f(v: Any, fmt: str = ".2f") -> str:
+            return "n/a" if v is None else format(v, fmt)
+        print(f"autopilot flavour           {s['flavour']}")
+        print(f"takeover after debounce     {f(s['takeover_s'])} s (target <= 1.0)")
+        print(f"flown home (truth)          {f(s['flown_m'], '.1f')} m over {s['legs']} legs, {f(s['homing_s'], '.1f')} s")
+        print(f"straight line home          {f(s['direct_m'], '.1f')} m  (flown / direct = {f(s['flown_over_direct'], '.3f')})")
+        print(f"error at home (touchdown)   {f(s['home_error_m'])} m (target <= 3)")
+        print(f"daemon CPU / RSS            {f(s['cpu_pct'], '.1f')} % of a core / {f(s['rss_mib'], '.1f')} MiB")
+    ok = s["home_error_m"] is not None and s["home_error_m"] <= 3.0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

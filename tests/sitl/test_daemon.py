@@ -1,0 +1,186 @@
+"""`homeward run` against the fake autopilot, both flavours, in real time on free ports.
+
+Every check is on the fake's ground truth where it can be (the truth log), not on what the
+daemon believes. Scenarios are kept short (30-60 s each). The harness is
+`sitl/homing_run.py`, shared with the demo and `scripts/bench-daemon`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "sitl"))
+
+import homing_run  # noqa: E402
+from homing_run import Flight, arrived, fly, short_scenario  # noqa: E402
+
+BIN = homing_run.default_binary()
+pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
+
+CUT_S = 24.0
+
+
+def modes_after(r: homing_run.Result, t_s: float) -> list[str]:
+    out: list[str] = []
+    for rec in r.truth:
+        if rec["t_s"] >= t_s and (not out or out[-1] != rec["mode"]):
+            out.append(rec["mode"])
+    return out
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_takeover_and_homing_to_within_3_m(flavour: str) -> None:
+    r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=75.0, stop_when=arrived, linger_s=4.0))
+    assert r.first(event="started"), r.events
+    assert r.first(event="homing_started"), [e["event"] for e in r.events]
+    takeover = r.takeover_s()
+    assert takeover is not None and takeover <= 1.0, f"control {takeover} s after the debounce"
+    # The fake's GPS reports at 5 Hz and its clock starts with its process: the daemon
+    # cannot have taken control before the GPS was bad for the debounce time.
+    assert takeover >= -0.05, takeover
+    assert r.first(event="arrived"), [e["event"] for e in r.events]
+    err = r.home_error_m()
+    assert err is not None and err <= 3.0, f"{err} m from home"
+    flown = r.flown_m()
+    assert flown is not None
+    # The L is 60 + 60 m: retracing would fly about 120 m; the straight line is about 85 m.
+    assert flown[0] < 1.35 * flown[1], flown
+    if flavour == "ardupilot":
+        ack = r.first(event="ack", command="SET_EKF_SOURCE_SET")
+        assert ack and ack["result"] == "MAV_RESULT_ACCEPTED"
+        assert r.first(event="autopilot_text", text="EKF3 IMU0 is using external nav data")
+        # The vision feed kept the EKF failsafe away: no LAND before our hand-back.
+        assert "LAND" not in modes_after(r, CUT_S)[:-1]
+
+
+def test_pilot_override_yields_at_once_and_for_the_rest_of_the_flight() -> None:
+    override_s = CUT_S + 4.0
+    scn = short_scenario(CUT_S, [{"t_s": override_s, "event": "pilot_mode_change", "mode": "ALTCTL"}])
+    r = fly(Flight("px4", scn, duration_s=override_s + 8.0))
+    assert r.first(event="homing_started")
+    yielded = r.first(event="phase", phase="yielded")
+    assert yielded, [e.get("phase") for e in r.all(event="phase")]
+    # After the pilot's switch the vehicle never goes back to OFFBOARD.
+    assert "OFFBOARD" not in modes_after(r, override_s + 0.01), modes_after(r, CUT_S)
+    assert r.all(event="command", command="RequestControl").__len__() == 1
+
+
+def test_offboard_loss_is_not_fought() -> None:
+    """The link drops for 2 s during homing: PX4 leaves OFFBOARD (no setpoints for
+    COM_OF_LOSS_T) and holds. When the link is back the daemon sees another mode, and
+    yields: it cannot tell an autopilot failsafe from a pilot, so it does not take over
+    again."""
+    drop_s = CUT_S + 3.0
+    scn = short_scenario(CUT_S, [{"t_s": drop_s, "event": "link_drop", "duration_s": 2.0}])
+    r = fly(Flight("px4", scn, duration_s=drop_s + 10.0))
+    assert r.first(event="homing_started")
+    assert r.first(event="link_lost") or r.first(event="phase", phase="yielded")
+    assert r.first(event="phase", phase="yielded"), [e.get("phase") for e in r.all(event="phase")]
+    assert "OFFBOARD" not in modes_after(r, drop_s + 2.5), modes_after(r, CUT_S)
+
+
+def test_link_loss_reconnect_then_takeover() -> None:
+    """A 5 s link loss during the mission (longer than link_timeout_s): the daemon reports it,
+    reopens the link, gets the streams again and still takes over at the GPS cut."""
+    scn = short_scenario(CUT_S, [{"t_s": 14.0, "event": "link_drop", "duration_s": 5.0}])
+    r = fly(Flight("ardupilot", scn, duration_s=70.0, stop_when=arrived, linger_s=2.0))
+    lost = r.first(event="link_lost")
+    assert lost, [e["event"] for e in r.events]
+    assert r.first(event="reconnected")
+    ups = r.all(event="link_up")
+    assert len(ups) >= 2 and ups[-1]["wall_s"] > lost["wall_s"]
+    takeover = r.takeover_s()
+    assert takeover is not None and takeover <= 1.0
+    assert r.first(event="arrived")
+
+
+@pytest.mark.parametrize("mode,flavour", [("finish", "ardupilot"), ("rtl", "px4")])
+def test_gps_recovery_mid_homing(mode: str, flavour: str) -> None:
+    back_s = CUT_S + 3.0
+    scn = short_scenario(CUT_S, [{"t_s": back_s, "event": "gps_restore"}])
+    cfg = {"homing": {"on_gps_recovery": mode}, "gps_loss": {"recovery_s": 2.0}}
+    if mode == "finish":
+        r = fly(Flight(flavour, scn, config=cfg, duration_s=70.0, stop_when=arrived, linger_s=4.0))
+        assert r.first(event="leg", case="gps"), [e.get("case") for e in r.all(event="leg")]
+        assert r.first(event="ekf_source_set", set=1), "back to the GPS source set"
+        assert r.first(event="arrived")
+        err = r.home_error_m()
+        assert err is not None and err <= 3.0, err
+    else:
+        r = fly(Flight(flavour, scn, config=cfg, duration_s=back_s + 10.0))
+        assert r.first(event="command", command="HandBack(Rtl)")
+        assert "AUTO.RTL" in modes_after(r, back_s), modes_after(r, CUT_S)
+
+
+def test_daemon_restart_mid_flight_keeps_the_map() -> None:
+    """SIGKILL during the mission's second leg, restart: the map comes back from disk and the
+    homing after the cut uses it (a map starting away from home would be refused)."""
+    r = fly(Flight("px4", short_scenario(CUT_S), duration_s=75.0, stop_when=arrived, linger_s=3.0,
+                   restart_daemon_at_s=CUT_S - 6.0))
+    killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
+    after = r.events[killed:]
+    loaded = next((e for e in after if e["event"] == "map" and e.get("loaded")), None)
+    assert loaded and loaded["loaded"] >= 5, [e for e in after if e["event"] == "map"]
+    started = next(e for e in after if e["event"] == "homing_started")
+    assert started["keyframes"] > loaded["loaded"]
+    assert any(e["event"] == "arrived" for e in after)
+    err = r.home_error_m()
+    assert err is not None and err <= 3.0, err
+
+
+def test_no_takeover_on_the_ground_or_with_the_shipped_estimator() -> None:
+    # Never armed: the GPS loss is detected but control is never requested.
+    scn = {"description": "on the ground", "events": [{"t_s": 3.0, "event": "gps_fail", "kind": "fix_drop"}]}
+    r = fly(Flight("px4", scn, duration_s=6.0))
+    assert r.first(event="gps", health="lost")
+    assert not r.first(event="command", command="RequestControl")
+    # The shipped estimator ("vision") does not exist yet: the daemon maps and watches but
+    # never takes control, and says so.
+    r = fly(Flight("px4", short_scenario(12.0), duration_s=16.0,
+                   config={"estimator": {"source": "vision", "simulation": False}}))
+    assert r.first(event="warning")
+    assert r.first(event="gps", health="lost")
+    assert not r.first(event="command", command="RequestControl")
+    assert "OFFBOARD" not in modes_after(r, 0.0)
+
+
+def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
+    """The simulated odometry turns 40 degrees (alpha is 10): the shortcut can miss the map.
+    The daemon must notice (no crossing within the map's reach, or home never found) and
+    land rather than fly on."""
+    cfg = {"estimator.sitl": {"heading_error_deg": 40.0}}
+    r = fly(Flight("px4", short_scenario(CUT_S), config=cfg, duration_s=80.0, stop_when=arrived, linger_s=2.0))
+    assert r.first(event="homing_started")
+    failed = r.first(event="homing_failed")
+    if failed is None:
+        # It may still have found the map and come home; then it must really be home.
+        err = r.home_error_m()
+        assert err is not None and err <= 3.0, (err, [e["event"] for e in r.events])
+    else:
+        assert r.first(event="command", command="HandBack(Land)")
+        land = r.landed_record()
+        assert land is not None
+        assert math.hypot(land["x_e_m"], land["y_n_m"]) < 250.0
+
+
+def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
+    import shutil
+    import subprocess
+
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze not installed")
+    unit = (REPO / "config" / "homeward.service").read_text().replace("/usr/local/bin/homeward", str(BIN))
+    text = unit
+    for key in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "StateDirectory=homeward", "NoNewPrivileges=yes"):
+        assert key in text, key
+    path = tmp_path / "homeward.service"
+    path.write_text(unit)
+    out = subprocess.run([tool, "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "homeward.service" not in out.stderr, out.stderr
