@@ -122,7 +122,7 @@ impl Link {
         self.close().await;
         let (conn, reader, rx) = open(&self.address).await?;
         self.conn = Some(conn);
-        let _ = std::mem::replace(&mut self.reader, reader);
+        self.reader = reader; // the placeholder left by close() is finished
         self.rx = rx;
         Ok(())
     }
