@@ -248,10 +248,29 @@ class FakeAutopilot:
         elif kind == "ODOMETRY":
             if msg.frame_id in (1, 16, 18, 20) and msg.quality >= 0:
                 self._extnav(msg.x, msg.y)
+        elif kind == "PARAM_REQUEST_READ":
+            if self._for_me(msg.target_system, msg.target_component):
+                self._param_read(msg)
         elif kind == "SET_GPS_GLOBAL_ORIGIN":
             if msg.target_system in (0, self.sysid) and not self.home_set:
                 self.home_set = True
                 log.info("EKF origin set by SET_GPS_GLOBAL_ORIGIN (frames keep the scenario home)")
+
+    def _param_read(self, msg: Any) -> None:
+        """PARAM_REQUEST_READ by name (param_index -1) or index: one PARAM_VALUE (REAL32);
+        an unknown name gets no answer, as on ArduPilot."""
+        params = self.rules.parameters()
+        names = list(params)
+        pid = msg.param_id
+        name = (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\x00")
+        if msg.param_index >= 0:
+            if msg.param_index >= len(names):
+                return
+            name = names[msg.param_index]
+        if name not in params:
+            return
+        self._outbox.append(mavlink.MAVLink_param_value_message(
+            name.encode("ascii"), params[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name)))
 
     def truth_record(self) -> dict[str, Any]:
         """Ground truth now (what really happens, whatever the autopilot reports)."""

@@ -326,6 +326,10 @@ class Rules:
         """Whether GLOBAL_POSITION_INT is published now."""
         return True
 
+    def parameters(self) -> dict[str, float]:
+        """Parameters answered to PARAM_REQUEST_READ (by name); none by default."""
+        return {}
+
     def failsafe_active(self) -> bool:
         """Any failsafe active (HEARTBEAT system_status CRITICAL)."""
         return False
@@ -525,6 +529,23 @@ class ArduPilotRules(Rules):
     default_fix_type = FIX_RTK_FIXED  # what ArduCopter SITL reported in the measured run
     local_frames = frozenset({1, 7, 8, 9})  # LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED
     guided_speed_from_cruise = True
+
+    # EK3_SRCn_POSXY / VELXY values (ArduPilot AP_NavEKF_Source: 0 None, 3 GPS, 6 ExtNav).
+    _SOURCE_CODES = {"none": 0.0, "gps": 3.0, "extnav": 6.0}
+
+    def parameters(self) -> dict[str, float]:
+        """The parameters the fake's behaviour rests on, under ArduPilot's names: VISO_TYPE,
+        the EK3 source sets (POSZ 1 = baro, YAW 1 = compass: what the measured set-up used),
+        FS_EKF_ACTION, GUID_TIMEOUT."""
+        out = {"VISO_TYPE": float(self.p.viso_type), "FS_EKF_ACTION": float(self.p.fs_ekf_action),
+               "GUID_TIMEOUT": float(self.p.guid_timeout_s)}
+        for n, src in sorted(self.p.source_sets.items()):
+            code = self._SOURCE_CODES.get(src, 0.0)
+            out[f"EK3_SRC{n}_POSXY"] = code
+            out[f"EK3_SRC{n}_VELXY"] = code
+            out[f"EK3_SRC{n}_POSZ"] = 1.0
+            out[f"EK3_SRC{n}_YAW"] = 1.0
+        return out
 
     def __init__(self, params: ArduPilotParams) -> None:
         super().__init__()

@@ -54,6 +54,9 @@ def test_takeover_and_homing_to_within_3_m(flavour: str) -> None:
         ack = r.first(event="ack", command="SET_EKF_SOURCE_SET")
         assert ack and ack["result"] == "MAV_RESULT_ACCEPTED"
         assert r.first(event="autopilot_text", text="EKF3 IMU0 is using external nav data")
+        # The start-up parameter check read what the fake has, and found it right.
+        assert r.first(event="param", name="VISO_TYPE", ok=True)
+        assert r.first(event="param", name="EK3_SRC2_POSXY", ok=True)
         # The vision feed kept the EKF failsafe away: no LAND before our hand-back.
         assert "LAND" not in modes_after(r, CUT_S)[:-1]
 
@@ -166,6 +169,14 @@ def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
         land = r.landed_record()
         assert land is not None
         assert math.hypot(land["x_e_m"], land["y_n_m"]) < 250.0
+
+
+def test_a_wrong_ardupilot_parameter_is_reported() -> None:
+    scn = {"description": "parameters", "ardupilot": {"viso_type": 0}}
+    r = fly(Flight("ardupilot", scn, duration_s=5.0))
+    bad = r.first(event="param", name="VISO_TYPE")
+    assert bad and bad["ok"] is False and bad["value"] == 0.0, [e for e in r.events if e["event"] == "param"]
+    assert not r.first(event="warning", text="parameters not readable (check them by hand): VISO_TYPE")
 
 
 def test_the_systemd_unit_verifies(tmp_path: Path) -> None:

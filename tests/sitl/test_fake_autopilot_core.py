@@ -95,6 +95,20 @@ def test_request_message_and_unknown_command_are_acked() -> None:
     assert Harness("px4").command(SOURCE_SET, 2) == MAV_RESULT_UNSUPPORTED
 
 
+def test_ardupilot_answers_parameter_reads_by_name_px4_has_none() -> None:
+    h = Harness("ardupilot", {"ardupilot": {"viso_type": 0}})
+    h.run(0.2)
+    for name in ("VISO_TYPE", "EK3_SRC2_POSXY", "EK3_SRC1_POSXY", "NO_SUCH_PARAM"):
+        h.send(mavlink.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+    h.run(0.05)
+    got = {m.param_id: m.param_value for m in h.of_type("PARAM_VALUE")}
+    assert got == {"VISO_TYPE": 0.0, "EK3_SRC2_POSXY": 6.0, "EK3_SRC1_POSXY": 3.0}, got
+    p = Harness("px4")
+    p.send(mavlink.MAVLink_param_request_read_message(1, 1, b"VISO_TYPE", -1))
+    p.run(0.05)
+    assert not p.of_type("PARAM_VALUE")
+
+
 # ------------------------------------------------------------------------------- arming, takeoff, modes
 
 def test_ardupilot_arming_rules_and_guided_takeoff() -> None:
