@@ -111,6 +111,9 @@ class Flight:
     """Kill the daemon with SIGKILL at this fake time and start it again (same state dir)."""
     start_daemon: bool = True
     fake_args: list[str] = field(default_factory=list)
+    transport: str = "udp"
+    """udp: the fake sends to the daemon's udpin; tcp: the fake listens (tcpin), the daemon
+    connects (tcpout), retrying until the fake is up."""
     binary: Path = field(default_factory=default_binary)
 
 
@@ -258,8 +261,10 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
     workdir = Path(workdir or tempfile.mkdtemp(prefix="homeward-sitl-"))
     workdir.mkdir(parents=True, exist_ok=True)
     mav_port, truth_port = free_udp_port(), free_udp_port()
+    daemon_link = f"udpin:127.0.0.1:{mav_port}" if flight.transport == "udp" else f"tcpout:127.0.0.1:{mav_port}"
+    fake_link = f"udpout:127.0.0.1:{mav_port}" if flight.transport == "udp" else f"tcpin:127.0.0.1:{mav_port}"
     cfg = {
-        "link": {"connection": f"udpin:127.0.0.1:{mav_port}"},
+        "link": {"connection": daemon_link},
         "homing": {"altitude_m": float(flight.scenario.get("takeoff_alt_m", 30)), "speed_m_s": 8.0},
         "mapping": {"state_dir": str(workdir / "state")},
         "estimator": {"source": "sitl-odometry", "simulation": True},
@@ -292,7 +297,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         time.sleep(0.3)
     spawn = time.monotonic()
     fake = subprocess.Popen(
-        [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", f"udpout:127.0.0.1:{mav_port}",
+        [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", fake_link,
          "--scenario", str(scenario_path), "--truth-log", str(truth_path), "--truth-log-hz", "10",
          "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "20",
          "--duration-s", str(flight.duration_s), *flight.fake_args],

@@ -14,7 +14,7 @@
 //! 4. A refused mode request is retried a few times, then Homeward gives up and says so.
 //! 5. Control counts as taken on the autopilot's COMMAND_ACK (ACCEPTED) or a HEARTBEAT in
 //!    the control mode, whichever comes first. For a short grace after that, HEARTBEATs
-//!    showing the old mode are ignored (they may still be in flight, as MAVSDK's offboard
+//!    showing the mode we left are ignored; any other mode yields at once (they may still be in flight, as MAVSDK's offboard
 //!    plugin observes).
 //! 6. If the leg executor cannot go on (the drift bound was broken, the planner failed), the
 //!    vehicle is handed back with Land: without GPS and without a trusted estimate, landing
@@ -168,6 +168,8 @@ pub struct Fsm {
     holding: bool,
     /// A usable map and position source exist.
     ready: bool,
+    /// The mode when control was requested (stale HEARTBEATs may still show it).
+    mode_before: Option<Mode>,
 }
 
 impl Fsm {
@@ -182,12 +184,21 @@ impl Fsm {
             gps_lost: false,
             holding: false,
             ready: false,
+            mode_before: None,
         }
     }
 
     /// The current phase.
     pub fn phase(&self) -> Phase {
         self.phase
+    }
+
+    /// After a restart mid-flight: the flight record says the pilot took over earlier in
+    /// this flight, so no takeover until the vehicle disarms.
+    pub fn resume_yielded(&mut self) {
+        if self.phase == Phase::Monitoring {
+            self.phase = Phase::Yielded;
+        }
     }
 
     fn may_take_over(&self) -> bool {
@@ -228,9 +239,11 @@ impl Fsm {
                     }
                     self.set_phase(Phase::Monitoring, &mut out, "disarmed");
                 }
+                // A HEARTBEAT still showing the mode we left may be stale just after the
+                // switch; any other mode is somebody else's decision, at once.
                 if let Phase::Homing { since_s } = self.phase
                     && mode != Mode::Control
-                    && now_s - since_s > self.cfg.mode_grace_s
+                    && (now_s - since_s > self.cfg.mode_grace_s || Some(mode) != self.mode_before)
                 {
                     out.push(Command::StopHoming);
                     self.set_phase(
@@ -305,6 +318,7 @@ impl Fsm {
                 let ready = self.may_take_over();
                 self.hold(ready, &mut out);
                 if ready && self.gps_lost {
+                    self.mode_before = self.mode;
                     out.push(Command::RequestControl);
                     self.set_phase(
                         Phase::Requesting {
@@ -353,6 +367,44 @@ mod tests {
         let mut f = Fsm::new(cfg);
         f.step(Event::Ready(true), 0.0);
         f
+    }
+
+    #[test]
+    fn a_new_mode_inside_the_grace_yields_at_once_the_old_one_does_not() {
+        let mut f = ready_fsm(FsmConfig::default());
+        flying(&mut f, 0.0); // in OTHER (3)
+        f.step(Event::GpsLost(true), 1.0);
+        f.step(Event::ModeAck { accepted: true }, 1.05);
+        flying(&mut f, 1.2); // stale: still the mode we left
+        assert!(matches!(f.phase(), Phase::Homing { .. }));
+        let c = f.step(
+            Event::Vehicle {
+                armed: true,
+                airborne: true,
+                mode: Mode::Other(2),
+            },
+            1.3,
+        );
+        assert!(has(&c, &Command::StopHoming), "{c:?}");
+        assert_eq!(f.phase(), Phase::Yielded);
+    }
+
+    #[test]
+    fn a_yield_recorded_before_a_restart_holds_until_disarmed() {
+        let mut f = ready_fsm(FsmConfig::default());
+        f.resume_yielded();
+        flying(&mut f, 0.0);
+        let c = f.step(Event::GpsLost(true), 1.0);
+        assert!(!has(&c, &Command::RequestControl), "{c:?}");
+        f.step(
+            Event::Vehicle {
+                armed: false,
+                airborne: false,
+                mode: OTHER,
+            },
+            2.0,
+        );
+        assert_eq!(f.phase(), Phase::Monitoring);
     }
 
     #[test]

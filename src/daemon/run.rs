@@ -129,6 +129,8 @@ struct Daemon {
     records: Option<File>,
     /// Events for the state machine posted while handling another.
     fsm_queue: Vec<Event>,
+    /// The outage started off the mapped path (why): no takeover from there.
+    off_map: Option<String>,
 }
 
 /// Runs the daemon until SIGTERM or Ctrl-C.
@@ -236,6 +238,7 @@ impl Daemon {
             last_watchdog_s: f64::NEG_INFINITY,
             records,
             fsm_queue: Vec::new(),
+            off_map: None,
         })
     }
 
@@ -381,6 +384,7 @@ impl Daemon {
         let p = self.fsm.phase();
         if p.to_string() != self.phase.to_string() {
             self.phase = p;
+            self.record_flight();
             let status = format!("phase: {p}");
             let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(&status)]);
             self.emit(json!({
@@ -433,6 +437,49 @@ impl Daemon {
                 self.say(MavSeverity::MAV_SEVERITY_NOTICE, &text).await;
                 self.emit(json!({"event": "say", "text": text}));
             }
+        }
+    }
+
+    fn flight_file(&self) -> std::path::PathBuf {
+        self.cfg.mapping.state_dir.join("flight.json")
+    }
+
+    /// Keeps `STATE_DIR/flight.json` saying whether the pilot took over in this flight, so a
+    /// restarted daemon does not take control again (written atomically: tmp + rename).
+    fn record_flight(&mut self) {
+        let path = self.flight_file();
+        let result = match self.phase {
+            Phase::Yielded => {
+                let tmp = path.with_extension("json.tmp");
+                let body = json!({"yielded": true, "wall_s": wall_s()}).to_string();
+                std::fs::write(&tmp, body).and_then(|()| std::fs::rename(&tmp, &path))
+            }
+            Phase::Monitoring if !self.vehicle.armed => match std::fs::remove_file(&path) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+                other => other,
+            },
+            _ => Ok(()),
+        };
+        if let Err(e) = result {
+            let text = format!("flight record {path:?}: {e}");
+            self.emit(json!({"event": "error", "text": text}));
+        }
+    }
+
+    /// At the first HEARTBEAT: armed means the daemon restarted mid-flight; a yield recorded
+    /// for that flight still holds.
+    fn resume_flight(&mut self) {
+        let yielded = std::fs::read_to_string(self.flight_file())
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| v.get("yielded").and_then(Value::as_bool))
+            .unwrap_or(false);
+        if !self.vehicle.armed {
+            let _ = std::fs::remove_file(self.flight_file()); // a finished flight's record
+        } else if yielded {
+            self.fsm.resume_yielded();
+            self.phase = self.fsm.phase();
+            self.emit(json!({"event": "phase", "phase": self.phase.to_string(), "resumed": true}));
         }
     }
 
@@ -721,6 +768,29 @@ impl Daemon {
         self.emit(
             json!({"event": "outage", "estimator": name, "from": [at.x, at.y], "good_at_s": at_s}),
         );
+        // The planner joins the start to the last keyframe as a mapped segment: that holds
+        // for the few metres flown since the GPS was last good, not for a start elsewhere
+        // (a restart during homing, a map stopped long ago).
+        let limit_m = (4.0 * self.cfg.mapping.keyframe_spacing_m).max(30.0);
+        let last = self
+            .map
+            .as_ref()
+            .and_then(|m| m.keyframes().last())
+            .map(|k| k.enu.horizontal());
+        if let Some(k) = last
+            && k.dist(at) > limit_m
+        {
+            self.off_map = Some(format!(
+                "outage starts {:.0} m from the last keyframe (limit {limit_m:.0} m): not on the map",
+                k.dist(at)
+            ));
+            self.say(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "Homeward: not on the map, no takeover",
+            )
+            .await;
+        }
+        self.update_ready().await;
         if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.cfg.homing.enabled {
             self.want_source_set(2).await;
         }
@@ -729,6 +799,7 @@ impl Daemon {
     async fn end_outage(&mut self) {
         let lasted = self.outage.map(|o| self.now() - o.lost_s);
         self.outage = None;
+        self.off_map = None;
         if let Some(s) = &mut self.source {
             s.end_outage();
         }
@@ -846,13 +917,16 @@ impl Daemon {
             .map
             .as_ref()
             .is_some_and(|m| m.planner_points().is_some());
-        let ready = map_ok && self.source.is_some() && self.executor_config().is_some();
+        let ready = map_ok
+            && self.source.is_some()
+            && self.executor_config().is_some()
+            && self.off_map.is_none();
         if ready != self.ready {
             self.ready = ready;
             let why = self
-                .map
-                .as_ref()
-                .and_then(KeyframeMap::unusable_reason)
+                .off_map
+                .clone()
+                .or_else(|| self.map.as_ref().and_then(KeyframeMap::unusable_reason))
                 .unwrap_or_default();
             self.emit(json!({"event": "ready", "ready": ready, "why_not": why}));
             self.fsm_event(Event::Ready(ready)).await;
@@ -884,6 +958,9 @@ impl Daemon {
                 let armed = self.vehicle.armed;
                 if self.was_armed == Some(false) && armed {
                     self.on_new_flight();
+                }
+                if self.was_armed.is_none() {
+                    self.resume_flight();
                 }
                 self.was_armed = Some(armed);
                 if let Some(mode) = self.vehicle.mode() {
@@ -1004,6 +1081,7 @@ impl Daemon {
     }
 
     fn on_new_flight(&mut self) {
+        let _ = std::fs::remove_file(self.flight_file());
         let Some(home) = self.vehicle.home.as_ref().map(|f| f.origin()) else {
             return;
         };
@@ -1025,7 +1103,13 @@ impl Daemon {
         let Some(enu) = self.vehicle.enu() else {
             return;
         };
-        if self.health != GpsHealth::Healthy {
+        // Healthy *and* vouched for by a recent GPS_RAW_INT: the detector starts healthy
+        // before its first sample, and a restarted daemon must not map (or start an outage
+        // from) positions the GPS never confirmed.
+        let confirmed = self
+            .last_gps_s
+            .is_some_and(|s| t - s <= self.cfg.gps_loss.timeout_s);
+        if self.health != GpsHealth::Healthy || !confirmed {
             return;
         }
         self.last_good = Some((enu.horizontal(), t));

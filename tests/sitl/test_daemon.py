@@ -136,6 +136,43 @@ def test_daemon_restart_mid_flight_keeps_the_map() -> None:
     assert err is not None and err <= 3.0, err
 
 
+def test_restart_after_a_pilot_override_does_not_take_control_again() -> None:
+    override_s = CUT_S + 3.0
+    scn = short_scenario(CUT_S, [{"t_s": override_s, "event": "pilot_mode_change", "mode": "ALTCTL"}])
+    r = fly(Flight("px4", scn, duration_s=override_s + 9.0, restart_daemon_at_s=override_s + 2.5))
+    killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
+    before, after = r.events[:killed], r.events[killed:]
+    assert any(e["event"] == "phase" and e.get("phase") == "yielded" for e in before)
+    assert any(e["event"] == "phase" and e.get("resumed") for e in after), [e["event"] for e in after]
+    assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
+    assert "OFFBOARD" not in modes_after(r, override_s + 0.01)
+
+
+def test_restart_during_homing_does_not_fly_from_off_the_map() -> None:
+    """Killed 6 s into homing: the vehicle is 40 m from the map by then. The restarted daemon
+    cannot plan from there (the planner would join it to the map as if it were mapped), so
+    it does not take control again and says why."""
+    r = fly(Flight("px4", short_scenario(CUT_S), duration_s=CUT_S + 14.0, restart_daemon_at_s=CUT_S + 7.0))
+    killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
+    before, after = r.events[:killed], r.events[killed:]
+    assert any(e["event"] == "homing_started" for e in before)
+    off = [e for e in after if e["event"] == "ready" and not e["ready"]]
+    assert off and "not on the map" in off[-1]["why_not"], [e for e in after if e["event"] == "ready"]
+    assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
+
+
+def test_tcp_link_retries_until_the_autopilot_listens() -> None:
+    scn = short_scenario(16.0, takeoff_alt_m=8)
+    scn["mission"] = [{"e_m": 0, "n_m": 30}]
+    r = fly(Flight("ardupilot", scn, duration_s=40.0, transport="tcp",
+                   stop_when=lambda ev: any(e["event"] == "homing_started" for e in ev), linger_s=2.0))
+    assert r.first(event="link_up"), [e["event"] for e in r.events]
+    assert r.first(event="streams_requested")
+    assert r.first(event="homing_started")
+    takeover = r.takeover_s()
+    assert takeover is not None and takeover <= 1.0, takeover
+
+
 def test_no_takeover_on_the_ground_or_with_the_shipped_estimator() -> None:
     # Never armed: the GPS loss is detected but control is never requested.
     scn = {"description": "on the ground", "events": [{"t_s": 3.0, "event": "gps_fail", "kind": "fix_drop"}]}
