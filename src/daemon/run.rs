@@ -751,6 +751,19 @@ impl Daemon {
             .or_else(|| self.vehicle.enu().map(|p| (p.horizontal(), t)));
         let (Some(src), Some((at, at_s))) = (&mut self.source, start) else {
             self.emit(json!({"event": "outage", "estimator": null}));
+            if self.source.is_some() {
+                // Lost before the daemon knew where the vehicle was (started mid-outage):
+                // there is nothing to fly home from.
+                let why = "outage began with no known position: not on the map";
+                self.off_map = Some(why.into());
+                self.emit(json!({"event": "no_takeover", "reason": why}));
+                self.say(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    "Homeward: no position, no takeover",
+                )
+                .await;
+                self.update_ready().await;
+            }
             return;
         };
         if let Some(pts) = self.map.as_ref().and_then(KeyframeMap::planner_points) {
@@ -784,6 +797,8 @@ impl Daemon {
                 "outage starts {:.0} m from the last keyframe (limit {limit_m:.0} m): not on the map",
                 k.dist(at)
             ));
+            let why = self.off_map.clone();
+            self.emit(json!({"event": "no_takeover", "reason": why}));
             self.say(
                 MavSeverity::MAV_SEVERITY_WARNING,
                 "Homeward: not on the map, no takeover",

@@ -156,8 +156,8 @@ def test_restart_during_homing_does_not_fly_from_off_the_map() -> None:
     killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
     before, after = r.events[:killed], r.events[killed:]
     assert any(e["event"] == "homing_started" for e in before)
-    off = [e for e in after if e["event"] == "ready" and not e["ready"]]
-    assert off and "not on the map" in off[-1]["why_not"], [e for e in after if e["event"] == "ready"]
+    refused = [e for e in after if e["event"] == "no_takeover"]
+    assert refused and "not on the map" in refused[0]["reason"], [e["event"] for e in after]
     assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
 
 
