@@ -38,7 +38,8 @@ fn main() {
                 let mut d = 0.0;
                 for _ in 0..2000 {
                     let st = if p.accept_ratio > 0.0 {
-                        step_with(&map, &at, drift, &p).unwrap()
+                        step_with(&map, &at, drift, ::homeward::planner::Footprint::LINE, &p)
+                            .unwrap()
                     } else {
                         Strategy::Paper.step(&map, &at, drift).unwrap()
                     };

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use homeward::planner::{DriftBound, Strategy};
+use homeward::planner::{DriftBound, Footprint, Strategy};
 use homeward::study::{self, StudyConfig, StudyReport};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::{self, IsTerminal, Write};
@@ -105,6 +105,11 @@ struct CommonStudyArgs {
     /// Kind of mapped paths: random (the paper's), lawnmower, mission, orbit.
     #[arg(long, default_value = "random")]
     family: String,
+    /// Relocalization radius w of the camera footprint, metres: a shortcut also relocalizes
+    /// on entering within w of a mapped segment, and `homeward` plans with it. 0 (the
+    /// default) is the paper's line model.
+    #[arg(long, default_value_t = 0.0)]
+    reloc_radius_m: f64,
 }
 
 #[derive(Args)]
@@ -215,6 +220,9 @@ fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConf
         flight: study::FlightModel {
             drift: drift_model,
             crossing,
+            reloc_radius_m: Footprint::new(c.reloc_radius_m)
+                .with_context(|| format!("--reloc-radius-m {}", c.reloc_radius_m))?
+                .radius_m(),
         },
     })
 }
@@ -295,8 +303,9 @@ fn cmd_study(args: StudyArgs) -> Result<()> {
     print_row(&mut out, &report)?;
     writeln!(
         out,
-        "alpha {:.4} deg, {} graphs x {} runs, seed {}, {} threads; missed map {}, no convergence {}, fallback legs {}; legs/run {:.2}, shortcuts/run {:.2}; worst graphs {:?}",
+        "alpha {:.4} deg, reloc radius {} m, {} graphs x {} runs, seed {}, {} threads; missed map {}, no convergence {}, fallback legs {}; legs/run {:.2}, shortcuts/run {:.2}; worst graphs {:?}",
         report.alpha_deg,
+        report.reloc_radius_m,
         report.graphs,
         report.runs,
         report.seed,
@@ -355,13 +364,14 @@ fn cmd_table1(args: Table1Args) -> Result<()> {
     let first = &reports[0];
     writeln!(
         out,
-        "Table 1: travel distance ratio (mean flown / direct), quantiles over {} graphs x {} runs, alpha {:.4} deg, strategy {}, drift model {}, crossing {}, seeds {}..{}",
+        "Table 1: travel distance ratio (mean flown / direct), quantiles over {} graphs x {} runs, alpha {:.4} deg, strategy {}, drift model {}, crossing {}, reloc radius {} m, seeds {}..{}",
         first.graphs,
         first.runs,
         first.alpha_deg,
         first.strategy,
         first.drift_model,
         first.crossing,
+        first.reloc_radius_m,
         first.seed,
         first.seed.wrapping_add(2)
     )?;
@@ -478,12 +488,13 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
     let c = &args.common;
     writeln!(
         out,
-        "Travel distance ratio, {} graphs x {} runs per data set, family {}, drift model {}, crossing {}, seeds {}..{} (`homeward compare`)\n",
+        "Travel distance ratio, {} graphs x {} runs per data set, family {}, drift model {}, crossing {}, reloc radius {} m, seeds {}..{} (`homeward compare`)\n",
         c.graphs,
         c.runs,
         c.family,
         c.drift_model,
         c.crossing,
+        c.reloc_radius_m,
         c.seed,
         c.seed.wrapping_add(2)
     )?;

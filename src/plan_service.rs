@@ -3,16 +3,19 @@
 //! keeps answering.
 //!
 //! Request: `{"keyframes": [[x,y], ...], "position": [x,y], "alpha_deg": a, "edge": k,
-//! "strategy": "paper"}` in the local frame (x east, y north, metres). `keyframes[0]` is the
+//! "strategy": "paper", "reloc_radius_m": 5}` in the local frame (x east, y north, metres). `keyframes[0]` is the
 //! goal; consecutive keyframes are joined. With `edge`, the position lies on the segment
 //! `keyframes[k]..keyframes[k+1]` (a relocalization point); without it the position is the
-//! GPS-loss point, joined to the last keyframe (it may equal it).
+//! GPS-loss point, joined to the last keyframe (it may equal it). `reloc_radius_m` (default
+//! 0, the line model) is the camera footprint's relocalization radius w, metres: the planner
+//! may count on relocalizing when the vehicle comes within w of a mapped segment (see
+//! [`crate::planner::flight::first_reloc`]); a `"case": "corridor"` shortcut relies on it.
 //!
 //! Answer: `{"leg":"arrived"}`, `{"leg":"follow","waypoints":[[x,y],...]}` or
 //! `{"leg":"shortcut","direction":[dx,dy]}`, with diagnostics `strategy`, `case`,
 //! `rotation_deg`, `cones_tried`.
 
-use crate::planner::{DriftBound, EnuM, Leg, MappedPath, Strategy};
+use crate::planner::{DriftBound, EnuM, Footprint, Leg, MappedPath, Strategy};
 use serde::Deserialize;
 use serde_json::{Value, json};
 use std::io::{self, BufRead, Write};
@@ -33,6 +36,18 @@ struct Request {
     /// Strategy name; the project's default if absent.
     #[serde(default)]
     strategy: Option<String>,
+    /// Relocalization radius of the camera footprint, metres; 0 (the line model) if absent.
+    #[serde(default, deserialize_with = "named_f64::reloc_radius_m")]
+    reloc_radius_m: f64,
+}
+
+/// Number fields whose type errors name the field (serde's own message does not).
+mod named_f64 {
+    use serde::{Deserialize, Deserializer, de::Error};
+
+    pub fn reloc_radius_m<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        f64::deserialize(d).map_err(|e| D::Error::custom(format!("reloc_radius_m: {e}")))
+    }
 }
 
 fn pt(p: [f64; 2]) -> EnuM {
@@ -62,6 +77,7 @@ fn plan(req: Request) -> Result<Value, String> {
         None => Strategy::DEFAULT,
     };
     let drift = DriftBound::from_deg(req.alpha_deg).map_err(|e| e.to_string())?;
+    let footprint = Footprint::new(req.reloc_radius_m).map_err(|e| e.to_string())?;
     let keyframes: Vec<EnuM> = req.keyframes.iter().copied().map(pt).collect();
     let position = pt(req.position);
     let (map, at) = match req.edge {
@@ -72,7 +88,9 @@ fn plan(req: Request) -> Result<Value, String> {
         }),
     }
     .map_err(|e| e.to_string())?;
-    let step = strategy.step(&map, &at, drift).map_err(|e| e.to_string())?;
+    let step = strategy
+        .step_in(&map, &at, drift, footprint)
+        .map_err(|e| e.to_string())?;
     let mut v = match &step.leg {
         Leg::Arrived => json!({ "leg": "arrived" }),
         Leg::Follow { waypoints, .. } => json!({
@@ -173,6 +191,18 @@ mod tests {
             (
                 r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "typo": 1}"#,
                 "typo",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "reloc_radius_m": -1}"#,
+                "reloc_radius_m",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "reloc_radius_m": "5"}"#,
+                "reloc_radius_m",
+            ),
+            (
+                r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "reloc_radius_m": 1e999}"#,
+                "reloc_radius_m",
             ),
             ("", "empty"),
         ];

@@ -245,3 +245,182 @@ proptest! {
         check_homing(strategy, pts, 0.05f64.atan().to_degrees(), &errors)?;
     }
 }
+
+// ---- The footprint corridor (reloc_radius_m = w > 0) ----
+
+use homeward::planner::Footprint;
+use homeward::planner::corridor::dist_to_map_m;
+use homeward::planner::flight::first_reloc;
+
+/// w as a share of the map's extent: small, typical, wide, and anything up to a fifth.
+fn w_share_strategy() -> impl Strategy<Value = f64> {
+    prop_oneof![Just(0.005), Just(0.02), Just(0.1), 0.0001..0.2f64]
+}
+
+/// Checks one shortcut from `at` along `direction` with the corridor: every heading error
+/// from -alpha to +alpha (17, extremes included) relocalizes before going beyond the map's
+/// far bound (`reach_from + w`), at a point within w of the map, and the landing is on the
+/// map within w of it.
+fn check_corridor_shortcut(
+    map: &MappedPath,
+    at: &PathPos,
+    direction: homeward::planner::UnitDir,
+    alpha: f64,
+    w: f64,
+) -> Result<(), TestCaseError> {
+    let far_bound_m = map.reach_from(at.pos) + w;
+    let tol = 1e3 * map.snap_eps_m() + 1e-9 * (w + map.extent_m());
+    for k in -8..=8 {
+        let e = alpha * k as f64 / 8.0;
+        let Some(c) = first_reloc(map, at, direction.rotated(e), w) else {
+            return Err(TestCaseError::fail(format!(
+                "shortcut from {at:?} along {direction:?} never relocalizes at heading error {e} rad (alpha {alpha}, w {w})"
+            )));
+        };
+        let ray_m = c.dist_m - c.snap_m;
+        prop_assert!(
+            ray_m <= far_bound_m * (1.0 + 1e-9),
+            "beyond the far bound: {c:?}"
+        );
+        prop_assert!(
+            dist_to_map_m(map, c.seen_at) <= w + tol,
+            "relocalized farther than w from the map: {c:?}"
+        );
+        prop_assert!(c.snap_m <= w + tol && dist_to_map_m(map, c.at.pos) <= tol);
+    }
+    Ok(())
+}
+
+/// Flies the homing loop of `strategy` with footprint radius `w`, checking every shortcut
+/// with [`check_corridor_shortcut`]. Returns the number of legs, or `None` without arrival.
+fn check_corridor_homing(
+    strategy: Planner,
+    map: &MappedPath,
+    drift: DriftBound,
+    w: f64,
+    errors: &[f64],
+) -> Result<Option<usize>, TestCaseError> {
+    let fp = Footprint::new(w).map_err(|e| TestCaseError::fail(e.to_string()))?;
+    let alpha = drift.alpha_rad();
+    let mut at = map.end();
+    for (leg, &frac) in errors.iter().enumerate() {
+        let step = strategy
+            .step_in(map, &at, drift, fp)
+            .map_err(|e| TestCaseError::fail(format!("leg {leg} at {at:?}: {e}")))?;
+        let direction = match step.leg {
+            Leg::Arrived => return Ok(Some(leg)),
+            Leg::Follow { waypoints, end } => {
+                prop_assert!(on_edges(map, &at, &waypoints), "follow leg off the map");
+                at = end;
+                match step.then {
+                    Some(d) => d,
+                    None => continue,
+                }
+            }
+            Leg::Shortcut { direction } => direction,
+        };
+        check_corridor_shortcut(map, &at, direction, alpha, w)?;
+        match first_reloc(map, &at, direction.rotated(alpha * frac), w) {
+            Some(c) => at = c.at,
+            None => return Err(TestCaseError::fail("missed the corridor")),
+        }
+    }
+    Ok(None)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 300, ..ProptestConfig::default() })]
+
+    /// `homeward` counting on the corridor: every shortcut relocalizes at every heading in the
+    /// drift area, and the homing arrives within the leg cap.
+    #[test]
+    fn homeward_with_corridor_arrives_safely(
+        pts in map_strategy(), alpha_deg in alpha_strategy(), share in w_share_strategy(),
+        errors in error_strategy(),
+    ) {
+        let map = MappedPath::new(pts).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let w = share * map.extent_m();
+        let legs = check_corridor_homing(Planner::Homeward, &map, drift, w, &errors)?;
+        prop_assert!(legs.is_some(), "no arrival within {} legs (w {w})", errors.len());
+    }
+
+    /// The paper's legs (planned in the line model) stay safe when flown with a corridor: a
+    /// crossing relocalizes in both models. (Arrival is not claimed: the paper's convergence
+    /// argument rests on where the line model lands; see docs/strategies.md.)
+    #[test]
+    fn paper_legs_stay_safe_with_a_corridor(
+        pts in map_strategy(), alpha_deg in alpha_strategy(), share in w_share_strategy(),
+        errors in prop::collection::vec(-1.0..=1.0f64, 40),
+    ) {
+        let map = MappedPath::new(pts).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let w = share * map.extent_m();
+        check_corridor_homing(Planner::Paper, &map, drift, w, &errors)?;
+    }
+
+    /// The corridor never relocalizes later than the line model (rule 1 is the line model),
+    /// and where it relocalizes earlier it is exactly on entering the corridor of a segment
+    /// not within w of the start: at distance w from it, with every sampled point of the ray
+    /// before it farther than w from every such segment.
+    #[test]
+    fn the_corridor_relocalizes_at_first_entry(
+        pts in map_strategy(), share in w_share_strategy(), edge_frac in 0.0..1.0f64,
+        t in 0.0..=1.0f64, heading in 0.0..std::f64::consts::TAU,
+    ) {
+        let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assume!(map.segment_count() > 0);
+        let edge = ((map.segment_count() as f64 * edge_frac) as usize).min(map.segment_count() - 1);
+        let at = map.locate_on_edge(edge, pts[edge] + (pts[edge + 1] - pts[edge]) * t)
+            .map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let w = share * map.extent_m();
+        let dir = homeward::planner::UnitDir { x: heading.cos(), y: heading.sin() };
+        let line = first_crossing(&map, &at, dir);
+        let Some(c) = first_reloc(&map, &at, dir, w) else {
+            prop_assert!(line.is_none(), "the corridor missed what the line model crossed");
+            return Ok(());
+        };
+        let ray_m = c.dist_m - c.snap_m;
+        if let Some(l) = line {
+            prop_assert!(ray_m <= l.dist_m * (1.0 + 1e-12) + 1e-12, "later than the line model: {c:?} vs {l:?}");
+        }
+        if c.snap_m > 0.0 {
+            let (p, q) = (pts[c.at.seg], pts[c.at.seg + 1]);
+            let d = project_on_segment(c.seen_at, p, q).0.dist(c.seen_at);
+            let tol = 1e-6 * w + 1e3 * map.snap_eps_m();
+            prop_assert!((d - w).abs() <= tol, "entered at {d} m, not w = {w}");
+            let far: Vec<usize> = (0..map.segment_count())
+                .filter(|&k| project_on_segment(at.pos, pts[k], pts[k + 1]).0.dist(at.pos) > w)
+                .collect();
+            prop_assert!(far.contains(&c.at.seg), "relocalized on a segment within w of the start");
+            for i in 1..64 {
+                let x = at.pos + dir.scaled(ray_m * i as f64 / 64.0);
+                for &k in &far {
+                    let dk = project_on_segment(x, pts[k], pts[k + 1]).0.dist(x);
+                    prop_assert!(dk > w - tol, "inside the corridor of {k} before the entry: {dk} at {x:?}");
+                }
+            }
+        }
+    }
+
+    /// w = 0 is the line model: the same relocalization and the same planning step, on random
+    /// maps from random relocalization points.
+    #[test]
+    fn zero_radius_is_the_line_model(
+        pts in map_strategy(), alpha_deg in alpha_strategy(), edge_frac in 0.0..1.0f64,
+        t in 0.0..=1.0f64, heading in 0.0..std::f64::consts::TAU, strategy in 0usize..4,
+    ) {
+        let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assume!(map.segment_count() > 0);
+        let edge = ((map.segment_count() as f64 * edge_frac) as usize).min(map.segment_count() - 1);
+        let at = map.locate_on_edge(edge, pts[edge] + (pts[edge + 1] - pts[edge]) * t)
+            .map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let dir = homeward::planner::UnitDir { x: heading.cos(), y: heading.sin() };
+        prop_assert_eq!(first_reloc(&map, &at, dir, 0.0), first_crossing(&map, &at, dir));
+        let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let s: Planner = Planner::NAMES[strategy].parse().map_err(|e: homeward::planner::PlanError| TestCaseError::fail(e.to_string()))?;
+        let line = s.step(&map, &at, drift);
+        let zero = s.step_in(&map, &at, drift, Footprint::new(0.0).map_err(|e| TestCaseError::fail(e.to_string()))?);
+        prop_assert_eq!(line, zero);
+    }
+}

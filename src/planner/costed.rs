@@ -33,9 +33,10 @@
 //! follows the shortest route home, or ends strictly closer to the goal, or is the paper's.
 
 use super::cone::{Cone, ConeVerdict, scan};
-use super::flight::first_crossing;
+use super::flight::first_reloc;
 use super::{
-    BarrierInfo, Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, UnitDir, paper,
+    BarrierInfo, Case, DriftBound, EnuM, Footprint, Leg, MappedPath, PathPos, PlanError, Step,
+    UnitDir, corridor, paper,
 };
 
 /// Heading errors sampled per shortcut candidate (evenly spaced, both extremes included).
@@ -100,17 +101,20 @@ fn cost_to_go(map: &MappedPath, at: &PathPos, p: &Params) -> f64 {
     route.min(p.shortcut_ratio_estimate * at.pos.dist(map.goal()))
 }
 
-/// Scores a shortcut from `launch` along `dir`: `None` unless a valid ray-to-ray connection
-/// closes its drift area (and every sampled ray crosses the map).
+/// Scores a shortcut from `launch` along `dir`: `None` unless its drift area is closed, by a
+/// ray-to-ray connection or (with a footprint, w > 0) by the corridor ([`corridor::closes`]),
+/// and every sampled ray relocalizes. The barrier is `None` when the corridor closes it.
+#[allow(clippy::too_many_arguments)]
 fn score(
     map: &MappedPath,
     launch: &PathPos,
     dir: UnitDir,
     drift: DriftBound,
+    fp: Footprint,
     p: &Params,
     progress_m: f64,
     bound_m: f64,
-) -> Option<(f64, BarrierInfo)> {
+) -> Option<(f64, Option<BarrierInfo>)> {
     let cone = Cone::new(
         launch.pos,
         dir,
@@ -118,17 +122,28 @@ fn score(
         map.far_m(launch.pos),
         map.snap_eps_m(),
     );
-    let ConeVerdict::RayToRay(b) = scan(map, launch, &cone, false, None) else {
-        return None;
-    };
-    let info = BarrierInfo {
-        from_t: b.from_t.min(b.to_t),
-        to_t: b.from_t.max(b.to_t),
-        close: b.close,
-        goal_connected: b.goal_connected,
+    let info = match scan(map, launch, &cone, false, None) {
+        ConeVerdict::RayToRay(b) => Some(BarrierInfo {
+            from_t: b.from_t.min(b.to_t),
+            to_t: b.from_t.max(b.to_t),
+            close: b.close,
+            goal_connected: b.goal_connected,
+        }),
+        _ if !fp.is_line()
+            && corridor::closes(
+                map,
+                launch,
+                dir,
+                drift.planning_half_angle_rad(),
+                fp.radius_m(),
+            ) =>
+        {
+            None
+        }
+        _ => return None,
     };
     Some((
-        expected_m(map, launch, dir, drift, p, progress_m, bound_m)?,
+        expected_m(map, launch, dir, drift, fp, p, progress_m, bound_m)?,
         info,
     ))
 }
@@ -136,12 +151,15 @@ fn score(
 /// Expected distance of a shortcut already known to be safe: flown distance to the first
 /// crossing plus cost-to-go, averaged over evenly spaced heading errors. `None` if a sampled
 /// landing is not strictly closer to the goal than `progress_m` (the progress rule), or if
-/// the expectation is sure to exceed `bound_m` (the best candidate so far).
+/// the expectation is sure to exceed `bound_m` (the best candidate so far). Flown with the
+/// footprint `fp` ([`first_reloc`]; the line model for w = 0).
+#[allow(clippy::too_many_arguments)]
 fn expected_m(
     map: &MappedPath,
     launch: &PathPos,
     dir: UnitDir,
     drift: DriftBound,
+    fp: Footprint,
     p: &Params,
     progress_m: f64,
     bound_m: f64,
@@ -151,7 +169,7 @@ fn expected_m(
     let n = p.samples.max(2);
     for k in 0..n {
         let e = alpha * (2.0 * k as f64 / (n - 1) as f64 - 1.0);
-        let c = first_crossing(map, launch, dir.rotated(e))?;
+        let c = first_reloc(map, launch, dir.rotated(e), fp.radius_m())?;
         if c.at.pos.dist(map.goal()) >= progress_m {
             return None;
         }
@@ -163,16 +181,28 @@ fn expected_m(
     Some(sum / n as f64)
 }
 
-/// One planning step of the default strategy from `at` (not the goal).
+/// One planning step of the default strategy from `at` (not the goal), line model.
 pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, PlanError> {
-    step_with(map, at, drift, &Params::default())
+    step_with(map, at, drift, Footprint::LINE, &Params::default())
 }
 
-/// [`step`] with explicit tunables.
+/// One planning step of the default strategy from `at` (not the goal) with the footprint
+/// `fp`: shortcuts may be closed by its corridor, and are costed as flown with it.
+pub fn step_in(
+    map: &MappedPath,
+    at: &PathPos,
+    drift: DriftBound,
+    fp: Footprint,
+) -> Result<Step, PlanError> {
+    step_with(map, at, drift, fp, &Params::default())
+}
+
+/// [`step_in`] with explicit tunables.
 pub fn step_with(
     map: &MappedPath,
     at: &PathPos,
     drift: DriftBound,
+    fp: Footprint,
     p: &Params,
 ) -> Result<Step, PlanError> {
     let goal = map.goal();
@@ -225,7 +255,8 @@ pub fn step_with(
         Leg::Arrived => return Ok(paper_step),
         Leg::Shortcut { direction } => {
             // Safe by construction (possibly with pinned vertices): only its cost is needed.
-            if let Some(cost_m) = expected_m(map, at, *direction, drift, p, progress_m, best.cost_m)
+            if let Some(cost_m) =
+                expected_m(map, at, *direction, drift, fp, p, progress_m, best.cost_m)
                 && cost_m < best.cost_m
             {
                 best = Candidate {
@@ -284,6 +315,7 @@ pub fn step_with(
                     &launch,
                     direction,
                     drift,
+                    fp,
                     p,
                     progress_m,
                     best.cost_m - follow_m,
@@ -307,6 +339,7 @@ pub fn step_with(
                 &launch,
                 dir,
                 drift,
+                fp,
                 p,
                 progress_m,
                 best.cost_m - follow_m,
@@ -320,15 +353,19 @@ pub fn step_with(
                     step: if k == 0 {
                         Step {
                             leg: Leg::Shortcut { direction: dir },
-                            case: Case::RayToRay,
+                            case: if barrier.is_some() {
+                                Case::RayToRay
+                            } else {
+                                Case::Corridor
+                            },
                             rotation_rad: rotation_from_goal(dir),
                             cones_tried: 0,
-                            barrier: Some(barrier),
+                            barrier,
                             then: None,
                         }
                     } else {
                         let (waypoints, end) = follow_route(k - 1);
-                        launch_step(waypoints, end, Some(barrier), dir)
+                        launch_step(waypoints, end, barrier, dir)
                     },
                 };
             }
@@ -354,6 +391,7 @@ pub fn step_with(
                 &launch,
                 dir,
                 drift,
+                fp,
                 p,
                 progress_m,
                 best.cost_m - along_m,
@@ -365,7 +403,7 @@ pub fn step_with(
                 waypoints.push(launch.pos);
                 best = Candidate {
                     cost_m: along_m + cost_m,
-                    step: launch_step(waypoints, launch, Some(barrier), dir),
+                    step: launch_step(waypoints, launch, barrier, dir),
                 };
             }
         }

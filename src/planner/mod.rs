@@ -18,10 +18,12 @@
 //! * [`path`]: the mapped path and positions on it.
 //! * `cone`: the drift area and the temporary graph G_t, evaluated with exact predicates.
 //! * [`paper`]: the paper's three cases (direct, ray-to-ray, rotate).
-//! * [`flight`]: where a ray from a position first crosses the mapped path (used by the study
-//!   and by the safety checks).
+//! * [`flight`]: where a ray from a position first crosses the mapped path, or first
+//!   relocalizes with a footprint corridor (used by the study and by the safety checks).
+//! * [`corridor`]: the safety check of a drift area closed by the footprint corridor.
 
 mod cone;
+pub mod corridor;
 pub mod costed;
 pub mod flight;
 pub mod geom;
@@ -86,6 +88,50 @@ pub enum PlanError {
     /// An unknown strategy name.
     #[error("strategy: unknown {0:?}; known: {known}", known = Strategy::NAMES.join(", "))]
     UnknownStrategy(String),
+    /// The relocalization radius is negative, NaN or infinite.
+    #[error("reloc_radius_m: {reloc_radius_m} is not a finite length >= 0 m")]
+    BadRelocRadius {
+        /// The value given, metres.
+        reloc_radius_m: f64,
+    },
+}
+
+/// The camera's relocalization footprint: relocalization happens when the vehicle comes
+/// within `reloc_radius_m` (w) of a mapped segment it was not already seeing, or crosses a
+/// mapped segment (see [`flight::first_reloc`] for the exact definition). w = 0 is the paper's
+/// line model: relocalization where the flown line meets a mapped segment.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Footprint {
+    /// w, metres, finite and >= 0.
+    reloc_radius_m: f64,
+}
+
+impl Footprint {
+    /// The line model (w = 0).
+    pub const LINE: Footprint = Footprint {
+        reloc_radius_m: 0.0,
+    };
+
+    /// A footprint of radius `reloc_radius_m`; must be finite and >= 0.
+    pub fn new(reloc_radius_m: f64) -> Result<Self, PlanError> {
+        if !(reloc_radius_m.is_finite() && reloc_radius_m >= 0.0) {
+            return Err(PlanError::BadRelocRadius { reloc_radius_m });
+        }
+        Ok(Self {
+            // -0.0 is the line model too.
+            reloc_radius_m: reloc_radius_m.max(0.0),
+        })
+    }
+
+    /// w, metres.
+    pub fn radius_m(self) -> f64 {
+        self.reloc_radius_m
+    }
+
+    /// The line model?
+    pub fn is_line(self) -> bool {
+        self.reloc_radius_m == 0.0
+    }
 }
 
 /// The maximal angular drift of visual odometry, alpha: the heading error is bounded by it.
@@ -150,6 +196,9 @@ pub enum Case {
     Route,
     /// Follow the route home to a better point to leave it from.
     Launch,
+    /// A shortcut whose drift area is closed by the footprint corridor: every heading in it
+    /// crosses a mapped segment or enters the corridor of one ([`Footprint`]).
+    Corridor,
 }
 
 impl Case {
@@ -163,6 +212,7 @@ impl Case {
             Case::Fallback => "fallback",
             Case::Route => "route",
             Case::Launch => "launch",
+            Case::Corridor => "corridor",
         }
     }
 }
@@ -267,18 +317,32 @@ impl Strategy {
         }
     }
 
-    /// One planning step from `at` on `map`.
+    /// One planning step from `at` on `map`, in the line model ([`Footprint::LINE`]).
     pub fn step(
         self,
         map: &MappedPath,
         at: &PathPos,
         drift: DriftBound,
     ) -> Result<Step, PlanError> {
+        self.step_in(map, at, drift, Footprint::LINE)
+    }
+
+    /// One planning step from `at` on `map` for a camera with relocalization footprint
+    /// `footprint`. Only `homeward` counts on the corridor (its safety check and its costs);
+    /// the other strategies plan as in the line model, whose legs stay safe with any
+    /// footprint (a crossing relocalizes in both).
+    pub fn step_in(
+        self,
+        map: &MappedPath,
+        at: &PathPos,
+        drift: DriftBound,
+        footprint: Footprint,
+    ) -> Result<Step, PlanError> {
         if at.pos.dist(map.goal()) <= map.snap_eps_m() {
             return Ok(Step::new(Leg::Arrived, Case::Arrived));
         }
         match self {
-            Strategy::Homeward => costed::step(map, at, drift),
+            Strategy::Homeward => costed::step_in(map, at, drift, footprint),
             Strategy::Paper => paper::step(map, at, drift),
             Strategy::Retrace => Ok(retrace(map, at)),
             Strategy::RetracePruned => Ok(retrace_pruned(map, at)),

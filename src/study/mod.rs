@@ -11,9 +11,9 @@
 //! Determinism: graph `i` draws everything (its vertices, then its runs' heading errors) from
 //! its own ChaCha8 stream `i` of the seed, so results do not depend on the thread count.
 
-use crate::planner::flight::{Crossing, first_crossing, first_crossing_where};
+use crate::planner::flight::{Crossing, first_crossing, first_reloc_where};
 use crate::planner::{
-    Case, DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, Strategy, UnitDir,
+    Case, DriftBound, EnuM, Footprint, Leg, MappedPath, PathPos, PlanError, Step, Strategy, UnitDir,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -139,12 +139,17 @@ impl CrossingRule {
 }
 
 /// How a study flies its shortcuts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct FlightModel {
     /// Heading error behaviour.
     pub drift: DriftModel,
     /// What relocalizes.
     pub crossing: CrossingRule,
+    /// Relocalization radius w of the camera footprint, metres (finite, >= 0; 0 is the line
+    /// model, the yardstick). With w > 0 a shortcut also relocalizes on entering within w of
+    /// a mapped segment ([`crate::planner::flight::first_reloc`]) and the planner is told w
+    /// ([`Strategy::step_in`]).
+    pub reloc_radius_m: f64,
 }
 
 impl Default for FlightModel {
@@ -152,6 +157,7 @@ impl Default for FlightModel {
         Self {
             drift: DriftModel::Constant,
             crossing: CrossingRule::First,
+            reloc_radius_m: 0.0,
         }
     }
 }
@@ -242,20 +248,30 @@ pub fn fly_home_traced(
     trace: Option<&mut Vec<EnuM>>,
 ) -> Result<RunOutcome, RunFailure> {
     let alpha = drift.alpha_rad();
-    fly_legs(map, start, strategy, drift, trace, |at, step, direction| {
-        let error_rad = model.drift.initial_error_rad(alpha, rng);
-        let counts = |j: usize| match (model.crossing, step.barrier) {
-            (CrossingRule::Barrier, Some(b)) => {
-                j + 1 > b.from_t.floor() as usize && (j as f64) <= b.to_t
+    let fp = Footprint::new(model.reloc_radius_m).map_err(RunFailure::Planner)?;
+    let w = fp.radius_m();
+    fly_legs(
+        map,
+        start,
+        strategy,
+        drift,
+        fp,
+        trace,
+        |at, step, direction| {
+            let error_rad = model.drift.initial_error_rad(alpha, rng);
+            let counts = |j: usize| match (model.crossing, step.barrier) {
+                (CrossingRule::Barrier, Some(b)) => {
+                    j + 1 > b.from_t.floor() as usize && (j as f64) <= b.to_t
+                }
+                _ => true,
+            };
+            if model.drift == DriftModel::RandomWalk {
+                fly_wandering(map, at, direction, error_rad, alpha, w, rng, counts)
+            } else {
+                first_reloc_where(map, at, at.pos, direction.rotated(error_rad), w, counts)
             }
-            _ => true,
-        };
-        if model.drift == DriftModel::RandomWalk {
-            fly_wandering(map, at, direction, error_rad, alpha, rng, counts)
-        } else {
-            first_crossing_where(map, at, direction.rotated(error_rad), counts)
-        }
-    })
+        },
+    )
 }
 
 /// Flies one homing from `start`; `heading_error_rad` gives the constant heading error of
@@ -267,18 +283,27 @@ pub fn fly_home_with(
     drift: DriftBound,
     mut heading_error_rad: impl FnMut() -> f64,
 ) -> Result<RunOutcome, RunFailure> {
-    fly_legs(map, start, strategy, drift, None, |at, _, direction| {
-        first_crossing(map, at, direction.rotated(heading_error_rad()))
-    })
+    fly_legs(
+        map,
+        start,
+        strategy,
+        drift,
+        Footprint::LINE,
+        None,
+        |at, _, direction| first_crossing(map, at, direction.rotated(heading_error_rad())),
+    )
 }
 
-/// A shortcut whose heading error wanders (see [`DriftModel::RandomWalk`]).
+/// A shortcut whose heading error wanders (see [`DriftModel::RandomWalk`]), relocalizing
+/// with a footprint of radius `w` (the neighbourhood left from is the leg's start).
+#[allow(clippy::too_many_arguments)]
 fn fly_wandering(
     map: &MappedPath,
     at: &PathPos,
     direction: UnitDir,
     mut error_rad: f64,
     alpha: f64,
+    w: f64,
     rng: &mut impl Rng,
     counts: impl Fn(usize) -> bool,
 ) -> Option<Crossing> {
@@ -288,12 +313,12 @@ fn fly_wandering(
     let mut flown_m = 0.0;
     for _ in 0..max_steps {
         let heading = direction.rotated(error_rad);
-        if let Some(c) = first_crossing_where(map, &from, heading, &counts)
-            && c.dist_m <= step_m
+        if let Some(c) = first_reloc_where(map, &from, at.pos, heading, w, &counts)
+            && c.dist_m - c.snap_m <= step_m
         {
             return Some(Crossing {
-                at: c.at,
                 dist_m: flown_m + c.dist_m,
+                ..c
             });
         }
         from = PathPos {
@@ -320,6 +345,7 @@ fn fly_legs(
     start: PathPos,
     strategy: Strategy,
     drift: DriftBound,
+    fp: Footprint,
     mut trace: Option<&mut Vec<EnuM>>,
     mut fly_shortcut: impl FnMut(&PathPos, &Step, UnitDir) -> Option<Crossing>,
 ) -> Result<RunOutcome, RunFailure> {
@@ -335,7 +361,7 @@ fn fly_legs(
     };
     while out.legs <= MAX_LEGS {
         let step = strategy
-            .step(map, &at, drift)
+            .step_in(map, &at, drift, fp)
             .map_err(RunFailure::Planner)?;
         if step.case == Case::Fallback {
             out.fallbacks += 1;
@@ -369,6 +395,9 @@ fn fly_legs(
             out.shortcuts += 1;
             at = c.at;
             if let Some(t) = trace.as_deref_mut() {
+                if c.seen_at != at.pos {
+                    t.push(c.seen_at);
+                }
                 t.push(at.pos);
             }
         }
@@ -653,6 +682,8 @@ pub struct StudyReport {
     pub drift_model: String,
     /// What relocalizes a flown shortcut.
     pub crossing: String,
+    /// Relocalization radius w, metres (0: the line model).
+    pub reloc_radius_m: f64,
     /// Vertices per graph.
     pub vertices: usize,
     /// Square side, metres.
@@ -748,6 +779,7 @@ pub fn run_study(
         family: cfg.family.name().to_string(),
         drift_model: cfg.flight.drift.name().to_string(),
         crossing: cfg.flight.crossing.name().to_string(),
+        reloc_radius_m: cfg.flight.reloc_radius_m,
         vertices: cfg.vertices,
         side_m: cfg.side_m,
         graphs: cfg.graphs,
