@@ -286,23 +286,61 @@ pub fn step_with(
     near.sort_by(|&a, &b| net.node_dist_m(a).total_cmp(&net.node_dist_m(b)));
     aims.extend(near.iter().take(p.aim_nodes).map(|&u| net.node_at(u).pos));
 
-    // Launch points: here, then the first nodes of the route home.
-    let mut follow_m = 0.0;
+    // One candidate list of launch points, in this order: here; the first nodes of the route
+    // home; points between nodes, a short way along the route, where leaving it may cross the
+    // goal's edges at a better angle (the paper's suggested re-plan after a distance). Each
+    // group is in increasing follow distance, so a launch whose follow distance alone is no
+    // better than the best candidate ends its group.
+    let mut node_follow_m = Vec::with_capacity(p.launch_points);
     let mut last = s;
-    for k in 0..=route.len().min(p.launch_points) {
-        let launch = if k == 0 {
-            *at
-        } else {
-            let p = net.node_at(route[k - 1]);
-            follow_m += last.dist(p.pos);
-            last = p.pos;
-            p
-        };
-        if follow_m >= best.cost_m || launch.pos.dist(goal) <= map.snap_eps_m() {
-            break;
+    let mut acc_m = 0.0;
+    for &u in route.iter().take(p.launch_points) {
+        let pos = net.node_at(u).pos;
+        acc_m += last.dist(pos);
+        last = pos;
+        node_follow_m.push(acc_m);
+    }
+    let launches = std::iter::once(LaunchPoint::Here)
+        .chain((1..=node_follow_m.len()).map(LaunchPoint::Node))
+        .chain(LAUNCH_FRACTIONS.iter().map(|&f| LaunchPoint::Along(f)));
+    let mut group_done = [false; 3];
+    for spec in launches {
+        let group = spec.group();
+        if group_done[group] {
+            continue;
         }
-        if k > 0 {
-            // The paper's own leg from the launch point (rotations included).
+        let follow_m = match spec {
+            LaunchPoint::Here => 0.0,
+            LaunchPoint::Node(k) => node_follow_m[k - 1],
+            LaunchPoint::Along(f) => f * direct_m,
+        };
+        if follow_m >= best.cost_m {
+            group_done[group] = true;
+            continue;
+        }
+        // Where the vehicle leaves the route, and the follow leg that takes it there.
+        let (launch, waypoints) = match spec {
+            LaunchPoint::Here => (*at, Vec::new()),
+            LaunchPoint::Node(k) => {
+                let (waypoints, end) = follow_route(k - 1);
+                (end, waypoints)
+            }
+            LaunchPoint::Along(_) => {
+                let Some((launch, passed)) = net.point_along(map, at, follow_m) else {
+                    group_done[group] = true;
+                    continue;
+                };
+                let mut waypoints: Vec<EnuM> = passed.iter().map(|&u| net.node_at(u).pos).collect();
+                waypoints.push(launch.pos);
+                (launch, waypoints)
+            }
+        };
+        if matches!(spec, LaunchPoint::Node(_)) {
+            if launch.pos.dist(goal) <= map.snap_eps_m() {
+                group_done[group] = true;
+                continue;
+            }
+            // The paper's own leg from the launch node (rotations included).
             if let Ok(Step {
                 leg: Leg::Shortcut { direction },
                 cones_tried: tried,
@@ -321,10 +359,9 @@ pub fn step_with(
                     best.cost_m - follow_m,
                 ) && follow_m + cost_m < best.cost_m
                 {
-                    let (waypoints, end) = follow_route(k - 1);
                     best = Candidate {
                         cost_m: follow_m + cost_m,
-                        step: launch_step(waypoints, end, None, direction),
+                        step: launch_step(waypoints.clone(), launch, None, direction),
                     };
                 }
             }
@@ -350,7 +387,7 @@ pub fn step_with(
             if total < best.cost_m {
                 best = Candidate {
                     cost_m: total,
-                    step: if k == 0 {
+                    step: if spec == LaunchPoint::Here {
                         Step {
                             leg: Leg::Shortcut { direction: dir },
                             case: if barrier.is_some() {
@@ -364,46 +401,8 @@ pub fn step_with(
                             then: None,
                         }
                     } else {
-                        let (waypoints, end) = follow_route(k - 1);
-                        launch_step(waypoints, end, barrier, dir)
+                        launch_step(waypoints.clone(), launch, barrier, dir)
                     },
-                };
-            }
-        }
-    }
-    // Launch points between nodes: a short way along the route, where leaving it may cross
-    // the goal's edges at a better angle (the paper's suggested re-plan after a distance).
-    for f in LAUNCH_FRACTIONS {
-        let along_m = f * direct_m;
-        if along_m >= best.cost_m {
-            break;
-        }
-        let Some((launch, passed)) = net.point_along(map, at, along_m) else {
-            break;
-        };
-        for &aim in &aims {
-            let Some(dir) = (aim - launch.pos).direction() else {
-                continue;
-            };
-            cones_tried += 1;
-            let Some((cost_m, barrier)) = score(
-                map,
-                &launch,
-                dir,
-                drift,
-                fp,
-                p,
-                progress_m,
-                best.cost_m - along_m,
-            ) else {
-                continue;
-            };
-            if along_m + cost_m < best.cost_m {
-                let mut waypoints: Vec<EnuM> = passed.iter().map(|&u| net.node_at(u).pos).collect();
-                waypoints.push(launch.pos);
-                best = Candidate {
-                    cost_m: along_m + cost_m,
-                    step: launch_step(waypoints, launch, barrier, dir),
                 };
             }
         }
@@ -431,3 +430,25 @@ fn launch_step(
 
 /// Launch points between route nodes, as fractions of the direct distance along the route.
 const LAUNCH_FRACTIONS: [f64; 4] = [0.1, 0.25, 0.5, 1.0];
+
+/// One entry of the launch candidate list of [`step_with`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum LaunchPoint {
+    /// The current position.
+    Here,
+    /// Route node `k - 1` (the k-th node of the route home), `k >= 1`.
+    Node(usize),
+    /// The point this fraction of the direct distance along the route home.
+    Along(f64),
+}
+
+impl LaunchPoint {
+    /// The group the entry belongs to (each group is ordered by follow distance).
+    fn group(self) -> usize {
+        match self {
+            LaunchPoint::Here => 0,
+            LaunchPoint::Node(_) => 1,
+            LaunchPoint::Along(_) => 2,
+        }
+    }
+}
