@@ -282,9 +282,12 @@ pub fn step_with(
                 .map(|&f| pts[0] + (pts[1] - pts[0]) * f),
         );
     }
-    let mut near: Vec<usize> = (1..net.node_count()).collect();
-    near.sort_by(|&a, &b| net.node_dist_m(a).total_cmp(&net.node_dist_m(b)));
-    aims.extend(near.iter().take(p.aim_nodes).map(|&u| net.node_at(u).pos));
+    aims.extend(
+        net.nodes_by_dist()
+            .iter()
+            .take(p.aim_nodes)
+            .map(|&u| net.node_at(u).pos),
+    );
 
     // One candidate list of launch points, in this order: here; the first nodes of the route
     // home; points between nodes, a short way along the route, where leaving it may cross the

@@ -93,13 +93,25 @@ pub fn first_crossing_where(
             }
             continue;
         }
+        // A crossing lies between the segment's ends along the ray (up to rounding, far
+        // inside `slack`): a segment wholly behind the origin, or wholly beyond the best
+        // crossing so far, cannot give the answer. (Pure speed: the exact tests below would
+        // reject it too.)
+        let (ap, aq) = (along(p), along(q));
+        let slack = 1e-9 * (ap.abs() + aq.abs()) + eps;
+        if ap.max(aq) < -slack || best.is_some_and(|b| ap.min(aq) > b.dist_m + slack) {
+            continue;
+        }
         let o3 = orient(p, q, s);
-        if o3 == 0.0 || project_on_segment(s, p, q).0.dist(s) <= eps {
-            continue; // the segment passes through the origin (up to rounding): contact there
+        if o3 == 0.0 {
+            continue; // the segment's line passes through the origin: contact there
         }
         let o4 = orient(p, q, far);
         if (o3 > 0.0 && o4 > 0.0) || (o3 < 0.0 && o4 < 0.0) {
             continue; // the line is met behind the origin
+        }
+        if within(project_on_segment(s, p, q).0, s, eps) {
+            continue; // the segment passes through the origin up to rounding: contact there
         }
         let x = if o1 == 0.0 {
             p
@@ -108,9 +120,9 @@ pub fn first_crossing_where(
         } else {
             let t = o1 / (o1 - o2);
             let x = p + (q - p) * t;
-            if x.dist(p) <= eps && along(p) > 0.0 {
+            if within(x, p, eps) && along(p) > 0.0 {
                 p
-            } else if x.dist(q) <= eps && along(q) > 0.0 {
+            } else if within(x, q, eps) && along(q) > 0.0 {
                 q
             } else {
                 x
@@ -119,6 +131,14 @@ pub fn first_crossing_where(
         consider(x, j, &mut best);
     }
     best
+}
+
+/// `a.dist(b) <= eps`, exactly, without the square root when a coordinate alone decides it
+/// (the distance is never below the larger coordinate difference, also in floating point).
+#[inline]
+fn within(a: EnuM, b: EnuM, eps: f64) -> bool {
+    let d = a - b;
+    d.x.abs() <= eps && d.y.abs() <= eps && d.norm() <= eps
 }
 
 /// Is segment `k` within `w` of `s` (its corridor contains `s`)? The one predicate the

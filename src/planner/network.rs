@@ -41,6 +41,8 @@ pub struct Network {
     node_seg: Vec<usize>,
     /// The segment of the piece from each node to its `next` node.
     next_seg: Vec<usize>,
+    /// The nodes other than the goal, by distance home (stable order for ties).
+    by_dist: Vec<usize>,
 }
 
 /// Min-heap entry for Dijkstra.
@@ -135,6 +137,8 @@ impl Network {
                 }
             }
         }
+        let mut by_dist: Vec<usize> = (1..node_pos.len()).collect();
+        by_dist.sort_by(|&a, &b| dist_m[a].total_cmp(&dist_m[b]));
         Self {
             node_pos,
             seg_nodes,
@@ -142,6 +146,7 @@ impl Network {
             next,
             node_seg,
             next_seg,
+            by_dist,
         }
     }
 
@@ -240,6 +245,11 @@ impl Network {
     /// Shortest localized distance from node `u` to the goal, metres.
     pub fn node_dist_m(&self, u: usize) -> f64 {
         self.dist_m[u]
+    }
+
+    /// The nodes other than the goal, nearest home (by [`Network::node_dist_m`]) first.
+    pub fn nodes_by_dist(&self) -> &[usize] {
+        &self.by_dist
     }
 
     /// Number of nodes.
