@@ -1,9 +1,11 @@
 //! Planning-step latency on random-walk flight paths of 10 to 100 000 keyframes, from the
 //! GPS-loss point at the end of the path (the paper's strategy), plus the crossing search a
-//! flown shortcut needs. Run: `cargo bench --bench planner`.
+//! flown shortcut needs, in the line model and with a 5 m footprint corridor, and the
+//! corridor's safety check. Run: `cargo bench --bench planner`.
 
 use criterion::{BenchmarkId, Criterion, black_box, criterion_group, criterion_main};
-use homeward::planner::flight::first_crossing;
+use homeward::planner::corridor;
+use homeward::planner::flight::{first_crossing, first_reloc};
 use homeward::planner::{DriftBound, Leg, MappedPath, Strategy};
 use homeward::study::random_walk_path;
 use std::time::Duration;
@@ -38,6 +40,33 @@ fn bench_step(c: &mut Criterion) {
         };
         group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
             b.iter(|| first_crossing(black_box(&map), black_box(&start), direction))
+        });
+    }
+    group.finish();
+
+    // The footprint corridor, w = 5 m (one keyframe spacing).
+    let mut group = c.benchmark_group("first_reloc_w5_random_walk");
+    for &n in &[100usize, 10_000] {
+        let map = MappedPath::new(random_walk_path(42, n, 5.0, 0.3)).expect("finite path");
+        let start = map.end();
+        let Some(direction) = (map.goal() - start.pos).direction() else {
+            continue;
+        };
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
+            b.iter(|| first_reloc(black_box(&map), black_box(&start), direction, 5.0))
+        });
+    }
+    group.finish();
+    let mut group = c.benchmark_group("corridor_closes_w5_random_walk");
+    for &n in &[100usize, 10_000] {
+        let map = MappedPath::new(random_walk_path(42, n, 5.0, 0.3)).expect("finite path");
+        let start = map.end();
+        let Some(direction) = (map.goal() - start.pos).direction() else {
+            continue;
+        };
+        let half = drift.planning_half_angle_rad();
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
+            b.iter(|| corridor::closes(black_box(&map), black_box(&start), direction, half, 5.0))
         });
     }
     group.finish();

@@ -146,7 +146,7 @@ fn within(a: EnuM, b: EnuM, eps: f64) -> bool {
 #[inline]
 pub fn near_start(map: &MappedPath, s: EnuM, k: usize, w: f64) -> bool {
     let pts = map.points();
-    project_on_segment(s, pts[k], pts[k + 1]).0.dist(s) <= w
+    within(project_on_segment(s, pts[k], pts[k + 1]).0, s, w)
 }
 
 /// Where a shortcut from `from` along `dir` relocalizes with a footprint of radius

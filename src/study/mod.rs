@@ -359,6 +359,11 @@ fn fly_legs(
         shortcuts: 0,
         fallbacks: 0,
     };
+    // After a corridor relocalization at `r` (snap `snap_m` > 0 to the map point `at`): a
+    // follow leg's first piece runs along the relocalizing segment from `at`, so the vehicle
+    // flies from `r` straight to its first waypoint instead of via `at`: the triangle
+    // `r`, `at`, waypoint lies within w of that segment (localized all the way).
+    let mut corner: Option<(EnuM, f64)> = None;
     while out.legs <= MAX_LEGS {
         let step = strategy
             .step_in(map, &at, drift, fp)
@@ -366,12 +371,22 @@ fn fly_legs(
         if step.case == Case::Fallback {
             out.fallbacks += 1;
         }
+        let cut = corner.take();
         let shortcut = match &step.leg {
             Leg::Arrived => return Ok(out),
             Leg::Follow { waypoints, end } => {
                 let mut last = at.pos;
-                for &w in waypoints {
-                    out.dist_m += last.dist(w);
+                for (i, &w) in waypoints.iter().enumerate() {
+                    match cut {
+                        Some((r, snap_m)) if i == 0 => {
+                            // Replaces the snap already counted and the piece from `at`.
+                            out.dist_m += r.dist(w) - snap_m;
+                            if let Some(t) = trace.as_deref_mut() {
+                                t.pop();
+                            }
+                        }
+                        _ => out.dist_m += last.dist(w),
+                    }
                     last = w;
                     if let Some(t) = trace.as_deref_mut() {
                         t.push(w);
@@ -394,6 +409,9 @@ fn fly_legs(
             out.dist_m += c.dist_m;
             out.shortcuts += 1;
             at = c.at;
+            if c.snap_m > 0.0 {
+                corner = Some((c.seen_at, c.snap_m));
+            }
             if let Some(t) = trace.as_deref_mut() {
                 if c.seen_at != at.pos {
                     t.push(c.seen_at);
@@ -839,6 +857,79 @@ mod tests {
         let ra: Vec<_> = ga.iter().map(|g| g.ratio).collect();
         let rb: Vec<_> = gb.iter().map(|g| g.ratio).collect();
         assert_eq!(ra, rb);
+    }
+
+    #[test]
+    fn a_corridor_relocalization_cuts_the_corner_to_the_next_waypoint() {
+        // Goal (0, 0), its edge north; start 100 m east. With w = 5.1 m `homeward` flies west
+        // (the corridor closes the drift area). At -alpha (towards the north-west) the ray
+        // enters the goal edge's corridor at r = (5.1, y), relocalizes, and the follow leg to
+        // the goal is flown from r straight to the goal: 100 m-ish + |r|, not + 5.1 + y.
+        let map = MappedPath::new(vec![
+            EnuM::new(0., 0.),
+            EnuM::new(0., 50.),
+            EnuM::new(100., 50.),
+            EnuM::new(100., 0.),
+        ])
+        .unwrap();
+        let drift = DriftBound::from_deg(2.862).unwrap();
+        let model = FlightModel {
+            drift: DriftModel::ExtremeRight,
+            reloc_radius_m: 5.1,
+            ..FlightModel::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut trace = Vec::new();
+        let o = fly_home_traced(
+            &map,
+            map.end(),
+            Strategy::Homeward,
+            drift,
+            model,
+            &mut rng,
+            Some(&mut trace),
+        )
+        .unwrap();
+        let s = map.end().pos;
+        let a = drift.alpha_rad();
+        let r = EnuM::new(5.1, (100.0 - 5.1) * a.tan());
+        let want = s.dist(r) + r.norm();
+        assert!(
+            (o.dist_m - want).abs() < 1e-9,
+            "{} vs {want}; {trace:?}",
+            o.dist_m
+        );
+        assert_eq!(trace.len(), 3, "{trace:?}");
+        assert!(
+            trace[1].dist(r) < 1e-9 && trace[2] == map.goal(),
+            "{trace:?}"
+        );
+    }
+
+    #[test]
+    fn no_flight_is_shorter_than_the_straight_line_with_a_corridor() {
+        for graph in 0..40 {
+            let map = MappedPath::new(random_graph(5, graph, 10, 500.0)).unwrap();
+            let direct = map.goal().dist(map.end().pos);
+            for w in [0.0, 1.0, 5.0, 20.0, 80.0] {
+                for strategy in [Strategy::Homeward, Strategy::Paper] {
+                    let model = FlightModel {
+                        reloc_radius_m: w,
+                        ..FlightModel::default()
+                    };
+                    let mut rng = ChaCha8Rng::seed_from_u64(graph as u64);
+                    let drift = DriftBound::from_ratio(0.05).unwrap();
+                    if let Ok(o) = fly_home_model(&map, map.end(), strategy, drift, model, &mut rng)
+                    {
+                        assert!(
+                            o.dist_m >= direct * (1.0 - 1e-12),
+                            "graph {graph}, w {w}, {strategy}: {} < {direct}",
+                            o.dist_m
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
