@@ -10,6 +10,10 @@
 //! 0, the line model) is the camera footprint's relocalization radius w, metres: the planner
 //! may count on relocalizing when the vehicle comes within w of a mapped segment (see
 //! [`crate::planner::flight::first_reloc`]); a `"case": "corridor"` shortcut relies on it.
+//! After such a relocalization, `"relocalized_at": [x,y]` (with `edge`; `position` is the
+//! closest point of the edge, within w) tells where the vehicle is: the answer may then be
+//! a shortcut with `"origin": [x,y]`, to fly from there; any other answer is flown from
+//! `position` (a follow leg may go straight from `relocalized_at` to its first waypoint).
 //!
 //! Answer: `{"leg":"arrived"}`, `{"leg":"follow","waypoints":[[x,y],...]}` or
 //! `{"leg":"shortcut","direction":[dx,dy]}`, with diagnostics `strategy`, `case`,
@@ -39,6 +43,10 @@ struct Request {
     /// Relocalization radius of the camera footprint, metres; 0 (the line model) if absent.
     #[serde(default, deserialize_with = "named_f64::reloc_radius_m")]
     reloc_radius_m: f64,
+    /// Where the vehicle relocalized on entering the corridor of `edge`, metres: within
+    /// `reloc_radius_m` of `position` (its closest point on the edge). Needs `edge`.
+    #[serde(default)]
+    relocalized_at: Option<[f64; 2]>,
 }
 
 /// Number fields whose type errors name the field (serde's own message does not).
@@ -88,9 +96,28 @@ fn plan(req: Request) -> Result<Value, String> {
         }),
     }
     .map_err(|e| e.to_string())?;
-    let step = strategy
-        .step_in(&map, &at, drift, footprint)
-        .map_err(|e| e.to_string())?;
+    let step = match req.relocalized_at.map(pt) {
+        None => strategy.step_in(&map, &at, drift, footprint),
+        Some(r) => {
+            if req.edge.is_none() {
+                return Err("relocalized_at: needs edge (the segment relocalized on)".into());
+            }
+            let tol_m = 1e-6 * map.extent_m() + 1e3 * map.snap_eps_m();
+            let off_m = if r.is_finite() {
+                r.dist(at.pos)
+            } else {
+                f64::INFINITY
+            };
+            if off_m > footprint.radius_m() + tol_m {
+                return Err(format!(
+                    "relocalized_at: {off_m} m from position, more than reloc_radius_m {} m",
+                    footprint.radius_m()
+                ));
+            }
+            strategy.step_fix(&map, &at, r, drift, footprint)
+        }
+    }
+    .map_err(|e| e.to_string())?;
     let mut v = match &step.leg {
         Leg::Arrived => json!({ "leg": "arrived" }),
         Leg::Follow { waypoints, .. } => json!({
@@ -106,6 +133,10 @@ fn plan(req: Request) -> Result<Value, String> {
     v["case"] = json!(step.case.name());
     v["rotation_deg"] = json!(step.rotation_rad.to_degrees());
     v["cones_tried"] = json!(step.cones_tried);
+    if let Some(o) = step.origin {
+        // Fly the shortcut from the relocalization point, not from `position`.
+        v["origin"] = json!([o.x, o.y]);
+    }
     if let Some(d) = step.then {
         // A committed launch: fly this direction from the last waypoint, without asking again.
         v["then_direction"] = json!([d.x, d.y]);
@@ -157,6 +188,23 @@ mod tests {
     }
 
     #[test]
+    fn a_relocalization_point_may_be_the_origin_of_a_corridor_shortcut() {
+        // The vehicle relocalized 8 m west of edge 2 (x = 100), 50 m north of the goal's
+        // latitude: the 8 m corridor of the goal's edge catches every drifted ray aimed at the
+        // goal from there, so it flies from where it is rather than from the edge.
+        let v = parse(
+            r#"{"keyframes": [[0,0],[0,100],[100,100],[100,0]], "position": [100,50], "edge": 2, "alpha_deg": 2.862, "reloc_radius_m": 8, "relocalized_at": [92,50]}"#,
+        );
+        assert_eq!(v["leg"], "shortcut", "{v}");
+        assert_eq!(v["case"], "corridor", "{v}");
+        assert_eq!(v["origin"], json!([92.0, 50.0]), "{v}");
+        let v = parse(
+            r#"{"keyframes": [[0,0],[0,100],[100,100],[100,0]], "position": [100,50], "edge": 2, "alpha_deg": 2.862, "reloc_radius_m": 8}"#,
+        );
+        assert!(v.get("origin").is_none(), "{v}");
+    }
+
+    #[test]
     fn bad_requests_name_the_problem() {
         let cases = [
             ("{not json", "bad request"),
@@ -195,6 +243,14 @@ mod tests {
             (
                 r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "reloc_radius_m": -1}"#,
                 "reloc_radius_m",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[0,50]], "position": [0,40], "alpha_deg": 3, "reloc_radius_m": 5, "relocalized_at": [5,40]}"#,
+                "relocalized_at",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[0,50]], "position": [0,40], "edge": 0, "alpha_deg": 3, "reloc_radius_m": 5, "relocalized_at": [6,40]}"#,
+                "relocalized_at",
             ),
             (
                 r#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3, "reloc_radius_m": "5"}"#,

@@ -303,10 +303,21 @@ fn check_corridor_homing(
     let fp = Footprint::new(w).map_err(|e| TestCaseError::fail(e.to_string()))?;
     let alpha = drift.alpha_rad();
     let mut at = map.end();
+    // Where the last shortcut relocalized, when off the map (the planner is told).
+    let mut seen_at: Option<EnuM> = None;
     for (leg, &frac) in errors.iter().enumerate() {
-        let step = strategy
-            .step_in(map, &at, drift, fp)
-            .map_err(|e| TestCaseError::fail(format!("leg {leg} at {at:?}: {e}")))?;
+        let step = match seen_at.take() {
+            Some(r) => {
+                let tol = 1e3 * map.snap_eps_m() + 1e-9 * (w + map.extent_m());
+                prop_assert!(
+                    r.dist(at.pos) <= w + tol,
+                    "relocalized farther than w from the map point"
+                );
+                strategy.step_fix(map, &at, r, drift, fp)
+            }
+            None => strategy.step_in(map, &at, drift, fp),
+        }
+        .map_err(|e| TestCaseError::fail(format!("leg {leg} at {at:?}: {e}")))?;
         let direction = match step.leg {
             Leg::Arrived => return Ok(Some(leg)),
             Leg::Follow { waypoints, end } => {
@@ -317,11 +328,25 @@ fn check_corridor_homing(
                     None => continue,
                 }
             }
-            Leg::Shortcut { direction } => direction,
+            Leg::Shortcut { direction } => {
+                if let Some(o) = step.origin {
+                    // Flown from the relocalization point, off the map.
+                    at = PathPos {
+                        pos: o,
+                        seg: usize::MAX,
+                    };
+                }
+                direction
+            }
         };
         check_corridor_shortcut(map, &at, direction, alpha, w)?;
         match first_reloc(map, &at, direction.rotated(alpha * frac), w) {
-            Some(c) => at = c.at,
+            Some(c) => {
+                at = c.at;
+                if c.snap_m > 0.0 {
+                    seen_at = Some(c.seen_at);
+                }
+            }
             None => return Err(TestCaseError::fail("missed the corridor")),
         }
     }
@@ -422,5 +447,39 @@ proptest! {
         let line = s.step(&map, &at, drift);
         let zero = s.step_in(&map, &at, drift, Footprint::new(0.0).map_err(|e| TestCaseError::fail(e.to_string()))?);
         prop_assert_eq!(line, zero);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 600, ..ProptestConfig::default() })]
+
+    /// After a corridor relocalization (a random shortcut from a random point of the map),
+    /// `homeward` told where the vehicle is: a shortcut it answers from the relocalization
+    /// point relocalizes at every heading in its drift area, like any other.
+    #[test]
+    fn shortcuts_from_a_relocalization_point_are_safe(
+        pts in map_strategy(), alpha_deg in alpha_strategy(), share in w_share_strategy(),
+        edge_frac in 0.0..1.0f64, t in 0.0..=1.0f64, heading in 0.0..std::f64::consts::TAU,
+    ) {
+        let map = MappedPath::new(pts.clone()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        prop_assume!(map.segment_count() > 0);
+        let edge = ((map.segment_count() as f64 * edge_frac) as usize).min(map.segment_count() - 1);
+        let start = map.locate_on_edge(edge, pts[edge] + (pts[edge + 1] - pts[edge]) * t)
+            .map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let w = share * map.extent_m();
+        let dir = homeward::planner::UnitDir { x: heading.cos(), y: heading.sin() };
+        let Some(c) = first_reloc(&map, &start, dir, w) else { return Ok(()) };
+        prop_assume!(c.snap_m > 0.0);
+        let drift = DriftBound::from_deg(alpha_deg).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let fp = Footprint::new(w).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        let step = Planner::Homeward.step_fix(&map, &c.at, c.seen_at, drift, fp)
+            .map_err(|e| TestCaseError::fail(e.to_string()))?;
+        if let (Leg::Shortcut { direction }, Some(o)) = (&step.leg, step.origin) {
+            prop_assert_eq!(o, c.seen_at);
+            let from = PathPos { pos: o, seg: usize::MAX };
+            check_corridor_shortcut(&map, &from, *direction, drift.alpha_rad(), w)?;
+        } else {
+            prop_assert!(step.origin.is_none());
+        }
     }
 }

@@ -170,7 +170,14 @@ fn expected_m(
     for k in 0..n {
         let e = alpha * (2.0 * k as f64 / (n - 1) as f64 - 1.0);
         let c = first_reloc(map, launch, dir.rotated(e), fp.radius_m())?;
-        if c.at.pos.dist(map.goal()) >= progress_m {
+        // After a corridor relocalization the next decision is taken at the nearer of the
+        // relocalization point and the map point ([`step_from_fix`]): that is the landing.
+        let landing_m = if c.snap_m > 0.0 {
+            c.at.pos.dist(map.goal()).min(c.seen_at.dist(map.goal()))
+        } else {
+            c.at.pos.dist(map.goal())
+        };
+        if landing_m >= progress_m {
             return None;
         }
         sum += c.dist_m + cost_to_go(map, &c.at, p);
@@ -205,6 +212,102 @@ pub fn step_with(
     fp: Footprint,
     p: &Params,
 ) -> Result<Step, PlanError> {
+    plan(map, at, drift, fp, p, None).map(|c| c.step)
+}
+
+/// The interim goals: the goal, points of its first edge, the nodes nearest home.
+fn aims(map: &MappedPath, p: &Params) -> Vec<EnuM> {
+    let pts = map.points();
+    let net = map.network();
+    let mut aims: Vec<EnuM> = vec![map.goal()];
+    if pts.len() > 1 {
+        aims.extend(
+            GOAL_EDGE_FRACTIONS
+                .iter()
+                .map(|&f| pts[0] + (pts[1] - pts[0]) * f),
+        );
+    }
+    aims.extend(
+        net.nodes_by_dist()
+            .iter()
+            .take(p.aim_nodes)
+            .map(|&u| net.node_at(u).pos),
+    );
+    aims
+}
+
+/// One planning step after a corridor relocalization at `seen_at`, off the map within w of
+/// `at` (see [`super::Strategy::step_fix`]). The candidates: the best step planned from `at`,
+/// costed as flown from `seen_at` (to `at` first, or for a follow leg straight to its first
+/// waypoint), and shortcuts from `seen_at` itself at the interim goals, safe when the
+/// corridor closes their drift area ([`corridor::closes`]). Progress rule: every sampled
+/// landing closer to the goal than both `at` and `seen_at` by [`PROGRESS_FRACTION`], for
+/// every candidate, so that the distance of the nearer of the two decreases at every
+/// shortcut decision.
+pub fn step_from_fix(
+    map: &MappedPath,
+    at: &PathPos,
+    seen_at: EnuM,
+    drift: DriftBound,
+    fp: Footprint,
+    p: &Params,
+) -> Result<Step, PlanError> {
+    let goal = map.goal();
+    let snap_m = seen_at.dist(at.pos);
+    let decide_m = at.pos.dist(goal).min(seen_at.dist(goal));
+    let progress_m = decide_m * (1.0 - PROGRESS_FRACTION);
+    let mut best = plan(map, at, drift, fp, p, Some(progress_m))?;
+    best.cost_m = match &best.step.leg {
+        Leg::Follow { waypoints, .. } if !waypoints.is_empty() => {
+            best.cost_m - at.pos.dist(waypoints[0]) + seen_at.dist(waypoints[0])
+        }
+        _ => best.cost_m + snap_m,
+    };
+    let from = PathPos {
+        pos: seen_at,
+        seg: usize::MAX, // off the map: no segment of its own
+    };
+    let half_rad = drift.planning_half_angle_rad();
+    let goal_dir = (goal - seen_at).direction();
+    for aim in aims(map, p) {
+        let Some(dir) = (aim - seen_at).direction() else {
+            continue;
+        };
+        best.step.cones_tried += 1;
+        if !corridor::closes(map, &from, dir, half_rad, fp.radius_m()) {
+            continue;
+        }
+        if let Some(cost_m) = expected_m(map, &from, dir, drift, fp, p, progress_m, best.cost_m)
+            && cost_m < best.cost_m
+        {
+            let cones_tried = best.step.cones_tried;
+            best = Candidate {
+                cost_m,
+                step: Step {
+                    leg: Leg::Shortcut { direction: dir },
+                    case: Case::Corridor,
+                    rotation_rad: goal_dir.map_or(0.0, |g| g.angle_to(dir.scaled(1.0))),
+                    cones_tried,
+                    barrier: None,
+                    then: None,
+                    origin: Some(seen_at),
+                },
+            };
+        }
+    }
+    Ok(best.step)
+}
+
+/// The best candidate from `at` with its expected cost. `progress_override`: the progress
+/// threshold (distance to the goal every sampled landing must beat), if not the default.
+fn plan(
+    map: &MappedPath,
+    at: &PathPos,
+    drift: DriftBound,
+    fp: Footprint,
+    p: &Params,
+    progress_override: Option<f64>,
+) -> Result<Candidate, PlanError> {
     let goal = map.goal();
     let s = at.pos;
     let net = map.network();
@@ -232,6 +335,7 @@ pub fn step_with(
                 cones_tried: 0,
                 barrier: None,
                 then: None,
+                origin: None,
             },
         }
     };
@@ -246,13 +350,18 @@ pub fn step_with(
     // leg sequence can cycle, nor creep towards a junction in ever smaller steps (as the
     // paper's rule alone does between two crossing edges).
     let direct_m = s.dist(goal);
-    let progress_m = direct_m * (1.0 - PROGRESS_FRACTION);
+    let progress_m = progress_override.unwrap_or(direct_m * (1.0 - PROGRESS_FRACTION));
 
     // The paper's leg.
     let paper_step = paper::step(map, at, drift)?;
     cones_tried += paper_step.cones_tried;
     match &paper_step.leg {
-        Leg::Arrived => return Ok(paper_step),
+        Leg::Arrived => {
+            return Ok(Candidate {
+                cost_m: 0.0,
+                step: paper_step,
+            });
+        }
         Leg::Shortcut { direction } => {
             // Safe by construction (possibly with pinned vertices): only its cost is needed.
             if let Some(cost_m) =
@@ -269,25 +378,11 @@ pub fn step_with(
     }
     if best.cost_m <= p.accept_ratio * direct_m {
         best.step.cones_tried = cones_tried;
-        return Ok(best.step);
+        return Ok(best);
     }
 
     // Interim goals: the goal, points of its first edge, the nodes nearest home.
-    let pts = map.points();
-    let mut aims: Vec<EnuM> = vec![goal];
-    if pts.len() > 1 {
-        aims.extend(
-            GOAL_EDGE_FRACTIONS
-                .iter()
-                .map(|&f| pts[0] + (pts[1] - pts[0]) * f),
-        );
-    }
-    aims.extend(
-        net.nodes_by_dist()
-            .iter()
-            .take(p.aim_nodes)
-            .map(|&u| net.node_at(u).pos),
-    );
+    let aims = aims(map, p);
 
     // One candidate list of launch points, in this order: here; the first nodes of the route
     // home; points between nodes, a short way along the route, where leaving it may cross the
@@ -402,6 +497,7 @@ pub fn step_with(
                             cones_tried: 0,
                             barrier,
                             then: None,
+                            origin: None,
                         }
                     } else {
                         launch_step(waypoints.clone(), launch, barrier, dir)
@@ -411,7 +507,7 @@ pub fn step_with(
         }
     }
     best.step.cones_tried = cones_tried;
-    Ok(best.step)
+    Ok(best)
 }
 
 /// A follow leg to a launch point, with the shortcut committed from there.
@@ -428,6 +524,7 @@ fn launch_step(
         cones_tried: 0,
         barrier,
         then: Some(then),
+        origin: None,
     }
 }
 

@@ -256,6 +256,10 @@ pub struct Step {
     /// re-plans at the launch point instead may get a different answer, and loses the
     /// strategy's progress guarantee (see [`costed`]).
     pub then: Option<UnitDir>,
+    /// For a shortcut planned after a corridor relocalization ([`Strategy::step_fix`]): the
+    /// point to fly it from, the relocalization point itself (off the map, within w of it),
+    /// instead of the map position the step was asked for. `None`: fly from there.
+    pub origin: Option<EnuM>,
 }
 
 /// The piece of mapped path that closes a shortcut's drift area (diagnostics).
@@ -280,6 +284,7 @@ impl Step {
             cones_tried: 0,
             barrier: None,
             then: None,
+            origin: None,
         }
     }
 }
@@ -347,6 +352,40 @@ impl Strategy {
             Strategy::Retrace => Ok(retrace(map, at)),
             Strategy::RetracePruned => Ok(retrace_pruned(map, at)),
         }
+    }
+}
+
+impl Strategy {
+    /// One planning step after a corridor relocalization: the vehicle relocalized at
+    /// `seen_at`, off the map, within w of the map position `at`. `homeward` may answer a
+    /// shortcut to fly from `seen_at` itself ([`Step::origin`]), safe by the corridor
+    /// ([`corridor::closes`]) and costed from there, against flying to `at` first and
+    /// planning from it; every other answer (and every other strategy's) is planned from
+    /// `at`, and the vehicle flies to `at` (or, for a follow leg, straight to its first
+    /// waypoint). Equal to [`Strategy::step_in`] when `seen_at` is `at` or w = 0.
+    pub fn step_fix(
+        self,
+        map: &MappedPath,
+        at: &PathPos,
+        seen_at: EnuM,
+        drift: DriftBound,
+        footprint: Footprint,
+    ) -> Result<Step, PlanError> {
+        if self != Strategy::Homeward
+            || footprint.is_line()
+            || seen_at == at.pos
+            || at.pos.dist(map.goal()) <= map.snap_eps_m()
+        {
+            return self.step_in(map, at, drift, footprint);
+        }
+        costed::step_from_fix(
+            map,
+            at,
+            seen_at,
+            drift,
+            footprint,
+            &costed::Params::default(),
+        )
     }
 }
 

@@ -28,6 +28,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             cones_tried: 0,
             barrier: None,
             then: None,
+            origin: None,
         });
     };
     let far_m = map.far_m(s);
@@ -67,6 +68,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
             cones_tried,
             barrier,
             then: None,
+            origin: None,
         })
     };
     if let Some(step) = try_cone(0.0, Pins::default(), None) {
@@ -96,6 +98,7 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
         cones_tried,
         barrier: None,
         then: None,
+        origin: None,
     })
 }
 

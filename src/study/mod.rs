@@ -363,15 +363,19 @@ fn fly_legs(
     // follow leg's first piece runs along the relocalizing segment from `at`, so the vehicle
     // flies from `r` straight to its first waypoint instead of via `at`: the triangle
     // `r`, `at`, waypoint lies within w of that segment (localized all the way).
+    // The planner is told where the vehicle relocalized (`Strategy::step_fix`): `homeward`
+    // may answer a shortcut flown from `r` itself (`Step::origin`).
     let mut corner: Option<(EnuM, f64)> = None;
     while out.legs <= MAX_LEGS {
-        let step = strategy
-            .step_in(map, &at, drift, fp)
-            .map_err(RunFailure::Planner)?;
+        let cut = corner.take();
+        let step = match cut {
+            Some((r, _)) => strategy.step_fix(map, &at, r, drift, fp),
+            None => strategy.step_in(map, &at, drift, fp),
+        }
+        .map_err(RunFailure::Planner)?;
         if step.case == Case::Fallback {
             out.fallbacks += 1;
         }
-        let cut = corner.take();
         let shortcut = match &step.leg {
             Leg::Arrived => return Ok(out),
             Leg::Follow { waypoints, end } => {
@@ -400,7 +404,22 @@ fn fly_legs(
                 }
                 step.then
             }
-            Leg::Shortcut { direction } => Some(*direction),
+            Leg::Shortcut { direction } => {
+                if let (Some(o), Some((r, snap_m))) = (step.origin, cut)
+                    && o == r
+                {
+                    // Flown from the relocalization point: no flight to the map first.
+                    out.dist_m -= snap_m;
+                    at = PathPos {
+                        pos: r,
+                        seg: usize::MAX,
+                    };
+                    if let Some(t) = trace.as_deref_mut() {
+                        t.pop();
+                    }
+                }
+                Some(*direction)
+            }
         };
         if let Some(direction) = shortcut {
             let Some(c) = fly_shortcut(&at, &step, direction) else {
