@@ -9,7 +9,9 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 
 echo "== cargo clippy --all-targets -- -D warnings"
-cargo clippy --quiet --all-targets -- -D warnings
+# In the test profile, so that build scripts (and, with vision, the OpenCV bindings) are
+# built once for clippy and the tests.
+cargo clippy --quiet --profile test --all-targets -- -D warnings
 
 echo "== Rust tests"
 # Property tests explore new random cases on every local run; in CI they use a fixed seed so
