@@ -28,7 +28,9 @@ else
 fi
 
 echo "== Python SITL tests (fakes, and the daemon against them)"
-cargo build --quiet --profile test --bin homeward
+# The binary the integration tests use (same features as the test build above: building
+# `--bin homeward` alone would unify features without the dev-dependencies and recompile).
+cargo build --quiet --profile test --tests
 export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
