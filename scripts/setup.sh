@@ -16,8 +16,10 @@ SUDO=""
 if [ "$(id -u)" != 0 ] && command -v sudo >/dev/null 2>&1; then SUDO=sudo; fi
 
 # --- Debian packages -------------------------------------------------------------------
-# Build tools for crates with C parts, Python for the SITL fakes.
-APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv)
+# Build tools for crates with C parts, Python for the SITL fakes, and for vision the OpenCV
+# 4.6 development files plus clang / libclang (the opencv crate generates its bindings with
+# libclang at build time). About 2 min and ~500 MB the first time.
+APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv libopencv-dev clang libclang-dev)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

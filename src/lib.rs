@@ -15,3 +15,4 @@ pub mod geo;
 pub mod plan_service;
 pub mod planner;
 pub mod study;
+pub mod vision;

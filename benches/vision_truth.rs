@@ -1,0 +1,217 @@
+//! Vision against the SITL renderer's ground truth: `scripts/bench-vision` renders the
+//! scenarios (`benches/vision_scenarios.py`) and runs this. Usage:
+//! `cargo test --bench vision_truth -- SCENARIO_DIR [--json]` (test profile, opt-level 2); with `--json` the last
+//! line is one JSON object with the figures.
+//!
+//! Definitions:
+//! * drift: end-of-leg position error / path length, per VO leg; mean and p95 over legs;
+//! * recall: accepted correct fixes / queries whose true footprint overlaps a keyframe
+//!   (ground centre within 30 % of the footprint's short side of a keyframe's), over the
+//!   crossings of the non-grass map; the grass crossing is reported on its own;
+//! * a false fix: an accepted fix more than 3 m from the truth (any scenario);
+//! * fps: odometry frames / seconds inside `VisualOdometry::process`, one OpenCV thread;
+//! * map MiB/km: map bytes / mapped path length.
+
+use homeward::vision::camera::CameraModel;
+use homeward::vision::config::VisionConfig;
+use homeward::vision::eval::{QueryRecord, RelocRun, map_leg, percentile, run_reloc, run_vo};
+use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
+use homeward::vision::reloc::Relocalizer;
+use serde_json::{Value, json};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+const FALSE_FIX_M: f64 = 3.0;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    let json_out = args.iter().any(|a| a == "--json");
+    let dir = PathBuf::from(
+        args.iter()
+            .find(|a| !a.starts_with("--"))
+            .ok_or("usage: vision_truth SCENARIO_DIR [--json]")?,
+    );
+    opencv::core::set_num_threads(1)?;
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json"))?)?;
+    let cfg = VisionConfig::sitl_default();
+    let cam = CameraModel::new(&cfg.camera)?;
+    let scenarios = manifest["scenarios"]
+        .as_array()
+        .ok_or("manifest: no scenarios")?;
+    let wall = Instant::now();
+
+    let mut drifts = Vec::new();
+    let (mut vo_frames, mut vo_s) = (0usize, 0.0f64);
+    let mut legs = Vec::new();
+    for s in scenarios.iter().filter(|s| s["kind"] == "vo") {
+        let r = run_vo(&PathBuf::from(s["dir"].as_str().unwrap_or_default()), &cfg)?;
+        eprintln!(
+            "vo {:6}: {:5.0} m, end error {:6.2} m = {:5.2} % (worst along the leg {:5.2} %), {} frames, {} lost, {:.0} fps",
+            s["name"].as_str().unwrap_or("?"),
+            r.path_m,
+            r.final_err_m,
+            r.drift_pct,
+            r.max_drift_pct,
+            r.frames,
+            r.lost,
+            r.frames as f64 / r.track_s
+        );
+        drifts.push(r.drift_pct);
+        vo_frames += r.frames;
+        vo_s += r.track_s;
+        legs.push(json!({"name": s["name"], "leg": s["leg"], "drift_pct": r.drift_pct, "max_drift_pct": r.max_drift_pct, "lost": r.lost}));
+    }
+
+    let mut maps: HashMap<String, KeyframeMap> = HashMap::new();
+    let (mut map_bytes, mut map_km, mut map_s) = (0usize, 0.0f64, 0.0f64);
+    for s in scenarios.iter().filter(|s| s["kind"] == "map") {
+        let mut m = KeyframeMap::new(cfg.map.clone());
+        let mut orb = OrbExtractor::new(cfg.map.features, cam.clone())?;
+        let t = Instant::now();
+        let path_m = map_leg(
+            &PathBuf::from(s["dir"].as_str().unwrap_or_default()),
+            &cfg,
+            &mut m,
+            &mut orb,
+        )?;
+        map_s += t.elapsed().as_secs_f64();
+        eprintln!(
+            "map {:5}: {:5.0} m, {} keyframes, {:.1} KiB",
+            s["name"].as_str().unwrap_or("?"),
+            path_m,
+            m.len(),
+            m.bytes() as f64 / 1024.0
+        );
+        map_bytes += m.bytes();
+        map_km += path_m / 1000.0;
+        maps.insert(s["name"].as_str().unwrap_or_default().to_string(), m);
+    }
+
+    let mut reloc = Relocalizer::new(
+        cfg.reloc.clone(),
+        OrbExtractor::new(cfg.map.features, cam.clone())?,
+    );
+    let mut main_q: Vec<QueryRecord> = Vec::new();
+    let mut grass_q: Vec<QueryRecord> = Vec::new();
+    let mut false_q: Vec<QueryRecord> = Vec::new();
+    for s in scenarios
+        .iter()
+        .filter(|s| s["kind"] == "cross" || s["kind"] == "falsefix")
+    {
+        let m = maps
+            .get(s["map"].as_str().unwrap_or_default())
+            .ok_or("manifest: unknown map")?;
+        let falsefix = s["kind"] == "falsefix";
+        let run = if falsefix {
+            let o = &s["prior_offset_m"];
+            RelocRun {
+                prior_offset_m: [o[0].as_f64().unwrap_or(0.0), o[1].as_f64().unwrap_or(0.0)],
+                // The gate opened to 3 + 0.05 x 2000 = 103 m: the mapped leg is inside it.
+                since_fix0_m: 2000.0,
+                query_every: 3,
+                apply_fixes: false,
+            }
+        } else {
+            // A drifted start: 150 m since the last fix, 4.5 m off (60 % of the bound).
+            RelocRun {
+                prior_offset_m: [3.0, -3.36],
+                since_fix0_m: 150.0,
+                query_every: 3,
+                apply_fixes: true,
+            }
+        };
+        let q = run_reloc(
+            &PathBuf::from(s["dir"].as_str().unwrap_or_default()),
+            &cfg,
+            m,
+            &mut reloc,
+            run,
+        )?;
+        let eligible = q.iter().filter(|r| r.eligible).count();
+        let good = q
+            .iter()
+            .filter(|r| r.eligible && r.err_m.is_some_and(|e| e <= FALSE_FIX_M))
+            .count();
+        let bad = q
+            .iter()
+            .filter(|r| r.err_m.is_some_and(|e| e > FALSE_FIX_M))
+            .count();
+        let gate = q.iter().filter(|r| r.gate_rejected).count();
+        eprintln!(
+            "{} {:7}: {} queries, {} eligible, {} correct fixes, {} false fixes, {} gate rejections",
+            s["kind"].as_str().unwrap_or("?"),
+            s["name"].as_str().unwrap_or("?"),
+            q.len(),
+            eligible,
+            good,
+            bad,
+            gate
+        );
+        if falsefix {
+            false_q.extend(q);
+        } else if s["grass"].as_bool().unwrap_or(false) {
+            grass_q.extend(q);
+        } else {
+            main_q.extend(q);
+        }
+    }
+    let recall = |q: &[QueryRecord]| {
+        let e = q.iter().filter(|r| r.eligible).count();
+        let ok = q
+            .iter()
+            .filter(|r| r.eligible && r.err_m.is_some_and(|e| e <= FALSE_FIX_M))
+            .count();
+        if e == 0 {
+            f64::NAN
+        } else {
+            ok as f64 / e as f64
+        }
+    };
+    let errs: Vec<f64> = main_q
+        .iter()
+        .chain(grass_q.iter())
+        .filter_map(|r| r.err_m.filter(|&e| e <= FALSE_FIX_M))
+        .collect();
+    let all: Vec<&QueryRecord> = main_q.iter().chain(&grass_q).chain(&false_q).collect();
+    let false_fixes = all
+        .iter()
+        .filter(|r| r.err_m.is_some_and(|e| e > FALSE_FIX_M))
+        .count();
+    let qtimes: Vec<f64> = all
+        .iter()
+        .filter(|r| r.query_s > 0.0005)
+        .map(|r| 1000.0 * r.query_s)
+        .collect();
+    let out = json!({
+        "vo_drift_pct_mean": drifts.iter().sum::<f64>() / drifts.len().max(1) as f64,
+        "vo_drift_pct_p95": percentile(&drifts, 95.0),
+        "vo_legs": drifts.len(),
+        "reloc_recall": recall(&main_q),
+        "reloc_recall_grass": recall(&grass_q),
+        "reloc_queries_eligible": main_q.iter().filter(|r| r.eligible).count(),
+        "reloc_err_m_median": percentile(&errs, 50.0),
+        "reloc_err_m_p95": percentile(&errs, 95.0),
+        "reloc_fixes": errs.len(),
+        "false_fixes": false_fixes,
+        "false_fix_queries": false_q.len(),
+        "gate_rejections": all.iter().filter(|r| r.gate_rejected).count(),
+        "fps": vo_frames as f64 / vo_s.max(1e-9),
+        "reloc_query_ms_median": percentile(&qtimes, 50.0),
+        "reloc_query_ms_p95": percentile(&qtimes, 95.0),
+        "map_mib_per_km": map_bytes as f64 / 1_048_576.0 / map_km.max(1e-9),
+        "map_build_s": map_s,
+        "wall_s": wall.elapsed().as_secs_f64(),
+        "legs": legs,
+    });
+    if json_out {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(())
+}

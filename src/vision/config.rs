@@ -1,0 +1,390 @@
+//! Camera and vision settings: parsed with `deny_unknown_fields` (a typo must not fall back
+//! to a default), then checked by [`VisionConfig::validate`], which collects every error.
+
+use serde::{Deserialize, Serialize};
+
+/// Pinhole intrinsics, radial-tangential distortion (OpenCV model) and the camera mount.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Image width, px (frames of another size are refused).
+    pub width_px: u32,
+    /// Image height, px.
+    pub height_px: u32,
+    /// Focal length along columns, px.
+    pub fx_px: f64,
+    /// Focal length along rows, px.
+    pub fy_px: f64,
+    /// Principal point column, px (pixel centres at integer coordinates).
+    pub cx_px: f64,
+    /// Principal point row, px.
+    pub cy_px: f64,
+    /// OpenCV distortion `[k1, k2, p1, p2, k3]` on normalised coordinates (zeros: none).
+    #[serde(default)]
+    pub distortion: [f64; 5],
+    /// Camera mount relative to the nadir mount (optical axis = body down, image top =
+    /// nose), FRD Euler roll, pitch, yaw, degrees; `[0, 0, 0]` is the nadir mount.
+    #[serde(default)]
+    pub mount_rpy_deg: [f64; 3],
+}
+
+impl CameraConfig {
+    /// The SITL renderer's default camera: 640 x 480, 90 degree HFOV, no distortion, nadir.
+    pub fn sitl_default() -> Self {
+        Self {
+            width_px: 640,
+            height_px: 480,
+            fx_px: 320.0,
+            fy_px: 320.0,
+            cx_px: 319.5,
+            cy_px: 239.5,
+            distortion: [0.0; 5],
+            mount_rpy_deg: [0.0; 3],
+        }
+    }
+
+    /// Whether any distortion coefficient is non-zero.
+    pub fn has_distortion(&self) -> bool {
+        self.distortion.iter().any(|&d| d != 0.0)
+    }
+
+    fn check(&self, errors: &mut Vec<String>) {
+        if !(16..=8192).contains(&self.width_px) {
+            errors.push(format!(
+                "camera.width_px = {}: must be 16..=8192",
+                self.width_px
+            ));
+        }
+        if !(16..=8192).contains(&self.height_px) {
+            errors.push(format!(
+                "camera.height_px = {}: must be 16..=8192",
+                self.height_px
+            ));
+        }
+        for (name, v) in [("fx_px", self.fx_px), ("fy_px", self.fy_px)] {
+            if !(v.is_finite() && v > 1.0) {
+                errors.push(format!(
+                    "camera.{name} = {v}: must be a focal length > 1 px"
+                ));
+            }
+        }
+        if !(self.cx_px.is_finite() && self.cx_px >= 0.0 && self.cx_px < f64::from(self.width_px)) {
+            errors.push(format!(
+                "camera.cx_px = {}: must lie inside the image width",
+                self.cx_px
+            ));
+        }
+        if !(self.cy_px.is_finite() && self.cy_px >= 0.0 && self.cy_px < f64::from(self.height_px))
+        {
+            errors.push(format!(
+                "camera.cy_px = {}: must lie inside the image height",
+                self.cy_px
+            ));
+        }
+        if self
+            .distortion
+            .iter()
+            .any(|d| !d.is_finite() || d.abs() > 10.0)
+        {
+            errors.push(format!(
+                "camera.distortion = {:?}: coefficients must be finite and |k| <= 10",
+                self.distortion
+            ));
+        }
+        if self
+            .mount_rpy_deg
+            .iter()
+            .any(|a| !a.is_finite() || a.abs() > 45.0)
+        {
+            errors.push(format!(
+                "camera.mount_rpy_deg = {:?}: a downward camera is mounted within 45 degrees of nadir",
+                self.mount_rpy_deg
+            ));
+        }
+    }
+}
+
+/// Visual odometry settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VoConfig {
+    /// Corners detected when a tracking reference is (re)started.
+    pub max_corners: i32,
+    /// Minimum distance between corners, px.
+    pub min_corner_distance_px: f64,
+    /// KLT window, px (square).
+    pub klt_window_px: i32,
+    /// KLT pyramid levels above the base.
+    pub klt_levels: i32,
+    /// A new reference frame is started when fewer points than this still track.
+    pub min_tracked: usize,
+    /// ... or when the ground moved more than this fraction of the footprint width.
+    pub max_reference_shift: f64,
+    /// Inlier threshold of the translation consensus, metres on the ground.
+    pub inlier_m: f64,
+    /// One-sigma uncertainty growth with distance flown (0.02 = 2 cm per metre).
+    pub sigma_per_m: f64,
+}
+
+impl Default for VoConfig {
+    fn default() -> Self {
+        Self {
+            max_corners: 300,
+            min_corner_distance_px: 15.0,
+            klt_window_px: 21,
+            klt_levels: 3,
+            min_tracked: 60,
+            max_reference_shift: 0.35,
+            inlier_m: 0.5,
+            sigma_per_m: 0.02,
+        }
+    }
+}
+
+/// Keyframe map settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapConfig {
+    /// A keyframe is stored when the ground overlap with the last one drops below this
+    /// fraction of the footprint (0.6 = 40 % of the footprint is new ground).
+    pub min_overlap: f64,
+    /// ORB features per keyframe (and per relocalization query).
+    pub features: i32,
+    /// Keyframes kept at most; beyond it the oldest are culled (bounded memory).
+    pub max_keyframes: usize,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            min_overlap: 0.6,
+            features: 500,
+            max_keyframes: 20_000,
+        }
+    }
+}
+
+/// Relocalization settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RelocConfig {
+    /// Drift bound: the true position is within `alpha x distance since the last fix`
+    /// (plus `gate_floor_m`) of the odometry; candidates outside are rejected.
+    pub alpha: f64,
+    /// Gate radius at zero distance flown, metres (the fix noise).
+    pub gate_floor_m: f64,
+    /// Lowe ratio test for descriptor matches.
+    pub ratio: f64,
+    /// Hamming distance a match must not exceed (of 256 bits).
+    pub max_hamming: u32,
+    /// RANSAC inlier threshold on the ground, metres.
+    pub inlier_m: f64,
+    /// Inliers a fix needs at least.
+    pub min_inliers: usize,
+    /// Inliers / ratio-test matches a fix needs at least.
+    pub min_inlier_ratio: f64,
+    /// The verified rotation must be within this of the attitude's, degrees.
+    pub max_rotation_deg: f64,
+    /// Keyframes compared per query at most (nearest to the estimate first).
+    pub max_candidates: usize,
+    /// RANSAC iterations.
+    pub ransac_iters: usize,
+}
+
+impl Default for RelocConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.05,
+            gate_floor_m: 3.0,
+            ratio: 0.8,
+            max_hamming: 64,
+            inlier_m: 1.0,
+            min_inliers: 20,
+            min_inlier_ratio: 0.25,
+            max_rotation_deg: 5.0,
+            max_candidates: 8,
+            ransac_iters: 300,
+        }
+    }
+}
+
+/// Everything vision needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    /// The camera.
+    pub camera: CameraConfig,
+    /// Odometry.
+    #[serde(default)]
+    pub vo: VoConfig,
+    /// Keyframe map.
+    #[serde(default)]
+    pub map: MapConfig,
+    /// Relocalization.
+    #[serde(default)]
+    pub reloc: RelocConfig,
+}
+
+impl VisionConfig {
+    /// The SITL renderer's camera with default settings.
+    pub fn sitl_default() -> Self {
+        Self {
+            camera: CameraConfig::sitl_default(),
+            vo: VoConfig::default(),
+            map: MapConfig::default(),
+            reloc: RelocConfig::default(),
+        }
+    }
+
+    /// Parses TOML and validates; the error lists every problem found.
+    pub fn from_toml(text: &str) -> Result<Self, super::VisionError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| super::VisionError::Config {
+            problems: vec![e.to_string()],
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Pure checks, every error collected.
+    pub fn validate(&self) -> Result<(), super::VisionError> {
+        let mut errors = Vec::new();
+        self.camera.check(&mut errors);
+        let v = &self.vo;
+        if v.max_corners < 20 {
+            errors.push(format!("vo.max_corners = {}: at least 20", v.max_corners));
+        }
+        if !(v.klt_window_px >= 5 && v.klt_window_px % 2 == 1) {
+            errors.push(format!(
+                "vo.klt_window_px = {}: an odd size >= 5",
+                v.klt_window_px
+            ));
+        }
+        if !(0..=6).contains(&v.klt_levels) {
+            errors.push(format!("vo.klt_levels = {}: 0..=6", v.klt_levels));
+        }
+        if v.min_tracked < 8 || v.min_tracked as i64 >= i64::from(v.max_corners) {
+            errors.push(format!(
+                "vo.min_tracked = {}: at least 8 and below vo.max_corners",
+                v.min_tracked
+            ));
+        }
+        if !(v.max_reference_shift > 0.0 && v.max_reference_shift < 0.9) {
+            errors.push(format!(
+                "vo.max_reference_shift = {}: in (0, 0.9)",
+                v.max_reference_shift
+            ));
+        }
+        if !(v.inlier_m > 0.0 && v.sigma_per_m >= 0.0) {
+            errors.push(format!(
+                "vo.inlier_m = {} / vo.sigma_per_m = {}: positive",
+                v.inlier_m, v.sigma_per_m
+            ));
+        }
+        let m = &self.map;
+        if !(m.min_overlap > 0.0 && m.min_overlap < 1.0) {
+            errors.push(format!("map.min_overlap = {}: in (0, 1)", m.min_overlap));
+        }
+        if !(50..=5000).contains(&m.features) {
+            errors.push(format!("map.features = {}: 50..=5000", m.features));
+        }
+        if m.max_keyframes < 10 {
+            errors.push(format!(
+                "map.max_keyframes = {}: at least 10",
+                m.max_keyframes
+            ));
+        }
+        let r = &self.reloc;
+        if !(r.alpha > 0.0 && r.alpha < 1.0) {
+            errors.push(format!("reloc.alpha = {}: in (0, 1)", r.alpha));
+        }
+        if !(r.gate_floor_m >= 0.0 && r.gate_floor_m.is_finite()) {
+            errors.push(format!("reloc.gate_floor_m = {}: >= 0", r.gate_floor_m));
+        }
+        if !(r.ratio > 0.0 && r.ratio <= 1.0) {
+            errors.push(format!("reloc.ratio = {}: in (0, 1]", r.ratio));
+        }
+        if r.max_hamming == 0 || r.max_hamming > 256 {
+            errors.push(format!("reloc.max_hamming = {}: 1..=256", r.max_hamming));
+        }
+        if r.min_inliers < 6 {
+            errors.push(format!("reloc.min_inliers = {}: at least 6", r.min_inliers));
+        }
+        if !(r.min_inlier_ratio > 0.0 && r.min_inlier_ratio <= 1.0) {
+            errors.push(format!(
+                "reloc.min_inlier_ratio = {}: in (0, 1]",
+                r.min_inlier_ratio
+            ));
+        }
+        if !(r.inlier_m > 0.0 && r.max_rotation_deg > 0.0) {
+            errors.push(format!(
+                "reloc.inlier_m = {} / reloc.max_rotation_deg = {}: positive",
+                r.inlier_m, r.max_rotation_deg
+            ));
+        }
+        if r.max_candidates == 0 || r.ransac_iters < 10 {
+            errors.push(format!(
+                "reloc.max_candidates = {} / reloc.ransac_iters = {}: >= 1 / >= 10",
+                r.max_candidates, r.ransac_iters
+            ));
+        }
+        if errors.is_empty() {
+            Ok(())
+        } else {
+            Err(super::VisionError::Config { problems: errors })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const VALID: &str = r#"
+[camera]
+width_px = 640
+height_px = 480
+fx_px = 320.0
+fy_px = 320.0
+cx_px = 319.5
+cy_px = 239.5
+distortion = [-0.05, 0.01, 0.0, 0.0, 0.0]
+
+[reloc]
+alpha = 0.04
+gate_floor_m = 3.0
+ratio = 0.8
+max_hamming = 64
+inlier_m = 1.0
+min_inliers = 20
+min_inlier_ratio = 0.25
+max_rotation_deg = 5.0
+max_candidates = 8
+ransac_iters = 300
+"#;
+
+    #[test]
+    fn valid_config_parses_with_defaults() {
+        let c = VisionConfig::from_toml(VALID).unwrap();
+        assert_eq!(c.reloc.alpha, 0.04);
+        assert_eq!(c.vo, VoConfig::default());
+        assert!(c.camera.has_distortion());
+        VisionConfig::sitl_default().validate().unwrap();
+    }
+
+    #[test]
+    fn unknown_field_is_refused_by_name() {
+        let text = VALID.replace("fx_px = 320.0", "fx_px = 320.0\nfocal = 3.0");
+        let e = VisionConfig::from_toml(&text).unwrap_err().to_string();
+        assert!(e.contains("focal"), "{e}");
+    }
+
+    #[test]
+    fn every_bad_value_is_named() {
+        let text = VALID
+            .replace("cx_px = 319.5", "cx_px = 700.0")
+            .replace("alpha = 0.04", "alpha = 1.5");
+        let e = VisionConfig::from_toml(&text).unwrap_err().to_string();
+        assert!(e.contains("camera.cx_px = 700"), "{e}");
+        assert!(e.contains("reloc.alpha = 1.5"), "{e}");
+    }
+}

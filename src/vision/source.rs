@@ -1,0 +1,389 @@
+//! Camera sources behind one trait: an image-sequence directory (replay, the renderer's
+//! offline output), the SITL TCP frame stream (protocol v1) and OpenCV `VideoCapture`
+//! (V4L2 device, video file, GStreamer pipeline or URL).
+//!
+//! Sources block (they run on the vision thread, never on the async runtime).
+
+use super::VisionError;
+use super::protocol::{PixelFormat, StreamDecoder};
+use opencv::core::{CV_8UC1, CV_8UC3, Mat};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc, videoio};
+use std::io::Read;
+use std::net::{TcpStream, ToSocketAddrs};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// One camera frame.
+#[derive(Debug)]
+pub struct Frame {
+    /// Sequence number from the source (a gap = dropped frames).
+    pub seq: u64,
+    /// Exposure mid-time, microseconds, on the autopilot boot clock (`time_boot_ms` x 1000)
+    /// for the SITL stream and replays; see [`VideoCaptureSource`] for live devices.
+    pub t_us: u64,
+    /// 8-bit grey image (colour sources are converted).
+    pub image: Mat,
+}
+
+/// Anything that yields frames.
+pub trait FrameSource: Send {
+    /// For reports.
+    fn describe(&self) -> String;
+    /// The next frame; `Ok(None)` at the end of the stream (file finished, server closed).
+    fn next_frame(&mut self) -> Result<Option<Frame>, VisionError>;
+}
+
+fn to_gray(img: Mat) -> Result<Mat, VisionError> {
+    match img.channels() {
+        1 => Ok(img),
+        3 => {
+            let mut g = Mat::default();
+            imgproc::cvt_color_def(&img, &mut g, imgproc::COLOR_BGR2GRAY)?;
+            Ok(g)
+        }
+        c => Err(VisionError::Frame {
+            reason: format!("{c} channels (expected 1 or 3)"),
+        }),
+    }
+}
+
+/// Replays a directory written by `camera_renderer.py --out DIR`: `timestamps.csv`
+/// (`seq,t_us,file`) and the images it names.
+#[derive(Debug)]
+pub struct ImageDirSource {
+    dir: PathBuf,
+    rows: Vec<(u64, u64, String)>,
+    next: usize,
+}
+
+impl ImageDirSource {
+    /// Reads `DIR/timestamps.csv`; the images are read lazily.
+    pub fn open(dir: &Path) -> Result<Self, VisionError> {
+        let csv = dir.join("timestamps.csv");
+        let text = std::fs::read_to_string(&csv).map_err(|e| VisionError::Io {
+            what: csv.display().to_string(),
+            source: e,
+        })?;
+        let mut rows = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() || line.starts_with("seq") || line.starts_with('#') {
+                continue;
+            }
+            let bad = || VisionError::Frame {
+                reason: format!(
+                    "{}:{}: expected seq,t_us,file: {line:?}",
+                    csv.display(),
+                    i + 1
+                ),
+            };
+            let mut it = line.splitn(3, ',');
+            let seq = it
+                .next()
+                .and_then(|s| s.trim().parse().ok())
+                .ok_or_else(bad)?;
+            let t_us = it
+                .next()
+                .and_then(|s| s.trim().parse().ok())
+                .ok_or_else(bad)?;
+            let file = it
+                .next()
+                .map(|s| s.trim().to_string())
+                .filter(|s| !s.is_empty());
+            let file = file.ok_or_else(bad)?;
+            if let Some(&(_, last, _)) = rows.last() {
+                if t_us <= last {
+                    return Err(VisionError::Frame {
+                        reason: format!(
+                            "{}:{}: t_us {t_us} not after the previous {last}",
+                            csv.display(),
+                            i + 1
+                        ),
+                    });
+                }
+            }
+            rows.push((seq, t_us, file));
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            rows,
+            next: 0,
+        })
+    }
+
+    /// Frames listed.
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Whether the directory lists no frame.
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+}
+
+impl FrameSource for ImageDirSource {
+    fn describe(&self) -> String {
+        format!(
+            "image directory {} ({} frames)",
+            self.dir.display(),
+            self.rows.len()
+        )
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
+        let Some((seq, t_us, file)) = self.rows.get(self.next).cloned() else {
+            return Ok(None);
+        };
+        self.next += 1;
+        let path = self.dir.join(&file);
+        let img = imgcodecs::imread(&path.to_string_lossy(), imgcodecs::IMREAD_GRAYSCALE)?;
+        if img.empty() {
+            return Err(VisionError::Frame {
+                reason: format!("{}: unreadable image", path.display()),
+            });
+        }
+        Ok(Some(Frame {
+            seq,
+            t_us,
+            image: img,
+        }))
+    }
+}
+
+/// The SITL renderer's TCP stream (protocol v1), as a client.
+#[derive(Debug)]
+pub struct SitlStreamSource {
+    addr: String,
+    stream: TcpStream,
+    decoder: StreamDecoder,
+    /// Frames whose seq jumped (frames dropped by the renderer for a slow reader).
+    pub dropped: u64,
+    last_seq: Option<u32>,
+}
+
+impl SitlStreamSource {
+    /// Connects to `addr` (HOST:PORT), waiting at most `timeout` for the connection.
+    pub fn connect(addr: &str, timeout: Duration) -> Result<Self, VisionError> {
+        let io = |e| VisionError::Io {
+            what: format!("connect {addr}"),
+            source: e,
+        };
+        let sa = addr
+            .to_socket_addrs()
+            .map_err(io)?
+            .next()
+            .ok_or_else(|| VisionError::Frame {
+                reason: format!("{addr}: no address"),
+            })?;
+        let stream = TcpStream::connect_timeout(&sa, timeout).map_err(io)?;
+        stream.set_nodelay(true).ok();
+        Ok(Self {
+            addr: addr.to_string(),
+            stream,
+            decoder: StreamDecoder::new(),
+            dropped: 0,
+            last_seq: None,
+        })
+    }
+
+    /// Header errors seen so far (each made the decoder resynchronise).
+    pub fn protocol_errors(&self) -> usize {
+        self.decoder.errors.len()
+    }
+
+    /// Waits at most `timeout` for the next frame (`Ok(None)` if the server closed).
+    pub fn next_frame_timeout(&mut self, timeout: Duration) -> Result<Option<Frame>, VisionError> {
+        let deadline = Instant::now() + timeout;
+        let mut buf = vec![0u8; 256 * 1024];
+        loop {
+            if let Some(raw) = self.decoder.next_frame() {
+                let h = raw.header;
+                if let Some(last) = self.last_seq {
+                    self.dropped += u64::from(h.seq.wrapping_sub(last).saturating_sub(1));
+                }
+                self.last_seq = Some(h.seq);
+                let typ = match h.format {
+                    PixelFormat::Gray8 => CV_8UC1,
+                    PixelFormat::Bgr8 => CV_8UC3,
+                };
+                let flat = Mat::from_slice(&raw.pixels)?;
+                let shaped = flat.reshape(h.format.channels() as i32, i32::from(h.height))?;
+                let mut img = Mat::default();
+                shaped.convert_to(&mut img, typ, 1.0, 0.0)?;
+                return Ok(Some(Frame {
+                    seq: u64::from(h.seq),
+                    t_us: h.timestamp_us,
+                    image: to_gray(img)?,
+                }));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(VisionError::Timeout {
+                    what: format!("frame from {}", self.addr),
+                    after: timeout,
+                });
+            }
+            self.stream
+                .set_read_timeout(Some(left.max(Duration::from_millis(1))))
+                .ok();
+            match self.stream.read(&mut buf) {
+                Ok(0) => return Ok(None),
+                Ok(n) => self.decoder.push(&buf[..n]),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => {
+                    return Err(VisionError::Io {
+                        what: format!("read {}", self.addr),
+                        source: e,
+                    });
+                }
+            }
+        }
+    }
+}
+
+impl FrameSource for SitlStreamSource {
+    fn describe(&self) -> String {
+        format!("SITL camera stream {}", self.addr)
+    }
+    fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
+        self.next_frame_timeout(Duration::from_secs(5))
+    }
+}
+
+/// What `VideoCaptureSource` opens.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CaptureTarget {
+    /// A V4L2 device index (`/dev/videoN`).
+    Device(i32),
+    /// A video file or URL (FFmpeg back-end).
+    File(String),
+    /// A GStreamer pipeline ending in `appsink`.
+    Gstreamer(String),
+}
+
+impl CaptureTarget {
+    /// Parses `device:N`, `gst:PIPELINE`, `file:PATH` or a bare path / URL.
+    pub fn parse(s: &str) -> Result<Self, VisionError> {
+        if let Some(n) = s.strip_prefix("device:") {
+            return n.parse().map(Self::Device).map_err(|_| VisionError::Frame {
+                reason: format!("capture target {s:?}: device:N needs an integer index"),
+            });
+        }
+        if let Some(p) = s.strip_prefix("gst:") {
+            return Ok(Self::Gstreamer(p.to_string()));
+        }
+        let f = s.strip_prefix("file:").unwrap_or(s);
+        if f.is_empty() {
+            return Err(VisionError::Frame {
+                reason: "capture target is empty".into(),
+            });
+        }
+        Ok(Self::File(f.to_string()))
+    }
+}
+
+/// OpenCV `VideoCapture`. Timestamps: for files, the position in the stream
+/// (`CAP_PROP_POS_MSEC`) plus `t0_us`; for devices and pipelines, microseconds of the host's
+/// monotonic clock since opening plus `t0_us` — matching them to the autopilot's
+/// `time_boot_ms` needs the host-to-autopilot clock offset (the daemon's job: pass it as
+/// `t0_us`).
+pub struct VideoCaptureSource {
+    target: CaptureTarget,
+    cap: videoio::VideoCapture,
+    opened: Instant,
+    t0_us: u64,
+    seq: u64,
+}
+
+impl std::fmt::Debug for VideoCaptureSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VideoCaptureSource")
+            .field("target", &self.target)
+            .field("seq", &self.seq)
+            .finish()
+    }
+}
+
+impl VideoCaptureSource {
+    /// Opens the target; fails if OpenCV cannot.
+    pub fn open(target: CaptureTarget, t0_us: u64) -> Result<Self, VisionError> {
+        let cap = match &target {
+            CaptureTarget::Device(i) => videoio::VideoCapture::new(*i, videoio::CAP_V4L2)?,
+            CaptureTarget::File(p) => videoio::VideoCapture::from_file(p, videoio::CAP_ANY)?,
+            CaptureTarget::Gstreamer(p) => {
+                videoio::VideoCapture::from_file(p, videoio::CAP_GSTREAMER)?
+            }
+        };
+        if !cap.is_opened()? {
+            return Err(VisionError::Frame {
+                reason: format!("VideoCapture could not open {target:?}"),
+            });
+        }
+        Ok(Self {
+            target,
+            cap,
+            opened: Instant::now(),
+            t0_us,
+            seq: 0,
+        })
+    }
+}
+
+// SAFETY-free: VideoCapture is used from one thread at a time (the vision thread); the
+// opencv crate marks it Send.
+impl FrameSource for VideoCaptureSource {
+    fn describe(&self) -> String {
+        format!("VideoCapture {:?}", self.target)
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
+        let mut img = Mat::default();
+        if !self.cap.read(&mut img)? || img.empty() {
+            return Ok(None);
+        }
+        let t_us = match self.target {
+            CaptureTarget::File(_) => {
+                let ms = self.cap.get(videoio::CAP_PROP_POS_MSEC)?;
+                self.t0_us + (ms.max(0.0) * 1000.0).round() as u64
+            }
+            _ => self.t0_us + self.opened.elapsed().as_micros() as u64,
+        };
+        let seq = self.seq;
+        self.seq += 1;
+        Ok(Some(Frame {
+            seq,
+            t_us,
+            image: to_gray(img)?,
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn capture_targets_parse() {
+        assert_eq!(
+            CaptureTarget::parse("device:0").unwrap(),
+            CaptureTarget::Device(0)
+        );
+        assert!(CaptureTarget::parse("device:x").is_err());
+        assert_eq!(
+            CaptureTarget::parse("gst:videotestsrc ! appsink").unwrap(),
+            CaptureTarget::Gstreamer("videotestsrc ! appsink".into())
+        );
+        assert_eq!(
+            CaptureTarget::parse("/tmp/a.mp4").unwrap(),
+            CaptureTarget::File("/tmp/a.mp4".into())
+        );
+        assert!(CaptureTarget::parse("").is_err());
+    }
+}

@@ -1,0 +1,304 @@
+//! Visual odometry for a downward camera over flat ground at a known height.
+//!
+//! Corners (Shi-Tomasi) are detected in a *reference* frame and projected onto the ground
+//! with that frame's attitude and height; they are then tracked frame to frame with
+//! pyramidal Lucas-Kanade, and every tracked corner, projected with the *current* frame's
+//! attitude and height, says where the camera is relative to the reference camera:
+//! `camera - reference camera = ground(ref) - ground(now)`. The rotation is compensated by
+//! the attitude, the metric scale comes from the height, and a robust consensus (median, then
+//! the mean of points within `inlier_m`) rejects bad tracks. Error accumulates only when the
+//! reference is replaced (every `max_reference_shift` of the footprint, or when too few
+//! points remain), not every frame.
+//!
+//! Pure apart from OpenCV: images and poses in, estimates out; no clock, no IO.
+
+use super::VisionError;
+use super::camera::CameraModel;
+use super::config::VoConfig;
+use super::geometry::{AttitudeRad, GroundProjector};
+use opencv::core::{Mat, Point2f, Size, TermCriteria, TermCriteria_Type, Vector};
+use opencv::prelude::*;
+use opencv::{imgproc, video};
+
+/// What the autopilot says about a frame's instant (interpolated to its timestamp).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FramePose {
+    /// Frame time, microseconds on the autopilot boot clock.
+    pub t_us: u64,
+    /// Attitude at that time.
+    pub attitude: AttitudeRad,
+    /// Lens height above the ground, metres (rangefinder, or relative altitude over flat
+    /// ground).
+    pub height_m: f64,
+}
+
+/// The odometry after one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VoStep {
+    /// Frame time, microseconds.
+    pub t_us: u64,
+    /// Camera position (east, north) in the frame the odometry was started in, metres.
+    pub position_m: [f64; 2],
+    /// Velocity (east, north), m/s, smoothed over a few frames.
+    pub vel_m_s: [f64; 2],
+    /// Distance flown since [`VisualOdometry::reset`], metres (sum of step lengths).
+    pub distance_m: f64,
+    /// Points that agreed on this frame's motion.
+    pub inliers: usize,
+    /// Whether this frame became the new tracking reference.
+    pub new_reference: bool,
+    /// The frame could not be tracked (too few agreeing points): the position coasted on the
+    /// last velocity (the caller should widen its uncertainty).
+    pub lost: bool,
+}
+
+struct Reference {
+    /// Camera position of the reference frame, metres.
+    position_m: [f64; 2],
+    /// Ground offsets (from the reference camera) of the points still tracked.
+    ground: Vec<[f64; 2]>,
+    /// The same points in the previous frame, pixels (distorted, as tracked).
+    pixels: Vector<Point2f>,
+    /// Footprint width at the reference, metres.
+    footprint_m: f64,
+}
+
+/// The odometry state.
+pub struct VisualOdometry {
+    cfg: VoConfig,
+    cam: CameraModel,
+    reference: Option<Reference>,
+    prev_image: Mat,
+    position_m: [f64; 2],
+    vel_m_s: [f64; 2],
+    last_t_us: Option<u64>,
+    distance_m: f64,
+}
+
+impl std::fmt::Debug for VisualOdometry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VisualOdometry")
+            .field("position_m", &self.position_m)
+            .field("distance_m", &self.distance_m)
+            .finish()
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+impl VisualOdometry {
+    /// Starts at `position_m` (east, north) with the next frame as the first reference.
+    pub fn new(cfg: VoConfig, cam: CameraModel, position_m: [f64; 2]) -> Self {
+        Self {
+            cfg,
+            cam,
+            reference: None,
+            prev_image: Mat::default(),
+            position_m,
+            vel_m_s: [0.0; 2],
+            last_t_us: None,
+            distance_m: 0.0,
+        }
+    }
+
+    /// Moves the estimate to `position_m` (a relocalization fix) and starts a new reference
+    /// with the next frame; the distance counter restarts.
+    pub fn reset(&mut self, position_m: [f64; 2]) {
+        self.position_m = position_m;
+        self.reference = None;
+        self.distance_m = 0.0;
+    }
+
+    /// The current position estimate.
+    pub fn position_m(&self) -> [f64; 2] {
+        self.position_m
+    }
+
+    fn start_reference(
+        &mut self,
+        image: &Mat,
+        proj: &GroundProjector,
+    ) -> Result<usize, VisionError> {
+        let mut corners: Vector<Point2f> = Vector::new();
+        imgproc::good_features_to_track(
+            image,
+            &mut corners,
+            self.cfg.max_corners,
+            0.01,
+            self.cfg.min_corner_distance_px,
+            &opencv::core::no_array(),
+            3,
+            false,
+            0.04,
+        )?;
+        let und = self.cam.undistort(&corners)?;
+        let mut ground = Vec::with_capacity(und.len());
+        let mut pixels = Vector::new();
+        for (p, u) in corners.iter().zip(und) {
+            if let Some(g) = proj.ground_offset(u[0], u[1]) {
+                ground.push(g);
+                pixels.push(p);
+            }
+        }
+        let n = ground.len();
+        self.reference = Some(Reference {
+            position_m: self.position_m,
+            ground,
+            pixels,
+            footprint_m: proj
+                .footprint_width_m(self.cam.cfg.width_px)
+                .min(proj.footprint_width_m(self.cam.cfg.height_px)),
+        });
+        Ok(n)
+    }
+
+    /// Processes one grey frame (the configured size) with its pose.
+    pub fn process(&mut self, image: &Mat, pose: &FramePose) -> Result<VoStep, VisionError> {
+        self.cam.check_frame(image)?;
+        if !(pose.height_m.is_finite() && pose.height_m > 0.5) {
+            return Err(VisionError::Frame {
+                reason: format!("height_m = {}: need > 0.5 m above ground", pose.height_m),
+            });
+        }
+        let proj = GroundProjector::new(&self.cam.cfg, pose.attitude, pose.height_m);
+        let dt_s = self
+            .last_t_us
+            .map(|t| pose.t_us.saturating_sub(t) as f64 * 1e-6)
+            .unwrap_or(0.0);
+        self.last_t_us = Some(pose.t_us);
+        let Some(reference) = self.reference.as_mut() else {
+            let n = self.start_reference(image, &proj)?;
+            image.copy_to(&mut self.prev_image)?;
+            return Ok(VoStep {
+                t_us: pose.t_us,
+                position_m: self.position_m,
+                vel_m_s: self.vel_m_s,
+                distance_m: self.distance_m,
+                inliers: n,
+                new_reference: true,
+                lost: false,
+            });
+        };
+        let mut next: Vector<Point2f> = Vector::new();
+        let mut status: Vector<u8> = Vector::new();
+        let mut err: Vector<f32> = Vector::new();
+        if !reference.pixels.is_empty() {
+            video::calc_optical_flow_pyr_lk(
+                &self.prev_image,
+                image,
+                &reference.pixels,
+                &mut next,
+                &mut status,
+                &mut err,
+                Size::new(self.cfg.klt_window_px, self.cfg.klt_window_px),
+                self.cfg.klt_levels,
+                TermCriteria::new(
+                    TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
+                    30,
+                    0.01,
+                )?,
+                0,
+                1e-4,
+            )?;
+        }
+        let (w, h) = (image.cols() as f32, image.rows() as f32);
+        let mut kept_px: Vector<Point2f> = Vector::new();
+        let mut kept_ref = Vec::new();
+        for i in 0..next.len() {
+            let p = next.get(i)?;
+            if status.get(i)? == 1 && p.x >= 0.0 && p.y >= 0.0 && p.x < w && p.y < h {
+                kept_px.push(p);
+                kept_ref.push(reference.ground[i]);
+            }
+        }
+        let und = self.cam.undistort(&kept_px)?;
+        // Camera displacement from the reference, one vote per tracked point.
+        let mut votes = Vec::with_capacity(und.len());
+        let mut idx = Vec::with_capacity(und.len());
+        for (i, u) in und.iter().enumerate() {
+            if let Some(g) = proj.ground_offset(u[0], u[1]) {
+                votes.push([kept_ref[i][0] - g[0], kept_ref[i][1] - g[1]]);
+                idx.push(i);
+            }
+        }
+        let mut inliers = 0;
+        let mut moved = None;
+        if votes.len() >= 8 {
+            let mut xs: Vec<f64> = votes.iter().map(|v| v[0]).collect();
+            let mut ys: Vec<f64> = votes.iter().map(|v| v[1]).collect();
+            let m = [median(&mut xs), median(&mut ys)];
+            let (mut sx, mut sy) = (0.0, 0.0);
+            let mut good_px = Vector::new();
+            let mut good_ref = Vec::new();
+            for (k, v) in votes.iter().enumerate() {
+                if (v[0] - m[0]).hypot(v[1] - m[1]) <= self.cfg.inlier_m {
+                    sx += v[0];
+                    sy += v[1];
+                    inliers += 1;
+                    good_px.push(kept_px.get(idx[k])?);
+                    good_ref.push(kept_ref[idx[k]]);
+                }
+            }
+            if inliers >= 8 {
+                let n = inliers as f64;
+                moved = Some([sx / n, sy / n]);
+                reference.pixels = good_px;
+                reference.ground = good_ref;
+            }
+        }
+        let mut lost = false;
+        let mut new_reference = false;
+        match moved {
+            Some(d) => {
+                let p = [
+                    reference.position_m[0] + d[0],
+                    reference.position_m[1] + d[1],
+                ];
+                let step = [p[0] - self.position_m[0], p[1] - self.position_m[1]];
+                self.distance_m += step[0].hypot(step[1]);
+                if dt_s > 0.0 {
+                    let k = 0.3;
+                    for (v, s) in self.vel_m_s.iter_mut().zip(step) {
+                        *v = (1.0 - k) * *v + k * s / dt_s;
+                    }
+                }
+                self.position_m = p;
+                let shift = d[0].hypot(d[1]);
+                if inliers < self.cfg.min_tracked
+                    || shift > self.cfg.max_reference_shift * reference.footprint_m
+                {
+                    new_reference = true;
+                }
+            }
+            None => {
+                // Coast on the last velocity rather than stopping dead.
+                lost = true;
+                new_reference = true;
+                let step = [self.vel_m_s[0] * dt_s, self.vel_m_s[1] * dt_s];
+                self.position_m = [self.position_m[0] + step[0], self.position_m[1] + step[1]];
+                self.distance_m += step[0].hypot(step[1]);
+            }
+        }
+        if new_reference {
+            self.start_reference(image, &proj)?;
+        }
+        image.copy_to(&mut self.prev_image)?;
+        Ok(VoStep {
+            t_us: pose.t_us,
+            position_m: self.position_m,
+            vel_m_s: self.vel_m_s,
+            distance_m: self.distance_m,
+            inliers,
+            new_reference,
+            lost,
+        })
+    }
+}

@@ -1,0 +1,206 @@
+//! Vision against small sequences of the SITL camera renderer (rendered once into the
+//! cargo target's temporary directory and reused; ~1 min the first time).
+
+use homeward::vision::camera::CameraModel;
+use homeward::vision::config::VisionConfig;
+use homeward::vision::eval::{RelocRun, load_truth, map_leg, run_reloc, run_vo};
+use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
+use homeward::vision::reloc::{Outcome, Prior, Rejection, Relocalizer};
+use homeward::vision::source::{FrameSource, ImageDirSource, SitlStreamSource};
+use opencv::prelude::*;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The quick scenario set (vo0, map0, cross0), rendered once.
+fn scenarios() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vision-quick");
+        let st = Command::new("python3")
+            .arg(root().join("benches/vision_scenarios.py"))
+            .arg(&dir)
+            .arg("--quick")
+            .stdout(Stdio::null())
+            .status()
+            .expect("python3");
+        assert!(st.success(), "rendering the scenarios failed");
+        dir
+    })
+}
+
+#[test]
+fn image_directory_replays_every_frame_with_its_timestamp() {
+    let dir = scenarios().join("vo0");
+    let truth = load_truth(&dir.join("truth.jsonl")).unwrap();
+    let mut src = ImageDirSource::open(&dir).unwrap();
+    assert_eq!(src.len(), truth.len());
+    let mut last = 0;
+    let mut n = 0;
+    while let Some(f) = src.next_frame().unwrap() {
+        assert_eq!(f.t_us, truth[&f.seq].t_us);
+        assert!(f.t_us > last);
+        last = f.t_us;
+        assert_eq!(
+            (f.image.cols(), f.image.rows(), f.image.channels()),
+            (640, 480, 1)
+        );
+        n += 1;
+    }
+    assert_eq!(n, truth.len());
+}
+
+#[test]
+fn odometry_follows_a_rendered_leg_within_the_drift_target() {
+    let cfg = VisionConfig::sitl_default();
+    let r = run_vo(&scenarios().join("vo0"), &cfg).unwrap();
+    assert!(r.path_m > 70.0, "{r:?}");
+    // Target: 2 % mean; one short leg gets some slack, but not an order of magnitude.
+    assert!(r.drift_pct < 3.0, "{r:?}");
+    assert_eq!(r.lost, 0, "{r:?}");
+}
+
+#[test]
+fn a_crossing_relocalizes_accurately_and_the_gate_rejects_a_far_estimate() {
+    let cfg = VisionConfig::sitl_default();
+    let cam = CameraModel::new(&cfg.camera).unwrap();
+    let mut map = KeyframeMap::new(cfg.map.clone());
+    let mut orb = OrbExtractor::new(cfg.map.features, cam.clone()).unwrap();
+    let path_m = map_leg(&scenarios().join("map0"), &cfg, &mut map, &mut orb).unwrap();
+    assert!(map.len() >= 4, "{} keyframes over {path_m} m", map.len());
+    let mib_per_km = map.bytes() as f64 / 1_048_576.0 / (path_m / 1000.0);
+    assert!(mib_per_km < 2.0, "{mib_per_km} MiB/km");
+
+    let mut reloc = Relocalizer::new(
+        cfg.reloc.clone(),
+        OrbExtractor::new(cfg.map.features, cam).unwrap(),
+    );
+    let run = RelocRun {
+        prior_offset_m: [3.0, -2.0],
+        since_fix0_m: 150.0,
+        query_every: 3,
+        apply_fixes: true,
+    };
+    let q = run_reloc(&scenarios().join("cross0"), &cfg, &map, &mut reloc, run).unwrap();
+    let eligible = q.iter().filter(|r| r.eligible).count();
+    let good: Vec<f64> = q
+        .iter()
+        .filter(|r| r.eligible)
+        .filter_map(|r| r.err_m)
+        .collect();
+    assert!(eligible >= 5, "{q:?}");
+    assert!(
+        good.len() * 10 >= eligible * 8,
+        "recall {} / {eligible}",
+        good.len()
+    );
+    assert!(good.iter().all(|&e| e < 1.5), "{good:?}");
+    assert!(
+        q.iter().filter_map(|r| r.err_m).all(|e| e < 3.0),
+        "a false fix: {q:?}"
+    );
+
+    // The same frames with the estimate 25 m off and a fresh fix (gate 3 m): the match
+    // verifies, but outside the drift bound, so it must be refused.
+    let dir = scenarios().join("cross0");
+    let truth = load_truth(&dir.join("truth.jsonl")).unwrap();
+    let mut src = ImageDirSource::open(&dir).unwrap();
+    let (mut outside, mut fixes) = (0, 0);
+    while let Some(f) = src.next_frame().unwrap() {
+        let t = truth[&f.seq];
+        if f.seq % 5 != 0 {
+            continue;
+        }
+        let prior = Prior {
+            estimate_m: [t.x_e_m + 25.0, t.y_n_m],
+            since_fix_m: 0.0,
+        };
+        match reloc.query(&map, &f.image, &t.pose(), &prior).unwrap() {
+            Outcome::Fix(_) => fixes += 1,
+            Outcome::Rejected(Rejection::OutsideGate {
+                distance_m, gate_m, ..
+            }) => {
+                assert!(
+                    distance_m > gate_m && (distance_m - 25.0).abs() < 2.0,
+                    "{distance_m}"
+                );
+                outside += 1;
+            }
+            Outcome::Rejected(_) => {}
+        }
+    }
+    assert_eq!(fixes, 0);
+    assert!(outside >= 3, "the gate never had to act: {outside}");
+}
+
+#[test]
+fn sitl_stream_delivers_the_rendered_frames_in_order() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vision-stream");
+    std::fs::create_dir_all(&dir).unwrap();
+    let truth_path = dir.join("truth.jsonl");
+    let mut child = Command::new("python3")
+        .arg(root().join("sitl/camera_renderer.py"))
+        .args([
+            "--leg",
+            "straight",
+            "--length-m",
+            "8",
+            "--height-m",
+            "40",
+            "--speed-m-s",
+            "8",
+        ])
+        .args([
+            "--rate-hz",
+            "20",
+            "--tcp-port",
+            "0",
+            "--wait-client-s",
+            "20",
+            "--log-level",
+            "WARNING",
+        ])
+        .arg("--truth-out")
+        .arg(&truth_path)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("python3");
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut port = None;
+    while Instant::now() < deadline {
+        let Some(Ok(line)) = lines.next() else { break };
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+        if v["event"] == "listening" {
+            port = v["tcp_port"].as_u64();
+            break;
+        }
+    }
+    let Some(port) = port else {
+        child.kill().ok();
+        panic!("no listening event");
+    };
+    let mut src =
+        SitlStreamSource::connect(&format!("127.0.0.1:{port}"), Duration::from_secs(5)).unwrap();
+    let mut got = Vec::new();
+    while let Some(f) = src.next_frame_timeout(Duration::from_secs(10)).unwrap() {
+        assert_eq!((f.image.cols(), f.image.rows()), (640, 480));
+        got.push((f.seq, f.t_us));
+    }
+    child.wait().ok();
+    let truth = load_truth(&truth_path).unwrap();
+    assert!(got.len() >= 15, "{got:?}");
+    for (seq, t) in &got {
+        assert_eq!(truth[seq].t_us, *t);
+    }
+    assert!(got.windows(2).all(|w| w[1].0 > w[0].0 && w[1].1 > w[0].1));
+    assert_eq!(src.protocol_errors(), 0);
+}
