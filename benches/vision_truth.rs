@@ -14,7 +14,9 @@
 
 use homeward::vision::camera::CameraModel;
 use homeward::vision::config::VisionConfig;
-use homeward::vision::eval::{QueryRecord, RelocRun, map_leg, percentile, run_reloc, run_vo};
+use homeward::vision::eval::{
+    InputErrors, QueryRecord, RelocRun, map_leg, percentile, run_reloc, run_vo,
+};
 use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
 use homeward::vision::reloc::Relocalizer;
 use serde_json::{Value, json};
@@ -38,7 +40,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     opencv::core::set_num_threads(1)?;
     let manifest: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json"))?)?;
-    let cfg = VisionConfig::sitl_default();
+    let mut cfg = VisionConfig::sitl_default();
+    // Overrides for measuring alternatives (documented in docs/vision.md).
+    if let Some(n) = std::env::var("VISION_FEATURES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        cfg.map.features = n;
+    }
+    if let Some(r) = std::env::var("VISION_RATIO")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        cfg.reloc.ratio = r;
+    }
+    cfg.validate()?;
     let cam = CameraModel::new(&cfg.camera)?;
     let scenarios = manifest["scenarios"]
         .as_array()
@@ -46,17 +62,28 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let wall = Instant::now();
 
     let mut drifts = Vec::new();
+    // Autopilot inputs with plausible EKF errors: 1 deg yaw, 0.3 deg roll and pitch, 1 % height.
+    let perturbed = InputErrors {
+        yaw_bias_deg: 1.0,
+        tilt_bias_deg: 0.3,
+        height_scale_error: 0.01,
+    };
+    let mut drifts_perturbed = Vec::new();
     let (mut vo_frames, mut vo_s) = (0usize, 0.0f64);
     let mut legs = Vec::new();
     for s in scenarios.iter().filter(|s| s["kind"] == "vo") {
-        let r = run_vo(&PathBuf::from(s["dir"].as_str().unwrap_or_default()), &cfg)?;
+        let dir = PathBuf::from(s["dir"].as_str().unwrap_or_default());
+        let r = run_vo(&dir, &cfg, InputErrors::default())?;
+        let rp = run_vo(&dir, &cfg, perturbed)?;
+        drifts_perturbed.push(rp.drift_pct);
         eprintln!(
-            "vo {:6}: {:5.0} m, end error {:6.2} m = {:5.2} % (worst along the leg {:5.2} %), {} frames, {} lost, {:.0} fps",
+            "vo {:6}: {:5.0} m, end error {:6.2} m = {:5.2} % (worst along the leg {:5.2} %; with input errors {:5.2} %), {} frames, {} lost, {:.0} fps",
             s["name"].as_str().unwrap_or("?"),
             r.path_m,
             r.final_err_m,
             r.drift_pct,
             r.max_drift_pct,
+            rp.drift_pct,
             r.frames,
             r.lost,
             r.frames as f64 / r.track_s
@@ -64,7 +91,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         drifts.push(r.drift_pct);
         vo_frames += r.frames;
         vo_s += r.track_s;
-        legs.push(json!({"name": s["name"], "leg": s["leg"], "drift_pct": r.drift_pct, "max_drift_pct": r.max_drift_pct, "lost": r.lost}));
+        legs.push(json!({"name": s["name"], "leg": s["leg"], "drift_pct": r.drift_pct, "drift_pct_input_errors": rp.drift_pct, "max_drift_pct": r.max_drift_pct, "lost": r.lost}));
     }
 
     let mut maps: HashMap<String, KeyframeMap> = HashMap::new();
@@ -152,6 +179,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             bad,
             gate
         );
+        if std::env::var_os("VISION_BENCH_VERBOSE").is_some() {
+            for r in q.iter().filter(|r| r.eligible && !r.fixed) {
+                eprintln!("  missed seq {}: {:?}", r.seq, r.rejection);
+            }
+        }
         if falsefix {
             false_q.extend(q);
         } else if s["grass"].as_bool().unwrap_or(false) {
@@ -191,6 +223,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "vo_drift_pct_mean": drifts.iter().sum::<f64>() / drifts.len().max(1) as f64,
         "vo_drift_pct_p95": percentile(&drifts, 95.0),
         "vo_legs": drifts.len(),
+        "vo_drift_pct_mean_input_errors": drifts_perturbed.iter().sum::<f64>() / drifts_perturbed.len().max(1) as f64,
+        "vo_drift_pct_p95_input_errors": percentile(&drifts_perturbed, 95.0),
         "reloc_recall": recall(&main_q),
         "reloc_recall_grass": recall(&grass_q),
         "reloc_queries_eligible": main_q.iter().filter(|r| r.eligible).count(),

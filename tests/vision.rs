@@ -3,7 +3,7 @@
 
 use homeward::vision::camera::CameraModel;
 use homeward::vision::config::VisionConfig;
-use homeward::vision::eval::{RelocRun, load_truth, map_leg, run_reloc, run_vo};
+use homeward::vision::eval::{InputErrors, RelocRun, load_truth, map_leg, run_reloc, run_vo};
 use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
 use homeward::vision::reloc::{Outcome, Prior, Rejection, Relocalizer};
 use homeward::vision::source::{FrameSource, ImageDirSource, SitlStreamSource};
@@ -59,11 +59,19 @@ fn image_directory_replays_every_frame_with_its_timestamp() {
 #[test]
 fn odometry_follows_a_rendered_leg_within_the_drift_target() {
     let cfg = VisionConfig::sitl_default();
-    let r = run_vo(&scenarios().join("vo0"), &cfg).unwrap();
+    let r = run_vo(&scenarios().join("vo0"), &cfg, InputErrors::default()).unwrap();
     assert!(r.path_m > 70.0, "{r:?}");
     // Target: 2 % mean; one short leg gets some slack, but not an order of magnitude.
     assert!(r.drift_pct < 3.0, "{r:?}");
     assert_eq!(r.lost, 0, "{r:?}");
+    // A 5 % height error must show as ~5 % of scale error: the metric scale really comes
+    // from the height.
+    let bad = InputErrors {
+        height_scale_error: 0.05,
+        ..InputErrors::default()
+    };
+    let r = run_vo(&scenarios().join("vo0"), &cfg, bad).unwrap();
+    assert!(r.drift_pct > 3.5 && r.drift_pct < 6.5, "{r:?}");
 }
 
 #[test]

@@ -100,8 +100,31 @@ pub struct VoRun {
     pub track_s: f64,
 }
 
-/// Runs the odometry over a rendered leg, started at the true first position.
-pub fn run_vo(dir: &Path, cfg: &VisionConfig) -> Result<VoRun, VisionError> {
+/// Errors added to the autopilot's inputs (the truth is perfect; an EKF is not).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct InputErrors {
+    /// Constant yaw error, degrees.
+    pub yaw_bias_deg: f64,
+    /// Constant roll and pitch error, degrees (both).
+    pub tilt_bias_deg: f64,
+    /// Height reads this factor too high (0.01 = 1 %).
+    pub height_scale_error: f64,
+}
+
+impl InputErrors {
+    /// The pose with the errors applied.
+    pub fn apply(&self, mut p: FramePose) -> FramePose {
+        p.attitude.yaw += self.yaw_bias_deg.to_radians();
+        p.attitude.roll += self.tilt_bias_deg.to_radians();
+        p.attitude.pitch += self.tilt_bias_deg.to_radians();
+        p.height_m *= 1.0 + self.height_scale_error;
+        p
+    }
+}
+
+/// Runs the odometry over a rendered leg, started at the true first position, with the
+/// autopilot inputs taken from the truth plus `errors`.
+pub fn run_vo(dir: &Path, cfg: &VisionConfig, errors: InputErrors) -> Result<VoRun, VisionError> {
     let truth = load_truth(&dir.join("truth.jsonl"))?;
     let mut src = ImageDirSource::open(dir)?;
     let cam = CameraModel::new(&cfg.camera)?;
@@ -114,7 +137,7 @@ pub fn run_vo(dir: &Path, cfg: &VisionConfig) -> Result<VoRun, VisionError> {
         let Some(t) = truth.get(&f.seq) else { continue };
         let vo = vo.get_or_insert_with(|| VisualOdometry::new(cfg.vo.clone(), cam.clone(), t.xy()));
         let start = Instant::now();
-        let step = vo.process(&f.image, &t.pose())?;
+        let step = vo.process(&f.image, &errors.apply(t.pose()))?;
         track_s += start.elapsed().as_secs_f64();
         frames += 1;
         lost += usize::from(step.lost);
@@ -179,6 +202,8 @@ pub struct QueryRecord {
     pub gate_rejected: bool,
     /// Seconds the query took (features + matching + RANSAC).
     pub query_s: f64,
+    /// Why there was no fix (`None` for a fix).
+    pub rejection: Option<Rejection>,
 }
 
 /// Settings of a relocalization run.
@@ -248,6 +273,7 @@ pub fn run_reloc(
             sigma_m: None,
             gate_rejected: false,
             query_s,
+            rejection: None,
         };
         match outcome {
             Outcome::Fix(fix) => {
@@ -260,8 +286,10 @@ pub fn run_reloc(
                     last_dist = 0.0;
                 }
             }
-            Outcome::Rejected(Rejection::OutsideGate { .. }) => rec.gate_rejected = true,
-            Outcome::Rejected(_) => {}
+            Outcome::Rejected(r) => {
+                rec.gate_rejected = matches!(r, Rejection::OutsideGate { .. });
+                rec.rejection = Some(r);
+            }
         }
         out.push(rec);
     }

@@ -53,6 +53,8 @@ pub struct GroundFeatures {
 pub struct OrbExtractor {
     orb: Ptr<ORB>,
     cam: CameraModel,
+    /// Features kept per image.
+    features: usize,
 }
 
 // The ORB object is only ever used by the thread that owns the extractor.
@@ -67,8 +69,9 @@ impl std::fmt::Debug for OrbExtractor {
 impl OrbExtractor {
     /// `features` per image.
     pub fn new(features: i32, cam: CameraModel) -> Result<Self, VisionError> {
+        // Detect 4x the budget, then keep the strongest per grid cell (see `bucket`).
         let orb = ORB::create(
-            features,
+            4 * features,
             1.2,
             8,
             31,
@@ -76,9 +79,43 @@ impl OrbExtractor {
             2,
             ORB_ScoreType::HARRIS_SCORE,
             31,
-            20,
+            12,
         )?;
-        Ok(Self { orb, cam })
+        Ok(Self {
+            orb,
+            cam,
+            features: features as usize,
+        })
+    }
+
+    /// Keeps at most `features` keypoints spread over a 4 x 3 grid: each cell gets an equal
+    /// share (strongest first), and what sparse cells leave goes to the strongest of the
+    /// rest. Without it the budget goes to the most textured part of the image (roofs,
+    /// road markings), and a query overlapping a keyframe only over plain ground finds
+    /// nothing to match there.
+    fn bucket(&self, kps: Vector<KeyPoint>) -> Vector<KeyPoint> {
+        let (w, h) = (self.cam.cfg.width_px as f32, self.cam.cfg.height_px as f32);
+        let (gx, gy) = (4usize, 3usize);
+        let mut cells: Vec<Vec<KeyPoint>> = vec![Vec::new(); gx * gy];
+        for k in kps.iter() {
+            let p = k.pt();
+            let cx = ((p.x / w * gx as f32) as usize).min(gx - 1);
+            let cy = ((p.y / h * gy as f32) as usize).min(gy - 1);
+            cells[cy * gx + cx].push(k);
+        }
+        let share = self.features / (gx * gy);
+        let mut kept = Vec::new();
+        let mut rest = Vec::new();
+        for mut c in cells {
+            c.sort_by(|a, b| b.response().total_cmp(&a.response()));
+            let n = share.min(c.len());
+            rest.extend(c.drain(n..));
+            kept.extend(c);
+        }
+        rest.sort_by(|a, b| b.response().total_cmp(&a.response()));
+        let more = self.features.saturating_sub(kept.len());
+        kept.extend(rest.into_iter().take(more));
+        kept.into_iter().collect()
     }
 
     /// The camera model.
@@ -94,15 +131,12 @@ impl OrbExtractor {
         pose: &FramePose,
     ) -> Result<GroundFeatures, VisionError> {
         self.cam.check_frame(image)?;
-        let mut kps: Vector<KeyPoint> = Vector::new();
+        let mut all: Vector<KeyPoint> = Vector::new();
+        self.orb
+            .detect(image, &mut all, &opencv::core::no_array())?;
+        let mut kps = self.bucket(all);
         let mut desc = Mat::default();
-        self.orb.detect_and_compute(
-            image,
-            &opencv::core::no_array(),
-            &mut kps,
-            &mut desc,
-            false,
-        )?;
+        self.orb.compute(image, &mut kps, &mut desc)?;
         let pts: Vector<Point2f> = kps.iter().map(|k| k.pt()).collect();
         let und = self.cam.undistort(&pts)?;
         let proj = GroundProjector::new(&self.cam.cfg, pose.attitude, pose.height_m);
