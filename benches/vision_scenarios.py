@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -26,22 +27,38 @@ ROOT = Path(__file__).resolve().parent.parent
 RENDERER = ROOT / "sitl" / "camera_renderer.py"
 
 
-def render(out: Path, rate_hz: float, seed: int, **leg) -> dict:
-    """Renders one generated leg into `out` (skipped if already complete). Returns the truth rows."""
-    truth = out / "truth.jsonl"
-    done = out / ".done"
-    args = [sys.executable, str(RENDERER), "--seed", str(seed), "--rate-hz", str(rate_hz),
-            "--out", str(out), "--truth-out", str(truth), "--png-compression", "1", "--log-level", "WARNING"]
-    for k, v in leg.items():
-        if v is None or v is False:
-            continue
-        flag = "--" + k.replace("_", "-")
-        args += [flag] if v is True else [f"{flag}={v}"]
-    key = json.dumps(args[1:])
-    if not (done.exists() and done.read_text() == key):
-        out.mkdir(parents=True, exist_ok=True)
+def render(out: Path, rate_hz: float, seed: int, **leg) -> list:
+    """Renders one generated leg into `out` (skipped if already complete). Returns the truth rows.
+
+    Renders into a private temporary directory and renames it into place, so test processes
+    running at the same time (nextest) never see, or write into, a half-rendered sequence."""
+    key = json.dumps({"rate_hz": rate_hz, "seed": seed, "leg": leg}, sort_keys=True)
+
+    def complete(d: Path) -> bool:
+        return (d / ".done").exists() and (d / ".done").read_text() == key
+
+    if not complete(out):
+        tmp = out.with_name(f"{out.name}.tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        args = [sys.executable, str(RENDERER), "--seed", str(seed), "--rate-hz", str(rate_hz),
+                "--out", str(tmp), "--truth-out", str(tmp / "truth.jsonl"), "--png-compression", "1",
+                "--log-level", "WARNING"]
+        for k, v in leg.items():
+            if v is None or v is False:
+                continue
+            flag = "--" + k.replace("_", "-")
+            args += [flag] if v is True else [f"{flag}={v}"]
         subprocess.run(args, check=True, stdout=subprocess.DEVNULL)
-        done.write_text(key)
+        (tmp / ".done").write_text(key)
+        if not complete(out):
+            shutil.rmtree(out, ignore_errors=True)
+            try:
+                os.rename(tmp, out)
+            except OSError:
+                pass  # another process put a complete copy there first
+        shutil.rmtree(tmp, ignore_errors=True)
+    truth = out / "truth.jsonl"
     return [json.loads(line) for line in truth.read_text().splitlines() if line.strip()]
 
 
@@ -134,7 +151,9 @@ def main() -> int:
             math.hypot(b["x_e_m"] - p["x_e_m"], b["y_n_m"] - p["y_n_m"]) for p, b in zip(maps[mi], maps[mi][1:])))
         add("falsefix", f"false{i}", leg=leg, map=f"map{mi}",
             prior_offset_m=[mx - rows[len(rows) // 2]["x_e_m"], my - rows[len(rows) // 2]["y_n_m"]])
-    (out / "manifest.json").write_text(json.dumps({"rate_hz": a.rate_hz, "seed": a.seed, "scenarios": sc}, indent=1))
+    tmp = out / f"manifest.json.tmp{os.getpid()}"
+    tmp.write_text(json.dumps({"rate_hz": a.rate_hz, "seed": a.seed, "scenarios": sc}, indent=1))
+    os.replace(tmp, out / "manifest.json")
     print(json.dumps({"event": "scenarios", "dir": str(out), "count": len(sc)}))
     return 0
 
