@@ -212,3 +212,181 @@ fn sitl_stream_delivers_the_rendered_frames_in_order() {
     assert!(got.windows(2).all(|w| w[1].0 > w[0].0 && w[1].1 > w[0].1));
     assert_eq!(src.protocol_errors(), 0);
 }
+
+/// Replays `map0` with GPS, then `cross0` without, feeding each frame's pose to the
+/// VisionSource just before handing the frame over; before the first outage frame it waits
+/// until the test has called `begin_outage`.
+struct Replay {
+    frames: Vec<(PathBuf, bool)>,
+    inner: Option<(
+        ImageDirSource,
+        std::collections::HashMap<u64, homeward::vision::eval::TruthRow>,
+        bool,
+    )>,
+    feed: Option<homeward::vision::position_source::PoseFeed>,
+    at_outage: std::sync::mpsc::Sender<homeward::vision::eval::TruthRow>,
+    go: std::sync::mpsc::Receiver<()>,
+}
+
+impl FrameSource for Replay {
+    fn describe(&self) -> String {
+        "replay".into()
+    }
+    fn next_frame(
+        &mut self,
+    ) -> Result<Option<homeward::vision::source::Frame>, homeward::vision::VisionError> {
+        use homeward::vision::position_source::PoseSample;
+        loop {
+            if self.inner.is_none() {
+                if self.frames.is_empty() {
+                    return Ok(None);
+                }
+                let (dir, gps) = self.frames.remove(0);
+                let truth = load_truth(&dir.join("truth.jsonl"))?;
+                self.inner = Some((ImageDirSource::open(&dir)?, truth, gps));
+                if !gps {
+                    let first = truth_first(&self.inner.as_ref().unwrap().1);
+                    self.at_outage.send(first).ok();
+                    self.go.recv().ok();
+                }
+            }
+            let (src, truth, gps) = self.inner.as_mut().unwrap();
+            match src.next_frame()? {
+                None => self.inner = None,
+                Some(f) => {
+                    let t = truth[&f.seq];
+                    let p = t.pose();
+                    if let Some(feed) = &self.feed {
+                        feed.send(PoseSample {
+                            t_us: t.t_us,
+                            daemon_s: t.t_us as f64 * 1e-6,
+                            attitude: p.attitude,
+                            height_m: p.height_m,
+                            gps_m: gps.then(|| homeward::planner::EnuM::new(t.x_e_m, t.y_n_m)),
+                        });
+                    }
+                    return Ok(Some(f));
+                }
+            }
+        }
+    }
+}
+
+fn truth_first(
+    t: &std::collections::HashMap<u64, homeward::vision::eval::TruthRow>,
+) -> homeward::vision::eval::TruthRow {
+    *t.values().min_by_key(|r| r.seq).unwrap()
+}
+
+#[test]
+fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
+    use homeward::daemon::estimator::{Output, PositionSource};
+    use homeward::vision::position_source::VisionSource;
+    let (at_tx, at_rx) = std::sync::mpsc::channel();
+    let (go_tx, go_rx) = std::sync::mpsc::channel();
+    let (feed_tx, feed_rx) = std::sync::mpsc::channel();
+    // The replay needs the feed, which exists only once the source has started: hand it
+    // over through a channel on the first call.
+    struct Late(
+        Replay,
+        std::sync::mpsc::Receiver<homeward::vision::position_source::PoseFeed>,
+    );
+    impl FrameSource for Late {
+        fn describe(&self) -> String {
+            self.0.describe()
+        }
+        fn next_frame(
+            &mut self,
+        ) -> Result<Option<homeward::vision::source::Frame>, homeward::vision::VisionError>
+        {
+            if self.0.feed.is_none() {
+                self.0.feed = self.1.recv().ok();
+            }
+            self.0.next_frame()
+        }
+    }
+    let replay = Replay {
+        frames: vec![
+            (scenarios().join("map0"), true),
+            (scenarios().join("cross0"), false),
+        ],
+        inner: None,
+        feed: None,
+        at_outage: at_tx,
+        go: go_rx,
+    };
+    let (mut vs, feed) = VisionSource::start(
+        VisionConfig::sitl_default(),
+        Box::new(Late(replay, feed_rx)),
+    )
+    .unwrap();
+    feed_tx.send(feed).unwrap();
+    let first = at_rx
+        .recv_timeout(Duration::from_secs(120))
+        .expect("mapping finished");
+    assert!(vs.poll(0.0).is_empty(), "no output while GPS is good");
+    // GPS lost at the crossing leg's first frame; the last good position is 4 m off.
+    let at = homeward::planner::EnuM::new(first.x_e_m + 3.0, first.y_n_m - 2.6);
+    vs.begin_outage(at, first.t_us as f64 * 1e-6, first.t_us as f64 * 1e-6);
+    go_tx.send(()).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut out = Vec::new();
+    while vs.running() && Instant::now() < deadline {
+        out.extend(vs.poll(0.0));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    out.extend(vs.poll(0.0));
+    let stats = vs.last_stats;
+    vs.join().unwrap();
+    assert!(stats.keyframes >= 4, "{stats:?}");
+    let truth = load_truth(&scenarios().join("cross0").join("truth.jsonl")).unwrap();
+    let by_t: std::collections::HashMap<u64, _> = truth.values().map(|r| (r.t_us, *r)).collect();
+    let err = |e: &homeward::daemon::estimator::Estimate| {
+        let t = by_t[&((e.time_s * 1e6).round() as u64)];
+        (e.position.x - t.x_e_m).hypot(e.position.y - t.y_n_m)
+    };
+    let fixes: Vec<_> = out
+        .iter()
+        .filter_map(|o| match o {
+            Output::Fix(f) => Some(*f),
+            _ => None,
+        })
+        .collect();
+    let ests: Vec<_> = out
+        .iter()
+        .filter_map(|o| match o {
+            Output::Estimate(e) => Some(*e),
+            _ => None,
+        })
+        .collect();
+    assert!(ests.len() > 50, "{} estimates", ests.len());
+    assert!(!fixes.is_empty(), "no fix: {stats:?}");
+    for f in &fixes {
+        assert!(err(f) < 1.5, "fix {f:?} is {} m off", err(f));
+        assert_eq!(f.since_fix_m, 0.0);
+    }
+    // Before the first fix the estimate carries the 4 m start error; after it, the error
+    // is that of the fix plus the odometry's.
+    let t_fix = fixes[0].time_s;
+    let before = ests
+        .iter()
+        .filter(|e| e.time_s < t_fix)
+        .map(&err)
+        .fold(0.0, f64::max);
+    let after = ests
+        .iter()
+        .filter(|e| e.time_s > t_fix)
+        .map(&err)
+        .fold(0.0, f64::max);
+    assert!(before > 3.0 && after < 2.0, "before {before} after {after}");
+    // The uncertainty grows with distance between fixes.
+    let s: Vec<f64> = ests
+        .iter()
+        .filter(|e| e.time_s < t_fix)
+        .map(|e| e.sigma_m)
+        .collect();
+    assert!(
+        s.windows(2).all(|w| w[1] >= w[0]) && s.last() > s.first(),
+        "{s:?}"
+    );
+}

@@ -20,6 +20,9 @@ use opencv::core::{Mat, Point2f, Size, TermCriteria, TermCriteria_Type, Vector};
 use opencv::prelude::*;
 use opencv::{imgproc, video};
 
+/// Frames further apart than this are not tracked across, seconds.
+pub const MAX_GAP_S: f64 = 0.5;
+
 /// What the autopilot says about a frame's instant (interpolated to its timestamp).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FramePose {
@@ -174,6 +177,23 @@ impl VisualOdometry {
             .map(|t| pose.t_us.saturating_sub(t) as f64 * 1e-6)
             .unwrap_or(0.0);
         self.last_t_us = Some(pose.t_us);
+        if dt_s > MAX_GAP_S {
+            // A gap (dropped stream, replay jump): the previous image says nothing about
+            // this one. Restart tracking here without inventing motion.
+            self.reference = None;
+            self.vel_m_s = [0.0; 2];
+            let n = self.start_reference(image, &proj)?;
+            image.copy_to(&mut self.prev_image)?;
+            return Ok(VoStep {
+                t_us: pose.t_us,
+                position_m: self.position_m,
+                vel_m_s: self.vel_m_s,
+                distance_m: self.distance_m,
+                inliers: n,
+                new_reference: true,
+                lost: true,
+            });
+        }
         let Some(reference) = self.reference.as_mut() else {
             let n = self.start_reference(image, &proj)?;
             image.copy_to(&mut self.prev_image)?;
