@@ -1,0 +1,392 @@
+//! Vision against small sequences of the SITL camera renderer (rendered once into the
+//! cargo target's temporary directory and reused; ~1 min the first time).
+
+use homeward::vision::camera::CameraModel;
+use homeward::vision::config::VisionConfig;
+use homeward::vision::eval::{InputErrors, RelocRun, load_truth, map_leg, run_reloc, run_vo};
+use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
+use homeward::vision::reloc::{Outcome, Prior, Rejection, Relocalizer};
+use homeward::vision::source::{FrameSource, ImageDirSource, SitlStreamSource};
+use opencv::prelude::*;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The quick scenario set (vo0, map0, cross0), rendered once.
+fn scenarios() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vision-quick");
+        let st = Command::new("python3")
+            .arg(root().join("benches/vision_scenarios.py"))
+            .arg(&dir)
+            .arg("--quick")
+            .stdout(Stdio::null())
+            .status()
+            .expect("python3");
+        assert!(st.success(), "rendering the scenarios failed");
+        dir
+    })
+}
+
+#[test]
+fn image_directory_replays_every_frame_with_its_timestamp() {
+    let dir = scenarios().join("vo0");
+    let truth = load_truth(&dir.join("truth.jsonl")).unwrap();
+    let mut src = ImageDirSource::open(&dir).unwrap();
+    assert_eq!(src.len(), truth.len());
+    let mut last = 0;
+    let mut n = 0;
+    while let Some(f) = src.next_frame().unwrap() {
+        assert_eq!(f.t_us, truth[&f.seq].t_us);
+        assert!(f.t_us > last);
+        last = f.t_us;
+        assert_eq!(
+            (f.image.cols(), f.image.rows(), f.image.channels()),
+            (640, 480, 1)
+        );
+        n += 1;
+    }
+    assert_eq!(n, truth.len());
+}
+
+#[test]
+fn odometry_follows_a_rendered_leg_within_the_drift_target() {
+    let cfg = VisionConfig::sitl_default();
+    let r = run_vo(&scenarios().join("vo0"), &cfg, InputErrors::default()).unwrap();
+    assert!(r.path_m > 70.0, "{r:?}");
+    // Target: 2 % mean; one short leg gets some slack, but not an order of magnitude.
+    assert!(r.drift_pct < 3.0, "{r:?}");
+    assert_eq!(r.lost, 0, "{r:?}");
+    // A 5 % height error must show as ~5 % of scale error: the metric scale really comes
+    // from the height.
+    let bad = InputErrors {
+        height_scale_error: 0.05,
+        ..InputErrors::default()
+    };
+    let r = run_vo(&scenarios().join("vo0"), &cfg, bad).unwrap();
+    assert!(r.drift_pct > 3.5 && r.drift_pct < 6.5, "{r:?}");
+}
+
+#[test]
+fn a_crossing_relocalizes_accurately_and_the_gate_rejects_a_far_estimate() {
+    let cfg = VisionConfig::sitl_default();
+    let cam = CameraModel::new(&cfg.camera).unwrap();
+    let mut map = KeyframeMap::new(cfg.map.clone());
+    let mut orb = OrbExtractor::new(cfg.map.features, cam.clone()).unwrap();
+    let path_m = map_leg(&scenarios().join("map0"), &cfg, &mut map, &mut orb).unwrap();
+    assert!(map.len() >= 4, "{} keyframes over {path_m} m", map.len());
+    let mib_per_km = map.bytes() as f64 / 1_048_576.0 / (path_m / 1000.0);
+    assert!(mib_per_km < 2.0, "{mib_per_km} MiB/km");
+
+    let mut reloc = Relocalizer::new(
+        cfg.reloc.clone(),
+        OrbExtractor::new(cfg.map.features, cam).unwrap(),
+    );
+    let run = RelocRun {
+        prior_offset_m: [3.0, -2.0],
+        since_fix0_m: 150.0,
+        query_every: 3,
+        apply_fixes: true,
+    };
+    let q = run_reloc(&scenarios().join("cross0"), &cfg, &map, &mut reloc, run).unwrap();
+    let eligible = q.iter().filter(|r| r.eligible).count();
+    let good: Vec<f64> = q
+        .iter()
+        .filter(|r| r.eligible)
+        .filter_map(|r| r.err_m)
+        .collect();
+    assert!(eligible >= 5, "{q:?}");
+    assert!(
+        good.len() * 10 >= eligible * 8,
+        "recall {} / {eligible}",
+        good.len()
+    );
+    assert!(good.iter().all(|&e| e < 1.5), "{good:?}");
+    assert!(
+        q.iter().filter_map(|r| r.err_m).all(|e| e < 3.0),
+        "a false fix: {q:?}"
+    );
+
+    // The same frames with the estimate 25 m off and a fresh fix (gate 3 m): the match
+    // verifies, but outside the drift bound, so it must be refused.
+    let dir = scenarios().join("cross0");
+    let truth = load_truth(&dir.join("truth.jsonl")).unwrap();
+    let mut src = ImageDirSource::open(&dir).unwrap();
+    let (mut outside, mut fixes) = (0, 0);
+    while let Some(f) = src.next_frame().unwrap() {
+        let t = truth[&f.seq];
+        if f.seq % 5 != 0 {
+            continue;
+        }
+        let prior = Prior {
+            estimate_m: [t.x_e_m + 25.0, t.y_n_m],
+            since_fix_m: 0.0,
+        };
+        match reloc.query(&map, &f.image, &t.pose(), &prior).unwrap() {
+            Outcome::Fix(_) => fixes += 1,
+            Outcome::Rejected(Rejection::OutsideGate {
+                distance_m, gate_m, ..
+            }) => {
+                assert!(
+                    distance_m > gate_m && (distance_m - 25.0).abs() < 2.0,
+                    "{distance_m}"
+                );
+                outside += 1;
+            }
+            Outcome::Rejected(_) => {}
+        }
+    }
+    assert_eq!(fixes, 0);
+    assert!(outside >= 3, "the gate never had to act: {outside}");
+}
+
+#[test]
+fn sitl_stream_delivers_the_rendered_frames_in_order() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("vision-stream");
+    std::fs::create_dir_all(&dir).unwrap();
+    let truth_path = dir.join("truth.jsonl");
+    let mut child = Command::new("python3")
+        .arg(root().join("sitl/camera_renderer.py"))
+        .args([
+            "--leg",
+            "straight",
+            "--length-m",
+            "8",
+            "--height-m",
+            "40",
+            "--speed-m-s",
+            "8",
+        ])
+        .args([
+            "--rate-hz",
+            "20",
+            "--tcp-port",
+            "0",
+            "--wait-client-s",
+            "20",
+            "--log-level",
+            "WARNING",
+        ])
+        .arg("--truth-out")
+        .arg(&truth_path)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("python3");
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut port = None;
+    while Instant::now() < deadline {
+        let Some(Ok(line)) = lines.next() else { break };
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+        if v["event"] == "listening" {
+            port = v["tcp_port"].as_u64();
+            break;
+        }
+    }
+    let Some(port) = port else {
+        child.kill().ok();
+        panic!("no listening event");
+    };
+    let mut src =
+        SitlStreamSource::connect(&format!("127.0.0.1:{port}"), Duration::from_secs(5)).unwrap();
+    let mut got = Vec::new();
+    while let Some(f) = src.next_frame_timeout(Duration::from_secs(10)).unwrap() {
+        assert_eq!((f.image.cols(), f.image.rows()), (640, 480));
+        got.push((f.seq, f.t_us));
+    }
+    child.wait().ok();
+    let truth = load_truth(&truth_path).unwrap();
+    assert!(got.len() >= 15, "{got:?}");
+    for (seq, t) in &got {
+        assert_eq!(truth[seq].t_us, *t);
+    }
+    assert!(got.windows(2).all(|w| w[1].0 > w[0].0 && w[1].1 > w[0].1));
+    assert_eq!(src.protocol_errors(), 0);
+}
+
+/// Replays `map0` with GPS, then `cross0` without, feeding each frame's pose to the
+/// VisionSource just before handing the frame over; before the first outage frame it waits
+/// until the test has called `begin_outage`.
+struct Replay {
+    frames: Vec<(PathBuf, bool)>,
+    inner: Option<(
+        ImageDirSource,
+        std::collections::HashMap<u64, homeward::vision::eval::TruthRow>,
+        bool,
+    )>,
+    feed: Option<homeward::vision::position_source::PoseFeed>,
+    at_outage: std::sync::mpsc::Sender<homeward::vision::eval::TruthRow>,
+    go: std::sync::mpsc::Receiver<()>,
+}
+
+impl FrameSource for Replay {
+    fn describe(&self) -> String {
+        "replay".into()
+    }
+    fn next_frame(
+        &mut self,
+    ) -> Result<Option<homeward::vision::source::Frame>, homeward::vision::VisionError> {
+        use homeward::vision::position_source::PoseSample;
+        loop {
+            if self.inner.is_none() {
+                if self.frames.is_empty() {
+                    return Ok(None);
+                }
+                let (dir, gps) = self.frames.remove(0);
+                let truth = load_truth(&dir.join("truth.jsonl"))?;
+                self.inner = Some((ImageDirSource::open(&dir)?, truth, gps));
+                if !gps {
+                    let first = truth_first(&self.inner.as_ref().unwrap().1);
+                    self.at_outage.send(first).ok();
+                    self.go.recv().ok();
+                }
+            }
+            let (src, truth, gps) = self.inner.as_mut().unwrap();
+            match src.next_frame()? {
+                None => self.inner = None,
+                Some(f) => {
+                    let t = truth[&f.seq];
+                    let p = t.pose();
+                    if let Some(feed) = &self.feed {
+                        feed.send(PoseSample {
+                            t_us: t.t_us,
+                            daemon_s: t.t_us as f64 * 1e-6,
+                            attitude: p.attitude,
+                            height_m: p.height_m,
+                            gps_m: gps.then(|| homeward::planner::EnuM::new(t.x_e_m, t.y_n_m)),
+                        });
+                    }
+                    return Ok(Some(f));
+                }
+            }
+        }
+    }
+}
+
+fn truth_first(
+    t: &std::collections::HashMap<u64, homeward::vision::eval::TruthRow>,
+) -> homeward::vision::eval::TruthRow {
+    *t.values().min_by_key(|r| r.seq).unwrap()
+}
+
+#[test]
+fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
+    use homeward::daemon::estimator::{Output, PositionSource};
+    use homeward::vision::position_source::VisionSource;
+    let (at_tx, at_rx) = std::sync::mpsc::channel();
+    let (go_tx, go_rx) = std::sync::mpsc::channel();
+    let (feed_tx, feed_rx) = std::sync::mpsc::channel();
+    // The replay needs the feed, which exists only once the source has started: hand it
+    // over through a channel on the first call.
+    struct Late(
+        Replay,
+        std::sync::mpsc::Receiver<homeward::vision::position_source::PoseFeed>,
+    );
+    impl FrameSource for Late {
+        fn describe(&self) -> String {
+            self.0.describe()
+        }
+        fn next_frame(
+            &mut self,
+        ) -> Result<Option<homeward::vision::source::Frame>, homeward::vision::VisionError>
+        {
+            if self.0.feed.is_none() {
+                self.0.feed = self.1.recv().ok();
+            }
+            self.0.next_frame()
+        }
+    }
+    let replay = Replay {
+        frames: vec![
+            (scenarios().join("map0"), true),
+            (scenarios().join("cross0"), false),
+        ],
+        inner: None,
+        feed: None,
+        at_outage: at_tx,
+        go: go_rx,
+    };
+    let (mut vs, feed) = VisionSource::start(
+        VisionConfig::sitl_default(),
+        Box::new(Late(replay, feed_rx)),
+    )
+    .unwrap();
+    feed_tx.send(feed).unwrap();
+    let first = at_rx
+        .recv_timeout(Duration::from_secs(120))
+        .expect("mapping finished");
+    assert!(vs.poll(0.0).is_empty(), "no output while GPS is good");
+    // GPS lost at the crossing leg's first frame; the last good position is 4 m off.
+    let at = homeward::planner::EnuM::new(first.x_e_m + 3.0, first.y_n_m - 2.6);
+    vs.begin_outage(at, first.t_us as f64 * 1e-6, first.t_us as f64 * 1e-6);
+    go_tx.send(()).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut out = Vec::new();
+    while vs.running() && Instant::now() < deadline {
+        out.extend(vs.poll(0.0));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    out.extend(vs.poll(0.0));
+    let stats = vs.last_stats;
+    vs.join().unwrap();
+    assert!(stats.keyframes >= 4, "{stats:?}");
+    let truth = load_truth(&scenarios().join("cross0").join("truth.jsonl")).unwrap();
+    let by_t: std::collections::HashMap<u64, _> = truth.values().map(|r| (r.t_us, *r)).collect();
+    let err = |e: &homeward::daemon::estimator::Estimate| {
+        let t = by_t[&((e.time_s * 1e6).round() as u64)];
+        (e.position.x - t.x_e_m).hypot(e.position.y - t.y_n_m)
+    };
+    let fixes: Vec<_> = out
+        .iter()
+        .filter_map(|o| match o {
+            Output::Fix(f) => Some(*f),
+            _ => None,
+        })
+        .collect();
+    let ests: Vec<_> = out
+        .iter()
+        .filter_map(|o| match o {
+            Output::Estimate(e) => Some(*e),
+            _ => None,
+        })
+        .collect();
+    assert!(ests.len() > 50, "{} estimates", ests.len());
+    assert!(!fixes.is_empty(), "no fix: {stats:?}");
+    for f in &fixes {
+        assert!(err(f) < 1.5, "fix {f:?} is {} m off", err(f));
+        assert_eq!(f.since_fix_m, 0.0);
+    }
+    // Before the first fix the estimate carries the 4 m start error; after it, the error
+    // is that of the fix plus the odometry's.
+    let t_fix = fixes[0].time_s;
+    let before = ests
+        .iter()
+        .filter(|e| e.time_s < t_fix)
+        .map(&err)
+        .fold(0.0, f64::max);
+    let after = ests
+        .iter()
+        .filter(|e| e.time_s > t_fix)
+        .map(&err)
+        .fold(0.0, f64::max);
+    assert!(before > 3.0 && after < 2.0, "before {before} after {after}");
+    // The uncertainty grows with distance between fixes.
+    let s: Vec<f64> = ests
+        .iter()
+        .filter(|e| e.time_s < t_fix)
+        .map(|e| e.sigma_m)
+        .collect();
+    assert!(
+        s.windows(2).all(|w| w[1] >= w[0]) && s.last() > s.first(),
+        "{s:?}"
+    );
+}
