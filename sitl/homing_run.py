@@ -31,6 +31,7 @@ from typing import Any, Callable, Optional
 
 REPO = Path(__file__).resolve().parents[1]
 FAKE = REPO / "sitl" / "fake_autopilot.py"
+RENDERER = REPO / "sitl" / "camera_renderer.py"
 CONTROL_MODES = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 LAND_MODES = {"AUTO.LAND", "LAND"}
 
@@ -43,6 +44,12 @@ def default_binary() -> Path:
         if p.exists():
             return p
     return REPO / "target" / "debug" / "homeward"
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def free_udp_port() -> int:
@@ -115,6 +122,12 @@ class Flight:
     """udp: the fake sends to the daemon's udpin; tcp: the fake listens (tcpin), the daemon
     connects (tcpout), retrying until the fake is up."""
     binary: Path = field(default_factory=default_binary)
+    vision: bool = False
+    """Fly on the real vision pipeline: the SITL camera renderer draws the ground under the
+    fake's true pose and streams it to the daemon (`estimator.source = "vision"`), instead of
+    the simulation-only odometry made from the truth."""
+    camera_rate_hz: float = 15.0
+    camera_seed: int = 1
 
 
 @dataclass
@@ -270,6 +283,14 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         "estimator": {"source": "sitl-odometry", "simulation": True},
         "estimator.sitl": {"truth_udp": f"127.0.0.1:{truth_port}"},
     }
+    camera_port = free_tcp_port() if flight.vision else None
+    if flight.vision:
+        cfg["estimator"] = {"source": "vision", "simulation": False}
+        del cfg["estimator.sitl"]
+        cfg["vision"] = {"frames": f"sitl:127.0.0.1:{camera_port}"}
+        # Attitude at 50 Hz: a frame's attitude is interpolated between ATTITUDE samples,
+        # and at 30 m height 0.01 rad of attitude error is 0.3 m on the ground.
+        cfg["link"]["telemetry_hz"] = 50.0
     for sec, keys in flight.config.items():
         cfg.setdefault(sec, {}).update(keys)
     config_path = workdir / "homeward.toml"
@@ -291,6 +312,17 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
             if flight.stop_when(snapshot):
                 stop_at.append(time.monotonic() + flight.linger_s)
 
+    renderer = None
+    if flight.vision:
+        # The renderer listens for the fake's truth (UDP) and serves frames (TCP); the daemon
+        # connects to it and retries until it is up.
+        renderer = subprocess.Popen(
+            [sys.executable, str(RENDERER), "--pose-udp-port", str(truth_port), "--tcp-port", str(camera_port),
+             "--rate-hz", str(flight.camera_rate_hz), "--seed", str(flight.camera_seed),
+             "--truth-out", str(workdir / "camera_truth.jsonl"), "--log-level", "WARNING"],
+            stdout=subprocess.DEVNULL,
+            stderr=open(workdir / "camera.log", "w"),
+        )
     daemons: list[_Daemon] = []
     if flight.start_daemon:
         daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
@@ -299,7 +331,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
     fake = subprocess.Popen(
         [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", fake_link,
          "--scenario", str(scenario_path), "--truth-log", str(truth_path), "--truth-log-hz", "10",
-         "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "20",
+         "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "50" if flight.vision else "20",
          "--duration-s", str(flight.duration_s), *flight.fake_args],
         stdout=subprocess.DEVNULL,
         stderr=open(workdir / "fake.log", "w"),
@@ -329,6 +361,12 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         for d in daemons[-1:]:
             d.sample()
         codes += [d.stop() for d in daemons[len(codes):]]
+        if renderer is not None:
+            renderer.terminate()
+            try:
+                renderer.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                renderer.kill()
     truth = []
     if truth_path.exists():
         for line in truth_path.read_text().splitlines():

@@ -60,6 +60,10 @@ class VehicleParams:
     """Linear drag coefficient (1/s): 10 m/s of wind pushes with 3 m/s^2."""
     max_yaw_rate_rad_s: float = math.radians(90.0)
     """Yaw slew-rate limit."""
+    tilt_tau_s: float = 0.15
+    """Time constant of the thrust direction (the attitude loop): a multicopter tilts its
+    thrust vector in a tenth of a second or two, not instantly. Without it a stepped velocity
+    setpoint steps the attitude, which no real vehicle (or camera) does. 0 = instant."""
 
 
 class HorizontalKind(enum.Enum):
@@ -224,6 +228,12 @@ class Multicopter:
                     self.integ_e_m_s2, self.integ_n_m_s2, _ = _clip_norm(
                         self.integ_e_m_s2, self.integ_n_m_s2, max_thrust_h
                     )
+
+        # The attitude loop tilts the thrust vector towards the demand with a lag.
+        if p.tilt_tau_s > 0.0 and dt_s > 0.0 and demand.motors_on and not s.on_ground:
+            k = 1.0 - math.exp(-dt_s / p.tilt_tau_s)
+            th_e = s.thrust_e_m_s2 + k * (th_e - s.thrust_e_m_s2)
+            th_n = s.thrust_n_m_s2 + k * (th_n - s.thrust_n_m_s2)
 
         # --- vertical ------------------------------------------------------------------
         if demand.motors_on:

@@ -4,6 +4,9 @@
 
 use super::detector::DetectorConfig;
 use crate::planner::{DriftBound, Strategy};
+use crate::vision::VisionError;
+use crate::vision::config::{CameraConfig, MapConfig, RelocConfig, VisionConfig, VoConfig};
+use crate::vision::source::FrameAddress;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -21,6 +24,8 @@ pub struct Config {
     pub mapping: MappingConfig,
     /// `[estimator]`: where the position comes from during the outage.
     pub estimator: EstimatorConfig,
+    /// `[vision]`: the camera and the vision pipeline (`estimator.source = "vision"`).
+    pub vision: VisionSection,
 }
 
 /// `[link]`.
@@ -199,6 +204,57 @@ impl Default for SitlOdometrySettings {
             reloc_radius_m: 2.0,
             fix_noise_m: 0.3,
             seed: 0,
+        }
+    }
+}
+
+/// `[vision]`: the camera and the vision pipeline, used when `estimator.source = "vision"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VisionSection {
+    /// Where frames come from: `sitl:HOST:PORT` (the SITL renderer), `device:N` (V4L2),
+    /// `gst:PIPELINE` (GStreamer, ending in appsink), `file:PATH` or `dir:PATH` (replays).
+    pub frames: String,
+    /// `[vision.camera]`: intrinsics, distortion, mount (all of width_px, height_px, fx_px,
+    /// fy_px, cx_px, cy_px when given). Default: the SITL renderer's camera.
+    pub camera: CameraConfig,
+    /// `[vision.vo]`: visual odometry.
+    pub vo: VoConfig,
+    /// `[vision.map]`: the descriptor keyframe map.
+    pub map: MapConfig,
+    /// `[vision.reloc]`: relocalization. Its `alpha` (the drift gate) is raised to the
+    /// planner's bound, `2 sin(homing.alpha_deg / 2)`, when smaller: a gate tighter than the
+    /// drift the planner allows would refuse the very fixes its shortcuts count on.
+    pub reloc: RelocConfig,
+}
+
+impl Default for VisionSection {
+    fn default() -> Self {
+        Self {
+            frames: "device:0".into(),
+            camera: CameraConfig::sitl_default(),
+            vo: VoConfig::default(),
+            map: MapConfig::default(),
+            reloc: RelocConfig::default(),
+        }
+    }
+}
+
+impl Config {
+    /// The vision pipeline's settings, with the drift gate no tighter than the planner's
+    /// drift bound (see [`VisionSection::reloc`]).
+    pub fn vision_config(&self) -> VisionConfig {
+        let v = &self.vision;
+        let mut reloc = v.reloc.clone();
+        let planner = 2.0 * (self.homing.alpha_deg.to_radians() / 2.0).sin();
+        if planner.is_finite() && reloc.alpha < planner {
+            reloc.alpha = planner;
+        }
+        VisionConfig {
+            camera: v.camera.clone(),
+            vo: v.vo.clone(),
+            map: v.map.clone(),
+            reloc,
         }
     }
 }
@@ -401,6 +457,24 @@ impl Config {
                 "must be within 0-100 m",
             );
         }
+        if e.source == EstimatorSource::Vision {
+            if let Err(err) = FrameAddress::parse(&self.vision.frames) {
+                check(
+                    false,
+                    "vision.frames",
+                    format!("{:?}", self.vision.frames),
+                    &err.to_string(),
+                );
+            }
+            if let Err(VisionError::Config { problems }) = self.vision_config().validate() {
+                for p in problems {
+                    // Vision's own messages read "camera.fx_px = 0: must be ...".
+                    let (key, rest) = p.split_once(" = ").unwrap_or(("", &p));
+                    let (value, problem) = rest.split_once(": ").unwrap_or(("", rest));
+                    check(false, &format!("vision.{key}"), value.into(), problem);
+                }
+            }
+        }
         if e.source == EstimatorSource::SitlOdometry
             && s.truth_udp.parse::<std::net::SocketAddr>().is_err()
         {
@@ -425,6 +499,44 @@ mod tests {
         let cfg = parse(text).unwrap_or_else(|e| panic!("{e:?}"));
         assert_eq!(cfg, Config::default());
         assert_eq!(cfg.estimator.source, EstimatorSource::Vision);
+    }
+
+    #[test]
+    fn vision_errors_name_the_vision_key() {
+        let cases = [
+            ("[vision]\nframes = \"/dev/video0\"\n", "vision.frames"),
+            ("[vision]\nframes = \"sitl:5610\"\n", "vision.frames"),
+            (
+                "[vision.camera]\nwidth_px = 640\nheight_px = 480\nfx_px = 0.5\nfy_px = 320.0\ncx_px = 319.5\ncy_px = 239.5\n",
+                "vision.camera.fx_px",
+            ),
+            ("[vision.map]\nfeatures = 10\n", "vision.map.features"),
+            ("[vision.reloc]\nratio = 1.5\n", "vision.reloc.ratio"),
+        ];
+        for (text, key) in cases {
+            let errs = parse(text).expect_err(text);
+            assert!(errs.iter().any(|e| e.key == key), "{text}: {errs:?}");
+        }
+        // A partial camera is an error (a real camera needs all its intrinsics); partial
+        // tuning tables are not.
+        let e = parse("[vision.camera]\nfx_px = 500.0\n").expect_err("partial camera");
+        assert!(e[0].problem.contains("missing field"), "{e:?}");
+        let cfg = parse("[vision.vo]\nsigma_per_m = 0.05\n").expect("partial vo table");
+        assert_eq!(cfg.vision.vo.sigma_per_m, 0.05);
+        assert_eq!(cfg.vision.vo.max_corners, VoConfig::default().max_corners);
+        // With the sitl-odometry source the vision section is not checked.
+        let text = "[estimator]\nsource = \"sitl-odometry\"\nsimulation = true\n[vision]\nframes = \"x\"\n";
+        assert!(parse(text).is_ok());
+    }
+
+    #[test]
+    fn the_drift_gate_is_never_tighter_than_the_planner_bound() {
+        let mut cfg = Config::default();
+        cfg.homing.alpha_deg = 10.0;
+        let a = cfg.vision_config().reloc.alpha;
+        assert!((a - 2.0 * (5.0f64).to_radians().sin()).abs() < 1e-12, "{a}");
+        cfg.vision.reloc.alpha = 0.5;
+        assert_eq!(cfg.vision_config().reloc.alpha, 0.5);
     }
 
     #[test]

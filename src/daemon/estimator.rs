@@ -52,6 +52,18 @@ pub trait PositionSource: Send {
     fn end_outage(&mut self);
     /// What the source produced since the last poll, oldest first.
     fn poll(&mut self, now_s: f64) -> Vec<Output>;
+    /// Why the source could not carry an outage now (no camera, no map of its own yet);
+    /// `None` when it is ready. The daemon does not take control while it says why not.
+    fn unavailable(&mut self, now_s: f64) -> Option<String> {
+        let _ = now_s;
+        None
+    }
+    /// A new flight starts: forget what the source mapped on the previous one.
+    fn new_map(&mut self) {}
+    /// Counters for the flight record (frames, keyframes, queries, ...), if it has any.
+    fn stats(&self) -> Option<serde_json::Value> {
+        None
+    }
 }
 
 /// A ground-truth sample from the SITL fake autopilot (`--truth-udp`).

@@ -26,6 +26,9 @@ use super::mav::{self, ARDUPILOT_PARAMS, Target, Wanted};
 use super::vehicle::{Flavour, NedM, VehicleState};
 use crate::geo::LatLonDeg;
 use crate::planner::{DriftBound, EnuM, Strategy};
+use crate::vision::geometry::AttitudeRad;
+use crate::vision::position_source::{Opener, PoseFeed, PoseSample, VisionSource};
+use crate::vision::source::FrameAddress;
 use anyhow::{Context, Result};
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{GpsFixType, MavCmd, MavMessage, MavResult, MavSeverity};
@@ -131,7 +134,21 @@ struct Daemon {
     fsm_queue: Vec<Event>,
     /// The outage started off the mapped path (why): no takeover from there.
     off_map: Option<String>,
+    /// Poses for the vision thread (with the `vision` source).
+    pose_feed: Option<PoseFeed>,
+    /// The position source's last answer to "why can you not carry an outage?".
+    source_unavailable: Option<String>,
+    /// When its counters were last put in the flight record.
+    last_source_stats_s: f64,
 }
+
+/// Below this height above home (metres) no pose goes to the vision thread: the footprint
+/// is too small to map or track, and the vehicle is taking off or landing.
+const MIN_VISION_HEIGHT_M: f64 = 2.0;
+
+/// During homing, an estimate older than this (seconds) means the position source stopped:
+/// flying on would be flying blind.
+const ESTIMATE_STALE_S: f64 = 2.0;
 
 /// Runs the daemon until SIGTERM or Ctrl-C.
 pub async fn run(cfg: Config) -> Result<()> {
@@ -166,8 +183,20 @@ enum Wake {
 
 impl Daemon {
     fn new(cfg: Config, link: Link) -> Result<Self> {
+        let started = Instant::now();
+        let mut pose_feed = None;
         let source: Option<Box<dyn PositionSource>> = match cfg.estimator.source {
-            EstimatorSource::Vision => None,
+            EstimatorSource::Vision => {
+                let address = FrameAddress::parse(&cfg.vision.frames)
+                    .with_context(|| format!("vision.frames {:?}", cfg.vision.frames))?;
+                let reopen = address.reopens();
+                let epoch = started;
+                let opener: Opener = Box::new(move || address.open(epoch));
+                let (src, feed) = VisionSource::start_with(cfg.vision_config(), opener, reopen)
+                    .context("vision pipeline")?;
+                pose_feed = Some(feed);
+                Some(Box::new(src))
+            }
             EstimatorSource::SitlOdometry => {
                 let s = &cfg.estimator.sitl;
                 let src = SitlOdometryUdp::bind(
@@ -213,7 +242,7 @@ impl Daemon {
             fsm,
             cfg,
             link,
-            started: Instant::now(),
+            started,
             vehicle: VehicleState::default(),
             map: None,
             was_armed: None,
@@ -239,6 +268,9 @@ impl Daemon {
             records,
             fsm_queue: Vec::new(),
             off_map: None,
+            pose_feed,
+            source_unavailable: None,
+            last_source_stats_s: f64::NEG_INFINITY,
         })
     }
 
@@ -276,7 +308,7 @@ impl Daemon {
             "estimator": source, "homing_enabled": self.cfg.homing.enabled,
         }));
         if source.is_none() && self.cfg.homing.enabled {
-            self.emit(json!({"event": "warning", "text": "no position source for GPS outages (the vision pipeline is not built yet): mapping and monitoring only, control will not be taken"}));
+            self.emit(json!({"event": "warning", "text": "no position source for GPS outages: mapping and monitoring only, control will not be taken"}));
         }
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
         loop {
@@ -554,9 +586,10 @@ impl Daemon {
                     let flown = self.executor.as_ref().map_or(0.0, |e| e.flown_m);
                     let est = self.estimate.map(|e| [e.position.x, e.position.y]);
                     let stats = self.stats;
+                    let source = self.source.as_ref().and_then(|s| s.stats());
                     self.emit(json!({
                         "event": "arrived", "flown_m": flown, "estimate": est,
-                        "legs": stats.legs, "fixes": stats.fixes,
+                        "legs": stats.legs, "fixes": stats.fixes, "source": source,
                         "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
                     }));
                     self.post(Event::ArrivedHome);
@@ -628,15 +661,28 @@ impl Daemon {
                 Output::Fix(e) => {
                     self.estimate = Some(e);
                     self.stats.fixes += 1;
-                    if let Some(ex) = &mut self.executor {
-                        let p = ex.on_fix(e.position);
-                        if !p.is_empty() {
-                            self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "replanned": true}));
-                        }
-                        self.on_progress(p).await;
-                    }
+                    let p = match &mut self.executor {
+                        Some(ex) => ex.on_fix(e.position),
+                        None => Vec::new(),
+                    };
+                    self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "sigma_m": e.sigma_m, "replanned": !p.is_empty()}));
+                    self.on_progress(p).await;
                 }
             }
+        }
+        if self.executor.is_some()
+            && self.outage.is_some()
+            && self
+                .estimate
+                .is_some_and(|e| t - e.time_s > ESTIMATE_STALE_S)
+        {
+            let age = self.estimate.map_or(0.0, |e| t - e.time_s);
+            let why = format!(
+                "position source silent for {age:.1} s ({})",
+                self.source_unavailable.as_deref().unwrap_or("no estimate")
+            );
+            self.executor = None;
+            self.on_progress(vec![Progress::Fault(why)]).await;
         }
         // Setpoints.
         let alt = self.height_up_m().unwrap_or(self.cfg.homing.altitude_m);
@@ -845,6 +891,13 @@ impl Daemon {
 
     async fn on_slow_tick(&mut self) {
         let t = self.now();
+        self.update_ready().await;
+        if t - self.last_source_stats_s >= 10.0
+            && let Some(st) = self.source.as_ref().and_then(|s| s.stats())
+        {
+            self.last_source_stats_s = t;
+            self.emit(json!({"event": "position_source_stats", "stats": st}));
+        }
         // Link loss and reconnect.
         if self.link_up
             && self
@@ -928,12 +981,19 @@ impl Daemon {
     }
 
     async fn update_ready(&mut self) {
+        let t = self.now();
         let map_ok = self
             .map
             .as_ref()
             .is_some_and(|m| m.planner_points().is_some());
+        let unavailable = self.source.as_mut().and_then(|s| s.unavailable(t));
+        if unavailable != self.source_unavailable {
+            self.emit(json!({"event": "position_source", "ready": unavailable.is_none(), "why_not": unavailable}));
+            self.source_unavailable.clone_from(&unavailable);
+        }
         let ready = map_ok
             && self.source.is_some()
+            && unavailable.is_none()
             && self.executor_config().is_some()
             && self.off_map.is_none();
         if ready != self.ready {
@@ -942,6 +1002,7 @@ impl Daemon {
                 .off_map
                 .clone()
                 .or_else(|| self.map.as_ref().and_then(KeyframeMap::unusable_reason))
+                .or(unavailable)
                 .unwrap_or_default();
             self.emit(json!({"event": "ready", "ready": ready, "why_not": why}));
             self.fsm_event(Event::Ready(ready)).await;
@@ -1012,6 +1073,7 @@ impl Daemon {
                 self.on_health(h).await;
             }
             MavMessage::GLOBAL_POSITION_INT(_) if ch.global => self.on_global(t).await,
+            MavMessage::ATTITUDE(a) => self.feed_pose(a.time_boot_ms, t),
             MavMessage::COMMAND_ACK(a) => {
                 let accepted = a.result == MavResult::MAV_RESULT_ACCEPTED;
                 match a.command {
@@ -1080,6 +1142,11 @@ impl Daemon {
         };
         match result {
             Ok(r) => {
+                if r.archived.is_some()
+                    && let Some(s) = &mut self.source
+                {
+                    s.new_map();
+                }
                 let n = self.map.as_ref().map_or(0, |m| m.keyframes().len());
                 self.emit(json!({
                     "event": "map", "home": [home.lat_deg, home.lon_deg, home.alt_m],
@@ -1097,6 +1164,9 @@ impl Daemon {
 
     fn on_new_flight(&mut self) {
         let _ = std::fs::remove_file(self.flight_file());
+        if let Some(s) = &mut self.source {
+            s.new_map();
+        }
         let Some(home) = self.vehicle.home.as_ref().map(|f| f.origin()) else {
             return;
         };
@@ -1114,17 +1184,58 @@ impl Daemon {
         }
     }
 
+    /// Whether the autopilot's position is GPS-corrected now: healthy *and* vouched for by a
+    /// recent GPS_RAW_INT (the detector starts healthy before its first sample, and a
+    /// restarted daemon must not map, or start an outage from, positions the GPS never
+    /// confirmed).
+    fn gps_confirmed(&self, t: f64) -> bool {
+        self.health == GpsHealth::Healthy
+            && self.outage.is_none()
+            && self
+                .last_gps_s
+                .is_some_and(|s| t - s <= self.cfg.gps_loss.timeout_s)
+    }
+
+    /// One pose for the vision thread, at an ATTITUDE's `time_boot_ms`: that attitude, the
+    /// height above home, and (while the GPS is confirmed and the vehicle flies) the
+    /// position, moved by the reported velocity from the GLOBAL_POSITION_INT's time to this
+    /// one (at most 200 ms apart).
+    fn feed_pose(&mut self, time_boot_ms: u32, t: f64) {
+        let (Some(feed), Some(a)) = (&self.pose_feed, self.vehicle.attitude) else {
+            return;
+        };
+        let Some(height_m) = self.height_up_m().filter(|h| *h >= MIN_VISION_HEIGHT_M) else {
+            return;
+        };
+        let flying = self.vehicle.armed && self.vehicle.airborne;
+        let gps_m = match (self.vehicle.global, &self.vehicle.home) {
+            (Some(g), Some(home)) if flying && self.gps_confirmed(t) => {
+                let dt_s = (f64::from(time_boot_ms) - f64::from(g.time_boot_ms)) / 1000.0;
+                let p = home.to_enu(&g.position).horizontal();
+                (dt_s.abs() <= 0.2).then(|| {
+                    EnuM::new(p.x + g.vel_ned_m_s[1] * dt_s, p.y + g.vel_ned_m_s[0] * dt_s)
+                })
+            }
+            _ => None,
+        };
+        feed.send(PoseSample {
+            t_us: u64::from(time_boot_ms) * 1000,
+            daemon_s: t,
+            attitude: AttitudeRad {
+                roll: a.roll_rad,
+                pitch: a.pitch_rad,
+                yaw: a.yaw_rad,
+            },
+            height_m,
+            gps_m,
+        });
+    }
+
     async fn on_global(&mut self, t: f64) {
         let Some(enu) = self.vehicle.enu() else {
             return;
         };
-        // Healthy *and* vouched for by a recent GPS_RAW_INT: the detector starts healthy
-        // before its first sample, and a restarted daemon must not map (or start an outage
-        // from) positions the GPS never confirmed.
-        let confirmed = self
-            .last_gps_s
-            .is_some_and(|s| t - s <= self.cfg.gps_loss.timeout_s);
-        if self.health != GpsHealth::Healthy || !confirmed {
+        if !self.gps_confirmed(t) {
             return;
         }
         self.last_good = Some((enu.horizontal(), t));

@@ -67,6 +67,8 @@ pub struct NedM {
 pub struct GlobalFix {
     /// Receive time, daemon seconds.
     pub time_s: f64,
+    /// The autopilot's time of the position, milliseconds since boot.
+    pub time_boot_ms: u32,
     /// Position (altitude AMSL).
     pub position: LatLonDeg,
     /// Height above home, metres.
@@ -118,8 +120,6 @@ pub struct VehicleState {
     pub attitude: Option<Attitude>,
     /// Messages refused as malformed, by name (e.g. a latitude out of range).
     pub rejected: Vec<String>,
-    /// Recent poses on the autopilot's clock, for matching camera frames.
-    pub poses: PoseHistory,
 }
 
 /// What a message changed, for the caller's reactions.
@@ -195,9 +195,9 @@ impl VehicleState {
                     self.reject("GLOBAL_POSITION_INT: lat/lon out of range or unset");
                     return ch;
                 }
-                self.poses.add_position(g.time_boot_ms, p);
                 self.global = Some(GlobalFix {
                     time_s: now_s,
+                    time_boot_ms: g.time_boot_ms,
                     position: p,
                     rel_alt_m: f64::from(g.relative_alt) * 1e-3,
                     vel_ned_m_s: [
@@ -228,10 +228,6 @@ impl VehicleState {
                     self.reject("ATTITUDE: roll/pitch/yaw not finite");
                     return ch;
                 }
-                self.poses.add_attitude(
-                    a.time_boot_ms,
-                    [f64::from(a.roll), f64::from(a.pitch), f64::from(a.yaw)],
-                );
                 self.attitude = Some(Attitude {
                     time_s: now_s,
                     roll_rad: f64::from(a.roll),
@@ -248,101 +244,6 @@ impl VehicleState {
         if self.rejected.len() < 100 {
             self.rejected.push(why.to_string());
         }
-    }
-}
-
-/// A pose at one instant: where the vehicle was and how it was turned.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pose {
-    /// Autopilot time since boot, milliseconds (the clock camera frames are matched on).
-    pub time_boot_ms: u32,
-    /// Position (altitude AMSL).
-    pub position: LatLonDeg,
-    /// Roll, pitch, yaw (0 = north, clockwise), radians.
-    pub attitude_rad: [f64; 3],
-}
-
-/// Recent poses from GLOBAL_POSITION_INT and ATTITUDE, on the autopilot's `time_boot_ms`
-/// clock, so a camera frame stamped on that clock gets the pose of its own instant
-/// (interpolated), not the latest one: at 10 m/s a 100 ms mismatch is a metre.
-#[derive(Debug, Clone, Default)]
-pub struct PoseHistory {
-    positions: std::collections::VecDeque<(u32, LatLonDeg)>,
-    attitudes: std::collections::VecDeque<(u32, [f64; 3])>,
-}
-
-/// How much history is kept, milliseconds.
-const POSE_HISTORY_MS: u32 = 5_000;
-
-fn wrap_pi(a: f64) -> f64 {
-    let w = a.rem_euclid(std::f64::consts::TAU);
-    if w > std::f64::consts::PI {
-        w - std::f64::consts::TAU
-    } else {
-        w
-    }
-}
-
-fn push<T>(q: &mut std::collections::VecDeque<(u32, T)>, t: u32, v: T) {
-    // A clock that goes back (an autopilot reboot) starts the history again.
-    if q.back().is_some_and(|&(last, _)| t < last) {
-        q.clear();
-    }
-    q.push_back((t, v));
-    while q
-        .front()
-        .is_some_and(|&(first, _)| t - first > POSE_HISTORY_MS)
-    {
-        q.pop_front();
-    }
-}
-
-/// The two samples around `t` and the weight of the second, if `t` is inside the history.
-fn bracket<T: Copy>(q: &std::collections::VecDeque<(u32, T)>, t: u32) -> Option<(T, T, f64)> {
-    let i = q.iter().position(|&(ti, _)| ti >= t)?;
-    let (t1, v1) = q[i];
-    if t1 == t {
-        return Some((v1, v1, 0.0));
-    }
-    let (t0, v0) = *q.get(i.checked_sub(1)?)?;
-    Some((v0, v1, f64::from(t - t0) / f64::from(t1 - t0)))
-}
-
-impl PoseHistory {
-    /// Adds a GLOBAL_POSITION_INT position.
-    pub fn add_position(&mut self, time_boot_ms: u32, p: LatLonDeg) {
-        if p.is_valid() {
-            push(&mut self.positions, time_boot_ms, p);
-        }
-    }
-
-    /// Adds an ATTITUDE.
-    pub fn add_attitude(&mut self, time_boot_ms: u32, attitude_rad: [f64; 3]) {
-        if attitude_rad.iter().all(|a| a.is_finite()) {
-            push(&mut self.attitudes, time_boot_ms, attitude_rad);
-        }
-    }
-
-    /// The pose at `time_boot_ms`, linearly interpolated (angles the short way round);
-    /// `None` outside the history (no extrapolation).
-    pub fn at(&self, time_boot_ms: u32) -> Option<Pose> {
-        let (p0, p1, w) = bracket(&self.positions, time_boot_ms)?;
-        let (a0, a1, v) = bracket(&self.attitudes, time_boot_ms)?;
-        let lerp = |x: f64, y: f64, k: f64| x + (y - x) * k;
-        let position = LatLonDeg {
-            lat_deg: lerp(p0.lat_deg, p1.lat_deg, w),
-            lon_deg: lerp(p0.lon_deg, p1.lon_deg, w),
-            alt_m: lerp(p0.alt_m, p1.alt_m, w),
-        };
-        let mut attitude_rad = [0.0; 3];
-        for k in 0..3 {
-            attitude_rad[k] = wrap_pi(a0[k] + wrap_pi(a1[k] - a0[k]) * v);
-        }
-        Some(Pose {
-            time_boot_ms,
-            position,
-            attitude_rad,
-        })
     }
 }
 
@@ -446,34 +347,6 @@ mod tests {
         );
         assert!(v.home.is_none());
         assert!(v.rejected[1].contains("HOME_POSITION"));
-    }
-
-    #[test]
-    fn poses_are_interpolated_to_the_frame_time() {
-        let mut h = PoseHistory::default();
-        let p = |lat: f64| LatLonDeg {
-            lat_deg: lat,
-            lon_deg: 8.0,
-            alt_m: 500.0,
-        };
-        h.add_position(1000, p(47.0));
-        h.add_position(1100, p(47.001));
-        h.add_attitude(1000, [0.0, 0.0, 3.1]);
-        h.add_attitude(1100, [0.1, 0.0, -3.1]);
-        let q = h.at(1025).expect("inside the history");
-        assert!((q.position.lat_deg - 47.00025).abs() < 1e-12, "{q:?}");
-        // Yaw goes the short way through +-pi: a quarter of 0.083 rad past 3.1.
-        let want = wrap_pi(3.1 + 0.25 * (std::f64::consts::TAU - 6.2));
-        assert!((q.attitude_rad[2] - want).abs() < 1e-9, "{q:?}");
-        assert!((q.attitude_rad[0] - 0.025).abs() < 1e-12);
-        assert!(
-            h.at(999).is_none() && h.at(1101).is_none(),
-            "no extrapolation"
-        );
-        assert_eq!(h.at(1100).map(|q| q.position.lat_deg), Some(47.001));
-        // An autopilot reboot (clock back) starts again.
-        h.add_position(10, p(46.0));
-        assert!(h.at(1050).is_none());
     }
 
     #[test]

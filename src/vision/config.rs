@@ -106,7 +106,7 @@ impl CameraConfig {
 
 /// Visual odometry settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct VoConfig {
     /// Corners detected when a tracking reference is (re)started.
     pub max_corners: i32,
@@ -143,7 +143,7 @@ impl Default for VoConfig {
 
 /// Keyframe map settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct MapConfig {
     /// A keyframe is stored when the ground overlap with the last one drops below this
     /// fraction of the footprint (0.6 = 40 % of the footprint is new ground).
@@ -166,7 +166,7 @@ impl Default for MapConfig {
 
 /// Relocalization settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct RelocConfig {
     /// Drift bound: the true position is within `alpha x distance since the last fix`
     /// (plus `gate_floor_m`) of the odometry; candidates outside are rejected.

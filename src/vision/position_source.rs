@@ -19,7 +19,7 @@ use super::config::VisionConfig;
 use super::geometry::AttitudeRad;
 use super::keyframes::{KeyframeMap, OrbExtractor};
 use super::reloc::{Outcome, Prior, Relocalizer};
-use super::source::FrameSource;
+use super::source::{FrameClock, FrameSource};
 use super::vo::{FramePose, VisualOdometry};
 use crate::daemon::estimator::{Estimate, Output, PositionSource};
 use crate::planner::EnuM;
@@ -60,6 +60,19 @@ impl PoseBuffer {
         }
     }
 
+    /// The autopilot time of a host instant (`daemon_us`, the daemon clock in
+    /// microseconds): the offset is the largest `t_us - daemon_s` of the buffered samples,
+    /// i.e. that of the sample delivered with the least delay. `None` without samples.
+    pub fn autopilot_us(&self, daemon_us: u64) -> Option<u64> {
+        let offset_us = self
+            .q
+            .iter()
+            .map(|s| s.t_us as f64 - s.daemon_s * 1e6)
+            .max_by(f64::total_cmp)?;
+        let t = daemon_us as f64 + offset_us;
+        (t >= 0.0).then_some(t as u64)
+    }
+
     /// The pose at `t_us`: linear between the samples around it (angles the short way),
     /// or the newest one if `t_us` is at most 100 ms after it. GPS is interpolated only if
     /// both samples have it.
@@ -97,8 +110,13 @@ impl PoseBuffer {
 
 enum Cmd {
     Pose(PoseSample),
-    Begin { at: EnuM, at_time_s: f64 },
+    Begin {
+        at: EnuM,
+        at_time_s: f64,
+    },
     End,
+    /// A new flight: forget the keyframes of the last one.
+    NewMap,
 }
 
 /// Feeds poses to a [`VisionSource`]'s thread; cheap to clone.
@@ -115,6 +133,11 @@ impl PoseFeed {
     /// Sends one pose (dropped silently if the vision thread has stopped).
     pub fn send(&self, s: PoseSample) {
         let _ = self.0.send(Cmd::Pose(s));
+    }
+
+    /// A new flight starts: the thread drops the keyframes of the previous one.
+    pub fn new_map(&self) {
+        let _ = self.0.send(Cmd::NewMap);
     }
 }
 
@@ -182,14 +205,26 @@ impl Worker {
                 });
             }
             Cmd::End => self.outage = None,
+            Cmd::NewMap => {
+                self.map = KeyframeMap::new(self.cfg.map.clone());
+                self.stats.keyframes = 0;
+            }
         }
     }
 
     fn frame(
         &mut self,
-        f: super::source::Frame,
+        mut f: super::source::Frame,
+        clock: FrameClock,
         out: &mpsc::Sender<Output>,
     ) -> Result<(), VisionError> {
+        if clock == FrameClock::Host {
+            let Some(t) = self.poses.autopilot_us(f.t_us) else {
+                self.stats.no_pose += 1;
+                return Ok(());
+            };
+            f.t_us = t;
+        }
         let Some(p) = self.poses.at(f.t_us) else {
             self.stats.no_pose += 1;
             return Ok(());
@@ -273,13 +308,51 @@ impl Worker {
     }
 }
 
+/// Opens (and, for live sources, re-opens) the camera on the vision thread.
+pub type Opener = Box<dyn FnMut() -> Result<Box<dyn FrameSource>, VisionError> + Send>;
+
+/// The camera's state as the vision thread last reported it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraState {
+    /// Not open yet, or being re-opened after `error`.
+    Opening {
+        /// Why the last attempt or the open source failed (empty before the first attempt).
+        error: String,
+    },
+    /// Open and read.
+    Streaming {
+        /// `describe()` of the source.
+        source: String,
+    },
+    /// The source ended for good (a replay played out) or the thread stopped.
+    Ended {
+        /// Why.
+        why: String,
+    },
+}
+
+enum Report {
+    Stats(VisionStats),
+    Camera(CameraState),
+}
+
+/// How long the thread waits between attempts to open a live camera.
+const REOPEN_EVERY: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// No processed frame for this long (daemon seconds) and the source counts as unavailable.
+pub const FRAMES_STALE_S: f64 = 2.0;
+
 /// The vision position source (see the module docs).
 pub struct VisionSource {
     cmd: mpsc::Sender<Cmd>,
     out: mpsc::Receiver<Output>,
-    stats: mpsc::Receiver<VisionStats>,
+    reports: mpsc::Receiver<Report>,
     /// The latest counters from the thread.
     pub last_stats: VisionStats,
+    /// The camera's state.
+    pub camera: CameraState,
+    /// Daemon time when `last_stats.frames` last grew.
+    frames_seen_s: Option<f64>,
     thread: Option<JoinHandle<Result<(), VisionError>>>,
 }
 
@@ -287,16 +360,35 @@ impl std::fmt::Debug for VisionSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("VisionSource")
             .field("stats", &self.last_stats)
+            .field("camera", &self.camera)
             .finish()
     }
 }
 
 impl VisionSource {
-    /// Starts the vision thread reading `source`. The thread ends when the source ends or
-    /// the `VisionSource` is dropped.
+    /// Starts the vision thread reading `source` once. The thread ends when the source ends
+    /// or fails, or when the `VisionSource` is dropped.
     pub fn start(
         cfg: VisionConfig,
-        mut source: Box<dyn FrameSource>,
+        source: Box<dyn FrameSource>,
+    ) -> Result<(Self, PoseFeed), VisionError> {
+        let mut once = Some(source);
+        let opener: Opener = Box::new(move || {
+            once.take().ok_or_else(|| VisionError::Frame {
+                reason: "the source was already used".into(),
+            })
+        });
+        Self::start_with(cfg, opener, false)
+    }
+
+    /// Starts the vision thread with a source `open`ed on it. With `reopen` (live cameras),
+    /// a source that fails, ends or cannot be opened is opened again every second, and the
+    /// thread only ends when the `VisionSource` is dropped; without it the thread ends with
+    /// the source.
+    pub fn start_with(
+        cfg: VisionConfig,
+        mut open: Opener,
+        reopen: bool,
     ) -> Result<(Self, PoseFeed), VisionError> {
         cfg.validate()?;
         let cam = CameraModel::new(&cfg.camera)?;
@@ -313,10 +405,22 @@ impl VisionSource {
         };
         let (cmd_tx, cmd_rx) = mpsc::channel::<Cmd>();
         let (out_tx, out_rx) = mpsc::channel::<Output>();
-        let (st_tx, st_rx) = mpsc::channel::<VisionStats>();
+        let (rep_tx, rep_rx) = mpsc::channel::<Report>();
         let thread = std::thread::Builder::new()
             .name("vision".into())
             .spawn(move || -> Result<(), VisionError> {
+                // One core for vision: OpenCV's own worker pool would compete with the
+                // daemon's control loop on a small companion computer.
+                if let Err(e) = opencv::core::set_num_threads(1) {
+                    tracing::warn!(error = %e, "vision: cannot limit OpenCV to one thread");
+                }
+                let mut source: Option<Box<dyn FrameSource>> = None;
+                let camera = |st: CameraState| {
+                    let _ = rep_tx.send(Report::Camera(st));
+                };
+                camera(CameraState::Opening {
+                    error: String::new(),
+                });
                 loop {
                     loop {
                         match cmd_rx.try_recv() {
@@ -325,17 +429,66 @@ impl VisionSource {
                             Err(mpsc::TryRecvError::Disconnected) => return Ok(()),
                         }
                     }
-                    let Some(f) = source.next_frame()? else {
-                        return Ok(());
+                    let src = match source.as_mut() {
+                        Some(s) => s,
+                        None => match open() {
+                            Ok(s) => {
+                                tracing::info!(source = %s.describe(), "vision: camera open");
+                                camera(CameraState::Streaming {
+                                    source: s.describe(),
+                                });
+                                source.insert(s)
+                            }
+                            Err(e) if reopen => {
+                                camera(CameraState::Opening {
+                                    error: e.to_string(),
+                                });
+                                // Sleep, but keep serving commands.
+                                match cmd_rx.recv_timeout(REOPEN_EVERY) {
+                                    Ok(c) => worker.command(c),
+                                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                                    Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                                }
+                                continue;
+                            }
+                            Err(e) => {
+                                camera(CameraState::Ended { why: e.to_string() });
+                                return Err(e);
+                            }
+                        },
+                    };
+                    let clock = src.clock();
+                    let f = match src.next_frame() {
+                        Ok(Some(f)) => f,
+                        r @ (Ok(None) | Err(_)) if reopen => {
+                            let why = match r {
+                                Err(e) => e.to_string(),
+                                Ok(_) => format!("{} ended", src.describe()),
+                            };
+                            tracing::warn!(error = %why, "vision: camera lost, re-opening");
+                            camera(CameraState::Opening { error: why });
+                            source = None;
+                            continue;
+                        }
+                        Ok(None) => {
+                            camera(CameraState::Ended {
+                                why: format!("{} ended", src.describe()),
+                            });
+                            return Ok(());
+                        }
+                        Err(e) => {
+                            camera(CameraState::Ended { why: e.to_string() });
+                            return Err(e);
+                        }
                     };
                     // Poses for this frame may still be in the channel.
                     while let Ok(c) = cmd_rx.try_recv() {
                         worker.command(c);
                     }
-                    if let Err(e) = worker.frame(f, &out_tx) {
+                    if let Err(e) = worker.frame(f, clock, &out_tx) {
                         tracing::warn!(error = %e, "vision frame");
                     }
-                    let _ = st_tx.send(worker.stats);
+                    let _ = rep_tx.send(Report::Stats(worker.stats));
                 }
             })
             .map_err(|e| VisionError::Io {
@@ -346,8 +499,12 @@ impl VisionSource {
             Self {
                 cmd: cmd_tx.clone(),
                 out: out_rx,
-                stats: st_rx,
+                reports: rep_rx,
                 last_stats: VisionStats::default(),
+                camera: CameraState::Opening {
+                    error: String::new(),
+                },
+                frames_seen_s: None,
                 thread: Some(thread),
             },
             PoseFeed(cmd_tx),
@@ -367,6 +524,20 @@ impl VisionSource {
                 reason: "vision thread panicked".into(),
             }),
             None => Ok(()),
+        }
+    }
+
+    fn drain_reports(&mut self, now_s: f64) {
+        while let Ok(r) = self.reports.try_recv() {
+            match r {
+                Report::Stats(s) => {
+                    if s.frames > self.last_stats.frames {
+                        self.frames_seen_s = Some(now_s);
+                    }
+                    self.last_stats = s;
+                }
+                Report::Camera(c) => self.camera = c,
+            }
         }
     }
 }
@@ -389,11 +560,53 @@ impl PositionSource for VisionSource {
         let _ = self.cmd.send(Cmd::End);
     }
 
-    fn poll(&mut self, _now_s: f64) -> Vec<Output> {
-        while let Ok(s) = self.stats.try_recv() {
-            self.last_stats = s;
-        }
+    fn poll(&mut self, now_s: f64) -> Vec<Output> {
+        self.drain_reports(now_s);
         self.out.try_iter().collect()
+    }
+
+    fn unavailable(&mut self, now_s: f64) -> Option<String> {
+        self.drain_reports(now_s);
+        if !self.running() {
+            let why = match &self.camera {
+                CameraState::Ended { why } => why.clone(),
+                _ => "stopped".into(),
+            };
+            return Some(format!("vision thread stopped: {why}"));
+        }
+        let fresh = self
+            .frames_seen_s
+            .is_some_and(|t| now_s - t <= FRAMES_STALE_S);
+        if !fresh {
+            return Some(match &self.camera {
+                CameraState::Opening { error } if !error.is_empty() => {
+                    format!("camera not available: {error}")
+                }
+                CameraState::Opening { .. } => "camera not open yet".into(),
+                CameraState::Streaming { source } if self.last_stats.no_pose > 0 => format!(
+                    "no camera frame with a pose for {FRAMES_STALE_S} s from {source} \
+                     (frames arrive without telemetry at their time: on the ground, or \
+                     clocks apart)"
+                ),
+                CameraState::Streaming { source } => {
+                    format!("no camera frame for {FRAMES_STALE_S} s from {source}")
+                }
+                CameraState::Ended { why } => format!("camera ended: {why}"),
+            });
+        }
+        (self.last_stats.keyframes == 0).then(|| "no vision keyframes yet".to_string())
+    }
+
+    fn new_map(&mut self) {
+        let _ = self.cmd.send(Cmd::NewMap);
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        let s = self.last_stats;
+        Some(serde_json::json!({
+            "frames": s.frames, "no_pose": s.no_pose, "keyframes": s.keyframes,
+            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
+        }))
     }
 }
 

@@ -26,12 +26,92 @@ pub struct Frame {
     pub image: Mat,
 }
 
+/// The clock a source stamps its frames on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameClock {
+    /// The autopilot's boot clock (`time_boot_ms` x 1000): the SITL stream, replays.
+    Autopilot,
+    /// The host's monotonic clock as microseconds since the daemon's epoch (live devices):
+    /// the consumer maps it onto the autopilot clock with the offset it learns from the
+    /// telemetry.
+    Host,
+}
+
 /// Anything that yields frames.
 pub trait FrameSource: Send {
     /// For reports.
     fn describe(&self) -> String;
     /// The next frame; `Ok(None)` at the end of the stream (file finished, server closed).
     fn next_frame(&mut self) -> Result<Option<Frame>, VisionError>;
+    /// The clock of [`Frame::t_us`].
+    fn clock(&self) -> FrameClock {
+        FrameClock::Autopilot
+    }
+}
+
+/// Where the daemon's frames come from (`vision.frames` in the configuration).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrameAddress {
+    /// `sitl:HOST:PORT`: the SITL renderer's TCP stream.
+    Sitl(String),
+    /// `dir:PATH`: an image directory (replay; ends when the directory is played).
+    Dir(PathBuf),
+    /// `device:N`, `gst:PIPELINE`, `file:PATH`: OpenCV `VideoCapture`.
+    Capture(CaptureTarget),
+}
+
+impl FrameAddress {
+    /// Parses an address; the error says which forms exist.
+    pub fn parse(s: &str) -> Result<Self, VisionError> {
+        let bad = |why: &str| VisionError::Frame {
+            reason: format!("frame address {s:?}: {why}"),
+        };
+        if let Some(a) = s.strip_prefix("sitl:") {
+            return match a.rsplit_once(':') {
+                Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok() => {
+                    Ok(Self::Sitl(a.to_string()))
+                }
+                _ => Err(bad("sitl: needs HOST:PORT, e.g. sitl:127.0.0.1:5610")),
+            };
+        }
+        if let Some(d) = s.strip_prefix("dir:") {
+            if d.is_empty() {
+                return Err(bad("dir: needs a directory"));
+            }
+            return Ok(Self::Dir(PathBuf::from(d)));
+        }
+        if ["device:", "gst:", "file:"]
+            .iter()
+            .any(|p| s.starts_with(p))
+        {
+            return CaptureTarget::parse(s).map(Self::Capture);
+        }
+        Err(bad(
+            "expected sitl:HOST:PORT, dir:PATH, device:N, gst:PIPELINE or file:PATH",
+        ))
+    }
+
+    /// Whether a source that ended or failed is opened again (live sources); a replay
+    /// (directory or file) ends for good.
+    pub fn reopens(&self) -> bool {
+        !matches!(self, Self::Dir(_) | Self::Capture(CaptureTarget::File(_)))
+    }
+
+    /// Opens the source. `epoch` is the daemon's start: live devices stamp frames with the
+    /// host time since it ([`FrameClock::Host`]).
+    pub fn open(&self, epoch: Instant) -> Result<Box<dyn FrameSource>, VisionError> {
+        Ok(match self {
+            Self::Sitl(a) => Box::new(SitlStreamSource::connect(a, Duration::from_secs(2))?),
+            Self::Dir(d) => Box::new(ImageDirSource::open(d)?),
+            Self::Capture(t) => {
+                let t0_us = match t {
+                    CaptureTarget::File(_) => 0,
+                    _ => epoch.elapsed().as_micros() as u64,
+                };
+                Box::new(VideoCaptureSource::open(t.clone(), t0_us)?)
+            }
+        })
+    }
 }
 
 fn to_gray(img: Mat) -> Result<Mat, VisionError> {
@@ -343,6 +423,13 @@ impl FrameSource for VideoCaptureSource {
         format!("VideoCapture {:?}", self.target)
     }
 
+    fn clock(&self) -> FrameClock {
+        match self.target {
+            CaptureTarget::File(_) => FrameClock::Autopilot,
+            _ => FrameClock::Host,
+        }
+    }
+
     fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
         let mut img = Mat::default();
         if !self.cap.read(&mut img)? || img.empty() {
@@ -385,5 +472,38 @@ mod tests {
             CaptureTarget::File("/tmp/a.mp4".into())
         );
         assert!(CaptureTarget::parse("").is_err());
+    }
+
+    #[test]
+    fn frame_addresses_parse_and_name_the_problem() {
+        assert_eq!(
+            FrameAddress::parse("sitl:127.0.0.1:5610").unwrap(),
+            FrameAddress::Sitl("127.0.0.1:5610".into())
+        );
+        assert_eq!(
+            FrameAddress::parse("dir:/tmp/seq").unwrap(),
+            FrameAddress::Dir("/tmp/seq".into())
+        );
+        assert_eq!(
+            FrameAddress::parse("device:2").unwrap(),
+            FrameAddress::Capture(CaptureTarget::Device(2))
+        );
+        assert!(FrameAddress::parse("device:2").unwrap().reopens());
+        assert!(!FrameAddress::parse("dir:/x").unwrap().reopens());
+        assert!(!FrameAddress::parse("file:/x.mp4").unwrap().reopens());
+        for bad in [
+            "sitl:5610",
+            "sitl:host:port",
+            "dir:",
+            "/dev/video0",
+            "",
+            "udp:1:2",
+        ] {
+            let e = FrameAddress::parse(bad).unwrap_err().to_string();
+            assert!(
+                e.contains("frame address") || e.contains("capture"),
+                "{bad}: {e}"
+            );
+        }
     }
 }

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "sitl"))
 
 import homing_run  # noqa: E402
-from homing_run import Flight, arrived, fly, short_scenario  # noqa: E402
+from homing_run import Flight, arrived, fly, free_tcp_port, short_scenario  # noqa: E402
 
 BIN = homing_run.default_binary()
 pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
@@ -179,14 +179,41 @@ def test_no_takeover_on_the_ground_or_with_the_shipped_estimator() -> None:
     r = fly(Flight("px4", scn, duration_s=6.0))
     assert r.first(event="gps", health="lost")
     assert not r.first(event="command", command="RequestControl")
-    # The shipped estimator ("vision") does not exist yet: the daemon maps and watches but
-    # never takes control, and says so.
+    # The shipped estimator ("vision") with no camera there (nothing listens on the port):
+    # the daemon maps and watches but never takes control, and says why.
+    no_camera = f"sitl:127.0.0.1:{free_tcp_port()}"
     r = fly(Flight("px4", short_scenario(12.0), duration_s=16.0,
-                   config={"estimator": {"source": "vision", "simulation": False}}))
-    assert r.first(event="warning")
+                   config={"estimator": {"source": "vision", "simulation": False},
+                           "vision": {"frames": no_camera}}))
+    whys = [e["why_not"] for e in r.all(event="position_source", ready=False)]
+    assert any("camera not available" in w and "connect" in w for w in whys), whys
+    assert not r.first(event="position_source", ready=True)
     assert r.first(event="gps", health="lost")
     assert not r.first(event="command", command="RequestControl")
     assert "OFFBOARD" not in modes_after(r, 0.0)
+
+
+def test_homing_on_vision_alone() -> None:
+    """The real pipeline end to end: the SITL renderer draws the ground under the fake's true
+    pose and streams it; the daemon maps it with keyframes while GPS is good, then flies home
+    on visual odometry and relocalization fixes (no simulation-only source). Measured on the
+    fake's truth at the hand-back to LAND."""
+    scn = short_scenario(30.0, takeoff_alt_m=30)
+    r = fly(Flight("px4", scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0))
+    assert r.first(event="position_source", ready=True), r.all(event="position_source")
+    assert r.first(event="homing_started")
+    done = r.first(event="arrived")
+    assert done, r.first(event="homing_failed")
+    src = done["source"]
+    assert src["keyframes"] >= 2 and src["fixes"] >= 3, src
+    fixes = r.all(event="fix")
+    assert fixes and all(f["sigma_m"] < 2.0 for f in fixes), fixes[:3]
+    land = r.landed_record()
+    assert land is not None
+    error_m = math.hypot(land["x_e_m"], land["y_n_m"])
+    assert error_m <= 3.0, (error_m, land)
+    flown = r.flown_m()
+    assert flown and flown[0] <= 1.5 * flown[1], flown
 
 
 def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
