@@ -12,6 +12,8 @@
 //! * [`vo`]: visual odometry (KLT on Shi-Tomasi corners, attitude-compensated, metric by
 //!   height).
 //! * [`keyframes`]: georeferenced ORB keyframes, selected by ground overlap, in an R-tree.
+//! * [`store`]: the keyframe map on disk, crash-safe (length + CRC-32 records, appended and
+//!   synced one by one; a cut or corrupt tail is truncated on open).
 //! * [`reloc`]: relocalization gated to the drift bound, RANSAC-verified.
 //! * [`eval`]: scoring against the SITL renderer's ground truth (benchmarks, tests).
 //! * [`ransac`]: the 2-D rigid RANSAC used by relocalization (seeded, deterministic).
@@ -29,6 +31,7 @@ pub mod protocol;
 pub mod ransac;
 pub mod reloc;
 pub mod source;
+pub mod store;
 pub mod vo;
 
 use std::time::Duration;
