@@ -58,8 +58,22 @@ pub trait PositionSource: Send {
         let _ = now_s;
         None
     }
-    /// A new flight starts: forget what the source mapped on the previous one.
-    fn new_map(&mut self) {}
+    /// The geometric map of `home` was opened in `dir` (`reuse`: loaded from disk, same
+    /// flight) or started afresh (a new flight, another home: `reuse` false). A source with
+    /// a map of its own keeps it there under the same rules.
+    fn open_map(
+        &mut self,
+        dir: &std::path::Path,
+        home: crate::geo::LatLonDeg,
+        reuse: bool,
+        wall_s: f64,
+    ) {
+        let _ = (dir, home, reuse, wall_s);
+    }
+    /// Notes for the flight record since the last call (JSON objects).
+    fn notes(&mut self) -> Vec<serde_json::Value> {
+        Vec::new()
+    }
     /// Counters for the flight record (frames, keyframes, queries, ...), if it has any.
     fn stats(&self) -> Option<serde_json::Value> {
         None

@@ -892,6 +892,10 @@ impl Daemon {
     async fn on_slow_tick(&mut self) {
         let t = self.now();
         self.update_ready().await;
+        let notes = self.source.as_mut().map(|s| s.notes()).unwrap_or_default();
+        for n in notes {
+            self.emit(json!({"event": "position_source_note", "note": n}));
+        }
         if t - self.last_source_stats_s >= 10.0
             && let Some(st) = self.source.as_ref().and_then(|s| s.stats())
         {
@@ -1142,10 +1146,9 @@ impl Daemon {
         };
         match result {
             Ok(r) => {
-                if r.archived.is_some()
-                    && let Some(s) = &mut self.source
-                {
-                    s.new_map();
+                if let Some(s) = &mut self.source {
+                    let reuse = r.archived.is_none();
+                    s.open_map(&self.cfg.mapping.state_dir, home, reuse, wall_s());
                 }
                 let n = self.map.as_ref().map_or(0, |m| m.keyframes().len());
                 self.emit(json!({
@@ -1164,8 +1167,8 @@ impl Daemon {
 
     fn on_new_flight(&mut self) {
         let _ = std::fs::remove_file(self.flight_file());
-        if let Some(s) = &mut self.source {
-            s.new_map();
+        if let (Some(s), Some(home)) = (&mut self.source, &self.vehicle.home) {
+            s.open_map(&self.cfg.mapping.state_dir, home.origin(), false, wall_s());
         }
         let Some(home) = self.vehicle.home.as_ref().map(|f| f.origin()) else {
             return;

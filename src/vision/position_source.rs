@@ -20,8 +20,10 @@ use super::geometry::AttitudeRad;
 use super::keyframes::{KeyframeMap, OrbExtractor};
 use super::reloc::{Outcome, Prior, Relocalizer};
 use super::source::{FrameClock, FrameSource};
+use super::store::VisionMapStore;
 use super::vo::{FramePose, VisualOdometry};
 use crate::daemon::estimator::{Estimate, Output, PositionSource};
+use crate::geo::LatLonDeg;
 use crate::planner::EnuM;
 use std::collections::VecDeque;
 use std::sync::mpsc;
@@ -115,8 +117,14 @@ enum Cmd {
         at_time_s: f64,
     },
     End,
-    /// A new flight: forget the keyframes of the last one.
-    NewMap,
+    /// Keep the keyframes in `dir` (see [`super::store`]): load them if `reuse` and the home
+    /// matches, else archive the old file and start empty.
+    OpenMap {
+        dir: std::path::PathBuf,
+        home_deg: [f64; 2],
+        reuse: bool,
+        wall_s: f64,
+    },
 }
 
 /// Feeds poses to a [`VisionSource`]'s thread; cheap to clone.
@@ -133,11 +141,6 @@ impl PoseFeed {
     /// Sends one pose (dropped silently if the vision thread has stopped).
     pub fn send(&self, s: PoseSample) {
         let _ = self.0.send(Cmd::Pose(s));
-    }
-
-    /// A new flight starts: the thread drops the keyframes of the previous one.
-    pub fn new_map(&self) {
-        let _ = self.0.send(Cmd::NewMap);
     }
 }
 
@@ -173,6 +176,10 @@ struct Worker {
     /// During an outage: estimate = offset + odometry.
     outage: Option<OutageState>,
     stats: VisionStats,
+    /// Where the keyframes are persisted (after the daemon said where).
+    store: Option<VisionMapStore>,
+    /// Notes for the flight record.
+    notes: mpsc::Sender<Report>,
 }
 
 struct OutageState {
@@ -205,11 +212,54 @@ impl Worker {
                 });
             }
             Cmd::End => self.outage = None,
-            Cmd::NewMap => {
-                self.map = KeyframeMap::new(self.cfg.map.clone());
-                self.stats.keyframes = 0;
-            }
+            Cmd::OpenMap {
+                dir,
+                home_deg,
+                reuse,
+                wall_s,
+            } => self.open_map(&dir, home_deg, reuse, wall_s),
         }
+    }
+
+    fn open_map(&mut self, dir: &std::path::Path, home_deg: [f64; 2], reuse: bool, wall_s: f64) {
+        let same_store = self
+            .store
+            .as_ref()
+            .is_some_and(|st| st.path().parent() == Some(dir));
+        let result = match (same_store, self.store.as_mut()) {
+            // The daemon's geometric map decided (same home within its tolerance).
+            (true, Some(_)) if reuse => return,
+            (true, Some(st)) => st
+                .new_flight(home_deg[0], home_deg[1], wall_s)
+                .inspect(|_| {
+                    self.map = KeyframeMap::new(self.cfg.map.clone());
+                }),
+            _ => VisionMapStore::open(dir, home_deg[0], home_deg[1], reuse, wall_s).map(
+                |(st, kfs, r)| {
+                    self.map = KeyframeMap::new(self.cfg.map.clone());
+                    for k in kfs {
+                        self.map.insert(k);
+                    }
+                    self.store = Some(st);
+                    r
+                },
+            ),
+        };
+        self.stats.keyframes = self.map.len();
+        let note = match result {
+            Ok(r) => serde_json::json!({
+                "vision_map": self.store.as_ref().map(|s| s.path().display().to_string()),
+                "loaded": r.loaded, "in_memory": self.map.len(), "culled": self.map.culled,
+                "skipped_bytes": r.skipped_bytes,
+                "archived": r.archived.map(|p| p.display().to_string()),
+            }),
+            Err(e) => {
+                // The map still works in memory; only a restart would lose it.
+                self.store = None;
+                serde_json::json!({"vision_map": null, "error": e.to_string()})
+            }
+        };
+        let _ = self.notes.send(Report::Note(note));
     }
 
     fn frame(
@@ -246,9 +296,19 @@ impl Worker {
         }
         let Some(o) = self.outage.as_mut() else {
             if let Some(g) = p.gps_m {
-                self.map
+                let id = self
+                    .map
                     .offer(&mut self.map_orb, &f.image, &pose, [g.x, g.y])?;
                 self.stats.keyframes = self.map.len();
+                if let (Some(id), Some(st)) = (id, self.store.as_mut())
+                    && let Some(kf) = self.map.get(id)
+                    && let Err(e) = st.append(kf)
+                {
+                    // Kept in memory; the file stops here rather than going on with a hole.
+                    let note = serde_json::json!({"vision_map": st.path().display().to_string(), "error": format!("keyframe {id} not stored, persistence stopped: {e}")});
+                    self.store = None;
+                    let _ = self.notes.send(Report::Note(note));
+                }
             }
             return Ok(());
         };
@@ -334,6 +394,8 @@ pub enum CameraState {
 enum Report {
     Stats(VisionStats),
     Camera(CameraState),
+    /// Something for the flight record (the map store opened, failed, ...).
+    Note(serde_json::Value),
 }
 
 /// How long the thread waits between attempts to open a live camera.
@@ -353,6 +415,8 @@ pub struct VisionSource {
     pub camera: CameraState,
     /// Daemon time when `last_stats.frames` last grew.
     frames_seen_s: Option<f64>,
+    /// Notes from the thread not yet taken by [`PositionSource::notes`].
+    notes: Vec<serde_json::Value>,
     thread: Option<JoinHandle<Result<(), VisionError>>>,
 }
 
@@ -392,7 +456,10 @@ impl VisionSource {
     ) -> Result<(Self, PoseFeed), VisionError> {
         cfg.validate()?;
         let cam = CameraModel::new(&cfg.camera)?;
+        let (rep_tx, rep_rx) = mpsc::channel::<Report>();
         let mut worker = Worker {
+            store: None,
+            notes: rep_tx.clone(),
             poses: PoseBuffer::default(),
             vo: VisualOdometry::new(cfg.vo.clone(), cam.clone(), [0.0, 0.0]),
             vo_history: VecDeque::new(),
@@ -405,7 +472,6 @@ impl VisionSource {
         };
         let (cmd_tx, cmd_rx) = mpsc::channel::<Cmd>();
         let (out_tx, out_rx) = mpsc::channel::<Output>();
-        let (rep_tx, rep_rx) = mpsc::channel::<Report>();
         let thread = std::thread::Builder::new()
             .name("vision".into())
             .spawn(move || -> Result<(), VisionError> {
@@ -505,6 +571,7 @@ impl VisionSource {
                     error: String::new(),
                 },
                 frames_seen_s: None,
+                notes: Vec::new(),
                 thread: Some(thread),
             },
             PoseFeed(cmd_tx),
@@ -537,6 +604,7 @@ impl VisionSource {
                     self.last_stats = s;
                 }
                 Report::Camera(c) => self.camera = c,
+                Report::Note(n) => self.notes.push(n),
             }
         }
     }
@@ -597,8 +665,17 @@ impl PositionSource for VisionSource {
         (self.last_stats.keyframes == 0).then(|| "no vision keyframes yet".to_string())
     }
 
-    fn new_map(&mut self) {
-        let _ = self.cmd.send(Cmd::NewMap);
+    fn open_map(&mut self, dir: &std::path::Path, home: LatLonDeg, reuse: bool, wall_s: f64) {
+        let _ = self.cmd.send(Cmd::OpenMap {
+            dir: dir.to_path_buf(),
+            home_deg: [home.lat_deg, home.lon_deg],
+            reuse,
+            wall_s,
+        });
+    }
+
+    fn notes(&mut self) -> Vec<serde_json::Value> {
+        std::mem::take(&mut self.notes)
     }
 
     fn stats(&self) -> Option<serde_json::Value> {

@@ -259,3 +259,19 @@ def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
     out = subprocess.run([tool, "verify", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "homeward.service" not in out.stderr, out.stderr
+
+
+def test_the_vision_map_survives_a_daemon_restart() -> None:
+    """SIGKILL mid-mission: the restarted daemon reloads the descriptor keyframes it had
+    stored (each was fsynced as it was taken) and homes on them."""
+    scn = short_scenario(30.0, takeoff_alt_m=30)
+    r = fly(Flight("px4", scn, duration_s=90.0, vision=True, restart_daemon_at_s=22.0,
+                   stop_when=arrived, linger_s=2.0))
+    killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
+    before = [e for e in r.events[:killed] if e["event"] == "position_source_note"]
+    after = [e["note"] for e in r.events[killed:] if e["event"] == "position_source_note"]
+    assert before and before[0]["note"]["loaded"] == 0, before
+    reloaded = next((n for n in after if n.get("loaded")), None)
+    assert reloaded and reloaded["loaded"] >= 1 and not reloaded.get("archived"), after
+    done = r.first(event="arrived")
+    assert done and done["source"]["fixes"] >= 1, (done, r.first(event="homing_failed"))
