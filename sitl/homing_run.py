@@ -79,7 +79,7 @@ def demo_scenario(cut_s: float = 40.0) -> dict:
     """The main job's flight: out along a street, a turn, GPS jammed away from home."""
     return {
         "description": "homeward demo: mission with turns, GPS fix lost far from home",
-        "takeoff_alt_m": 20,
+        "takeoff_alt_m": 30,
         "cruise_speed_m_s": 8,
         "wind": {"e_m_s": 2.0, "n_m_s": -1.0, "gust_std_m_s": 0.3, "gust_tau_s": 3},
         "auto": {"arm_at_s": 1, "takeoff": True, "mission": True},
@@ -127,6 +127,8 @@ class Flight:
     fake's true pose and streams it to the daemon (`estimator.source = "vision"`), instead of
     the simulation-only odometry made from the truth."""
     camera_rate_hz: float = 15.0
+    kill_camera_at_s: Optional[float] = None
+    """Kill the camera renderer at this time (a camera failure in flight)."""
     camera_seed: int = 1
 
 
@@ -141,6 +143,7 @@ class Result:
     daemon_cpu_s: float
     daemon_wall_s: float
     daemon_max_rss_kib: int
+    daemon_max_private_kib: int
     daemon_exit_codes: list[int]
     workdir: Path
 
@@ -207,6 +210,7 @@ class Result:
             "fixes": next((e.get("fixes") for e in self.events if e["event"] == "arrived"), None),
             "cpu_pct": cpu,
             "rss_mib": self.daemon_max_rss_kib / 1024.0,
+            "private_mib": self.daemon_max_private_kib / 1024.0,
         }
 
 
@@ -224,6 +228,7 @@ class _Daemon:
         self.started = time.monotonic()
         self.cpu_s = 0.0
         self.max_rss_kib = 0
+        self.max_private_kib = 0
         self._tick = os.sysconf("SC_CLK_TCK")
 
         def read() -> None:
@@ -250,6 +255,11 @@ class _Daemon:
             for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
                     self.max_rss_kib = max(self.max_rss_kib, int(line.split()[1]))
+            # RSS counts the clean, shared code pages of every library OpenCV pulls in;
+            # the daemon's own memory is its private dirty pages.
+            for line in Path(f"/proc/{self.proc.pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Private_Dirty:"):
+                    self.max_private_kib = max(self.max_private_kib, int(line.split()[1]))
         except (OSError, IndexError, ValueError):
             pass
 
@@ -349,6 +359,11 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                 with lock:
                     events.append({"event": "test_daemon_killed"})
                 daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
+            if (renderer is not None and flight.kill_camera_at_s is not None and renderer.poll() is None
+                    and time.monotonic() - spawn >= flight.kill_camera_at_s):
+                renderer.kill()
+                with lock:
+                    events.append({"event": "test_camera_killed"})
             if stop_at and time.monotonic() >= stop_at[0]:
                 break
     finally:
@@ -383,6 +398,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         daemon_cpu_s=sum(d.cpu_s for d in daemons),
         daemon_wall_s=sum(time.monotonic() - d.started for d in daemons[:1]),
         daemon_max_rss_kib=max((d.max_rss_kib for d in daemons), default=0),
+        daemon_max_private_kib=max((d.max_private_kib for d in daemons), default=0),
         daemon_exit_codes=codes,
         workdir=workdir,
     )
@@ -405,6 +421,9 @@ def main() -> int:
     ap.add_argument("--flavour", choices=["px4", "ardupilot"], default="px4")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     ap.add_argument("--keep", type=Path, help="keep the run's files (config, truth, state) here")
+    ap.add_argument("--estimator", choices=["vision", "sitl-odometry"], default="vision",
+                    help="vision: the real pipeline on the SITL camera renderer (default); "
+                         "sitl-odometry: the simulation-only odometry made from the truth")
     args = ap.parse_args()
     if not default_binary().exists():
         print(f"homeward binary not found ({default_binary()}); build it first", file=sys.stderr)
@@ -413,19 +432,21 @@ def main() -> int:
     print(f"SITL demo ({args.flavour}): mission of {len(scenario['mission'])} waypoints, GPS fix lost at "
           f"t = {scenario['events'][0]['t_s']:.0f} s; the daemon maps, takes over and brings the vehicle home "
           "(real time, about 2 minutes)...", file=sys.stderr, flush=True)
-    r = fly(Flight(args.flavour, scenario, duration_s=170.0, stop_when=landed, linger_s=1.0), args.keep)
+    r = fly(Flight(args.flavour, scenario, duration_s=200.0, stop_when=landed, linger_s=1.0,
+                   vision=args.estimator == "vision"), args.keep)
     s = r.summary()
     if args.json:
         print(json.dumps(s))
     else:
         def f(v: Any, fmt: str = ".2f") -> str:
             return "n/a" if v is None else format(v, fmt)
-        print(f"autopilot flavour           {s['flavour']}")
+        print(f"autopilot flavour           {s['flavour']}, position source {args.estimator}")
         print(f"takeover after debounce     {f(s['takeover_s'])} s (target <= 1.0)")
         print(f"flown home (truth)          {f(s['flown_m'], '.1f')} m over {s['legs']} legs, {f(s['homing_s'], '.1f')} s")
         print(f"straight line home          {f(s['direct_m'], '.1f')} m  (flown / direct = {f(s['flown_over_direct'], '.3f')})")
         print(f"error at home (touchdown)   {f(s['home_error_m'])} m (target <= 3)")
-        print(f"daemon CPU / RSS            {f(s['cpu_pct'], '.1f')} % of a core / {f(s['rss_mib'], '.1f')} MiB")
+        print(f"daemon CPU / memory         {f(s['cpu_pct'], '.1f')} % of a core / {f(s['private_mib'], '.1f')} MiB private "
+              f"({f(s['rss_mib'], '.1f')} MiB RSS with shared library pages)")
     ok = s["home_error_m"] is not None and s["home_error_m"] <= 3.0
     return 0 if ok else 1
 

@@ -193,13 +193,14 @@ def test_no_takeover_on_the_ground_or_with_the_shipped_estimator() -> None:
     assert "OFFBOARD" not in modes_after(r, 0.0)
 
 
-def test_homing_on_vision_alone() -> None:
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_homing_on_vision_alone(flavour: str) -> None:
     """The real pipeline end to end: the SITL renderer draws the ground under the fake's true
     pose and streams it; the daemon maps it with keyframes while GPS is good, then flies home
     on visual odometry and relocalization fixes (no simulation-only source). Measured on the
     fake's truth at the hand-back to LAND."""
     scn = short_scenario(30.0, takeoff_alt_m=30)
-    r = fly(Flight("px4", scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0))
+    r = fly(Flight(flavour, scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0))
     assert r.first(event="position_source", ready=True), r.all(event="position_source")
     assert r.first(event="homing_started")
     done = r.first(event="arrived")
@@ -212,8 +213,10 @@ def test_homing_on_vision_alone() -> None:
     assert land is not None
     error_m = math.hypot(land["x_e_m"], land["y_n_m"])
     assert error_m <= 3.0, (error_m, land)
+    # No wandering: from the L's far leg the way home along the map is about 1.4 x the
+    # straight line (ArduPilot is farther along it at the cut than PX4), plus the turns.
     flown = r.flown_m()
-    assert flown and flown[0] <= 1.5 * flown[1], flown
+    assert flown and flown[0] <= 1.8 * flown[1], flown
 
 
 def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
@@ -275,3 +278,16 @@ def test_the_vision_map_survives_a_daemon_restart() -> None:
     assert reloaded and reloaded["loaded"] >= 1 and not reloaded.get("archived"), after
     done = r.first(event="arrived")
     assert done and done["source"]["fixes"] >= 1, (done, r.first(event="homing_failed"))
+
+
+def test_a_camera_failure_while_homing_lands_instead_of_flying_blind() -> None:
+    """The camera dies during the homing: no estimate for 2 s ends the homing with LAND (the
+    daemon must not fly on its last estimate), and it says why."""
+    scn = short_scenario(30.0, takeoff_alt_m=30)
+    r = fly(Flight("px4", scn, duration_s=60.0, vision=True, kill_camera_at_s=33.0,
+                   stop_when=arrived, linger_s=2.0))
+    assert r.first(event="homing_started")
+    failed = r.first(event="homing_failed")
+    assert failed and "position source silent" in failed["reason"], failed
+    assert not r.first(event="arrived")
+    assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, 30.0)), modes_after(r, 30.0)
