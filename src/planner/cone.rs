@@ -20,7 +20,7 @@
 //! through the start point does not guarantee that a drifted ray crosses it anywhere but at
 //! the start, so such pieces are split there.
 
-use super::geom::{EnuM, UnitDir, orient, project_on_segment};
+use super::geom::{EnuM, UnitDir, orient, project_on_segment, wrap_pi};
 use super::path::{MappedPath, PathPos};
 
 /// Where a point lies against the closed cone.
@@ -255,17 +255,6 @@ pub(crate) struct ConeFilter<'a> {
 }
 
 const FILTER_GUARD_RAD: f64 = 1e-7;
-
-fn wrap_pi(a: f64) -> f64 {
-    use std::f64::consts::{PI, TAU};
-    if a > PI {
-        a - TAU
-    } else if a <= -PI {
-        a + TAU
-    } else {
-        a
-    }
-}
 
 impl<'a> ConeFilter<'a> {
     /// The filter of the cone rotated by `beta_rad` with half-angle `half_rad`.

@@ -20,22 +20,12 @@
 //! the planner asks first.
 
 use super::flight::near_start;
-use super::geom::{EnuM, UnitDir, orient, project_on_segment};
+use super::geom::{EnuM, UnitDir, orient, project_on_segment, wrap_pi};
 use super::path::{MappedPath, PathPos};
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::TAU;
 
 /// Narrowing of each crossing interval, radians.
 const CROSSING_GUARD_RAD: f64 = 1e-9;
-
-fn wrap_pi(a: f64) -> f64 {
-    if a > PI {
-        a - TAU
-    } else if a <= -PI {
-        a + TAU
-    } else {
-        a
-    }
-}
 
 /// Does every heading within `half_rad` of `axis`, flown from `from`, relocalize with a
 /// footprint of radius `reloc_radius_m` (see the module docs)? `half_rad` < pi/2.

@@ -164,9 +164,53 @@ pub fn project_on_segment(p: EnuM, a: EnuM, b: EnuM) -> (EnuM, f64) {
     }
 }
 
+/// Wraps an angle to (-pi, pi]. Exact (no rounding) for inputs within (-pi, pi], and one
+/// addition or subtraction of 2 pi for inputs within (-3 pi, 3 pi] (differences of two
+/// wrapped angles), so planner results do not depend on how an angle was reduced.
+pub fn wrap_pi(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if a > PI && a <= 3.0 * PI {
+        a - TAU
+    } else if a <= -PI && a > -3.0 * PI {
+        a + TAU
+    } else if a > -PI && a <= PI {
+        a
+    } else {
+        let w = a.rem_euclid(TAU);
+        if w > PI { w - TAU } else { w }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrap_pi_lands_in_the_half_open_interval() {
+        use std::f64::consts::PI;
+        for a in [
+            0.0,
+            PI,
+            -PI,
+            3.0 * PI,
+            -3.0 * PI,
+            7.5,
+            -7.5,
+            100.0,
+            -100.0,
+            1e-300,
+        ] {
+            let w = wrap_pi(a);
+            assert!(w > -PI && w <= PI, "{a} -> {w}");
+            assert!(
+                ((a - w) / std::f64::consts::TAU).fract().abs() < 1e-9
+                    || ((a - w) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9,
+                "{a} -> {w}"
+            );
+        }
+        assert_eq!(wrap_pi(-PI), PI);
+        assert_eq!(wrap_pi(0.25), 0.25);
+    }
 
     #[test]
     fn orient_is_exact_on_nearly_collinear_points() {

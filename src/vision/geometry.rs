@@ -118,15 +118,7 @@ impl GroundProjector {
     }
 }
 
-/// Wraps an angle to (-pi, pi].
-pub fn wrap_pi(a: f64) -> f64 {
-    let w = a.rem_euclid(std::f64::consts::TAU);
-    if w > std::f64::consts::PI {
-        w - std::f64::consts::TAU
-    } else {
-        w
-    }
-}
+pub use crate::planner::geom::wrap_pi;
 
 #[cfg(test)]
 mod tests {
