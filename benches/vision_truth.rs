@@ -54,6 +54,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         cfg.reloc.ratio = r;
     }
+    // The bench georeferences its keyframes with the renderer's truth: no map error to add
+    // to a fix's covariance (in flight, map_sigma_m stands for the autopilot's GPS error).
+    cfg.reloc.map_sigma_m = 0.0;
     cfg.validate()?;
     let cam = CameraModel::new(&cfg.camera)?;
     let scenarios = manifest["scenarios"]
@@ -204,6 +207,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             ok as f64 / e as f64
         }
     };
+    // Covariance check: a correct fix's error against its one-sigma (per axis, isotropic:
+    // a 2-D Gaussian puts 86.5 % within 2 sigma, 98.9 % within 3).
+    let within = |k: f64| {
+        let fixes: Vec<&QueryRecord> = main_q
+            .iter()
+            .chain(grass_q.iter())
+            .filter(|r| r.err_m.is_some_and(|e| e <= FALSE_FIX_M))
+            .collect();
+        let n = fixes
+            .iter()
+            .filter(|r| match (r.err_m, r.sigma_m) {
+                (Some(e), Some(s)) => e <= k * s,
+                _ => false,
+            })
+            .count();
+        n as f64 / fixes.len().max(1) as f64
+    };
     let errs: Vec<f64> = main_q
         .iter()
         .chain(grass_q.iter())
@@ -232,6 +252,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "reloc_err_m_p95": percentile(&errs, 95.0),
         "reloc_fixes": errs.len(),
         "false_fixes": false_fixes,
+        "reloc_within_2sigma": within(2.0),
+        "reloc_within_3sigma": within(3.0),
         "false_fix_queries": false_q.len(),
         "gate_rejections": all.iter().filter(|r| r.gate_rejected).count(),
         "fps": vo_frames as f64 / vo_s.max(1e-9),

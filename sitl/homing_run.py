@@ -193,6 +193,25 @@ class Result:
         d = sum(math.hypot(b["x_e_m"] - a["x_e_m"], b["y_n_m"] - a["y_n_m"]) for a, b in zip(seg, seg[1:]))
         return d, math.hypot(seg[0]["x_e_m"], seg[0]["y_n_m"])
 
+    def truth_at(self, t_s: float) -> Optional[tuple[float, float]]:
+        """True (east, north) at fake time `t_s`, linear between truth records."""
+        for a, b in zip(self.truth, self.truth[1:]):
+            if a["t_s"] <= t_s <= b["t_s"]:
+                w = (t_s - a["t_s"]) / max(b["t_s"] - a["t_s"], 1e-9)
+                return (a["x_e_m"] + w * (b["x_e_m"] - a["x_e_m"]), a["y_n_m"] + w * (b["y_n_m"] - a["y_n_m"]))
+        return None
+
+    def fix_errors(self) -> list[tuple[float, float]]:
+        """(error against the truth at the fix's frame time, the fix's sigma), metres, for every
+        relocalization fix that says its autopilot time (the fake's clock is the autopilot's)."""
+        out = []
+        for e in self.all(event="fix"):
+            t = e.get("autopilot_t_s")
+            p = self.truth_at(t) if t is not None else None
+            if p is not None:
+                out.append((math.hypot(e["position"][0] - p[0], e["position"][1] - p[1]), e["sigma_m"]))
+        return out
+
     def summary(self) -> dict:
         flown = self.flown_m()
         land = self.landed_record()
@@ -208,10 +227,20 @@ class Result:
             "home_error_m": self.home_error_m(),
             "legs": len(self.all(event="leg")),
             "fixes": next((e.get("fixes") for e in self.events if e["event"] == "arrived"), None),
+            "fix_error_m_median": _median([e for e, _ in self.fix_errors()]),
+            "fix_error_m_max": max((e for e, _ in self.fix_errors()), default=None),
             "cpu_pct": cpu,
             "rss_mib": self.daemon_max_rss_kib / 1024.0,
             "private_mib": self.daemon_max_private_kib / 1024.0,
         }
+
+
+def _median(xs: list[float]) -> Optional[float]:
+    xs = sorted(xs)
+    if not xs:
+        return None
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
 class _Daemon:

@@ -29,6 +29,9 @@ pub struct Estimate {
     pub sigma_m: f64,
     /// Distance flown since the last fix (or the outage start), metres.
     pub since_fix_m: f64,
+    /// The autopilot time the estimate is for (the camera frame's, on `time_boot_ms`),
+    /// seconds; `None` when the source does not know it.
+    pub autopilot_t_s: Option<f64>,
 }
 
 /// What a source produced.
@@ -258,6 +261,7 @@ impl PositionSource for SitlOdometry {
             vel_m_s: EnuM::new(0.0, 0.0),
             sigma_m: self.cfg.fix_noise_m,
             since_fix_m: 0.0,
+            autopilot_t_s: None,
         };
         self.state = Some((est, reference));
         self.near = true; // it starts on the mapped path (the GPS-loss point)

@@ -665,7 +665,7 @@ impl Daemon {
                         Some(ex) => ex.on_fix(e.position),
                         None => Vec::new(),
                     };
-                    self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "sigma_m": e.sigma_m, "replanned": !p.is_empty()}));
+                    self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "sigma_m": e.sigma_m, "autopilot_t_s": e.autopilot_t_s, "replanned": !p.is_empty()}));
                     self.on_progress(p).await;
                 }
             }
@@ -821,6 +821,7 @@ impl Daemon {
             position: at,
             vel_m_s: EnuM::new(0.0, 0.0),
             sigma_m: 0.5,
+            autopilot_t_s: None,
             since_fix_m: 0.0,
         });
         let name = src.name();

@@ -187,6 +187,12 @@ pub struct RelocConfig {
     pub max_rotation_deg: f64,
     /// Keyframes compared per query at most (nearest to the estimate first).
     pub max_candidates: usize,
+    /// One-sigma error (per axis) of the keyframes' georeferencing, metres: the error of the
+    /// GPS-corrected position the autopilot reported while mapping. Added to the fit's own
+    /// variance in a fix's covariance. Measured in SITL: the fake's estimate is 0.43 m
+    /// (median) from its truth while mapping, fixes 0.32-0.57 m median from the truth where
+    /// the fit alone claimed 0.12 m. Default 0.5 m: a little above SITL, for a real receiver.
+    pub map_sigma_m: f64,
     /// RANSAC iterations.
     pub ransac_iters: usize,
 }
@@ -204,6 +210,7 @@ impl Default for RelocConfig {
             max_rotation_deg: 5.0,
             max_candidates: 8,
             ransac_iters: 300,
+            map_sigma_m: 0.5,
         }
     }
 }
@@ -320,6 +327,9 @@ impl VisionConfig {
                 "reloc.inlier_m = {} / reloc.max_rotation_deg = {}: positive",
                 r.inlier_m, r.max_rotation_deg
             ));
+        }
+        if !(r.map_sigma_m.is_finite() && (0.0..=100.0).contains(&r.map_sigma_m)) {
+            errors.push(format!("reloc.map_sigma_m = {}: 0..=100", r.map_sigma_m));
         }
         if r.max_candidates == 0 || r.ransac_iters < 10 {
             errors.push(format!(

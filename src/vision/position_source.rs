@@ -326,6 +326,7 @@ impl Worker {
             vel_m_s: EnuM::new(step.vel_m_s[0], step.vel_m_s[1]),
             sigma_m: o.sigma0_m + self.cfg.vo.sigma_per_m * o.since_fix_m,
             since_fix_m: o.since_fix_m,
+            autopilot_t_s: Some(f.t_us as f64 * 1e-6),
         };
         if self.stats.frames % QUERY_EVERY == 0 {
             self.stats.queries += 1;

@@ -199,7 +199,8 @@ impl Relocalizer {
                 inliers: n,
             }));
         }
-        let var = 4.0 * fit.rms_m.powi(2) / (2.0 * n as f64) + 0.01;
+        // The fit's own noise (rms over the inliers) plus the map's georeferencing error.
+        let var = 4.0 * fit.rms_m.powi(2) / (2.0 * n as f64) + 0.01 + self.cfg.map_sigma_m.powi(2);
         Ok(Outcome::Fix(RelocFix {
             position_m: fit.position_m,
             cov_m2: [[var, 0.0], [0.0, var]],

@@ -207,8 +207,14 @@ def test_homing_on_vision_alone(flavour: str) -> None:
     assert done, r.first(event="homing_failed")
     src = done["source"]
     assert src["keyframes"] >= 2 and src["fixes"] >= 3, src
-    fixes = r.all(event="fix")
-    assert fixes and all(f["sigma_m"] < 2.0 for f in fixes), fixes[:3]
+    # Each fix against the truth at its frame's time: accurate, and its covariance honest: a
+    # 2-D Gaussian puts 98.9 % within 3 sigma (at least 80 % of a dozen fixes must be), and
+    # its median error is 1.18 sigma (a sigma claiming 3x the error would be useless too).
+    errors = r.fix_errors()
+    assert len(errors) >= 3, r.all(event="fix")[:3]
+    assert sorted(e for e, _ in errors)[len(errors) // 2] <= 1.0, errors
+    assert sum(e <= 3.0 * s for e, s in errors) >= 0.8 * len(errors), errors
+    assert sorted(e / s for e, s in errors)[len(errors) // 2] >= 0.35, errors
     land = r.landed_record()
     assert land is not None
     error_m = math.hypot(land["x_e_m"], land["y_n_m"])
