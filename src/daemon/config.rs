@@ -216,8 +216,11 @@ pub struct VisionSection {
     /// `gst:PIPELINE` (GStreamer, ending in appsink), `file:PATH` or `dir:PATH` (replays).
     pub frames: String,
     /// `[vision.camera]`: intrinsics, distortion, mount (all of width_px, height_px, fx_px,
-    /// fy_px, cx_px, cy_px when given). Default: the SITL renderer's camera.
-    pub camera: CameraConfig,
+    /// fy_px, cx_px, cy_px when given). Absent: the SITL renderer's camera, which is
+    /// accepted only for `sitl:` and `dir:` frames; a real camera (`device:`, `gst:`,
+    /// `file:`) without its calibration gives no position source (mapping and monitoring
+    /// only, and the daemon says why).
+    pub camera: Option<CameraConfig>,
     /// `[vision.vo]`: visual odometry.
     pub vo: VoConfig,
     /// `[vision.map]`: the descriptor keyframe map.
@@ -232,11 +235,29 @@ impl Default for VisionSection {
     fn default() -> Self {
         Self {
             frames: "device:0".into(),
-            camera: CameraConfig::sitl_default(),
+            camera: None,
             vo: VoConfig::default(),
             map: MapConfig::default(),
             reloc: RelocConfig::default(),
         }
+    }
+}
+
+impl VisionSection {
+    /// Why these frames cannot be used as configured (a real camera without its
+    /// calibration), if so.
+    pub fn uncalibrated(&self) -> Option<String> {
+        let real = matches!(
+            FrameAddress::parse(&self.frames),
+            Ok(FrameAddress::Capture(_))
+        );
+        (real && self.camera.is_none()).then(|| {
+            format!(
+                "vision.frames = {:?} is a real camera but [vision.camera] is not set: calibrate \
+                 it and give its intrinsics (the odometry's scale comes from fx_px / fy_px)",
+                self.frames
+            )
+        })
     }
 }
 
@@ -251,7 +272,7 @@ impl Config {
             reloc.alpha = planner;
         }
         VisionConfig {
-            camera: v.camera.clone(),
+            camera: v.camera.clone().unwrap_or_else(CameraConfig::sitl_default),
             vo: v.vo.clone(),
             map: v.map.clone(),
             reloc,
@@ -499,6 +520,12 @@ mod tests {
         let cfg = parse(text).unwrap_or_else(|e| panic!("{e:?}"));
         assert_eq!(cfg, Config::default());
         assert_eq!(cfg.estimator.source, EstimatorSource::Vision);
+        // The shipped camera is a real one without a calibration: no source until given.
+        assert!(
+            cfg.vision
+                .uncalibrated()
+                .is_some_and(|w| w.contains("vision.camera"))
+        );
     }
 
     #[test]

@@ -136,6 +136,8 @@ struct Daemon {
     off_map: Option<String>,
     /// Poses for the vision thread (with the `vision` source).
     pose_feed: Option<PoseFeed>,
+    /// Why there is no position source although one is configured.
+    no_source: Option<String>,
     /// The position source's last answer to "why can you not carry an outage?".
     source_unavailable: Option<String>,
     /// When its counters were last put in the flight record.
@@ -145,6 +147,9 @@ struct Daemon {
 /// Below this height above home (metres) no pose goes to the vision thread: the footprint
 /// is too small to map or track, and the vehicle is taking off or landing.
 const MIN_VISION_HEIGHT_M: f64 = 2.0;
+
+/// ATTITUDE rate asked for at least when the vision pipeline runs, Hz.
+const VISION_ATTITUDE_HZ: f32 = 50.0;
 
 /// During homing, an estimate older than this (seconds) means the position source stopped:
 /// flying on would be flying blind.
@@ -185,15 +190,22 @@ impl Daemon {
     fn new(cfg: Config, link: Link) -> Result<Self> {
         let started = Instant::now();
         let mut pose_feed = None;
+        let no_source = match cfg.estimator.source {
+            EstimatorSource::Vision => cfg.vision.uncalibrated(),
+            EstimatorSource::SitlOdometry => None,
+        };
         let source: Option<Box<dyn PositionSource>> = match cfg.estimator.source {
+            EstimatorSource::Vision if no_source.is_some() => None,
             EstimatorSource::Vision => {
                 let address = FrameAddress::parse(&cfg.vision.frames)
                     .with_context(|| format!("vision.frames {:?}", cfg.vision.frames))?;
                 let reopen = address.reopens();
                 let epoch = started;
-                let opener: Opener = Box::new(move || address.open(epoch));
-                let (src, feed) = VisionSource::start_with(cfg.vision_config(), opener, reopen)
-                    .context("vision pipeline")?;
+                let vision = cfg.vision_config();
+                let size_px = (vision.camera.width_px, vision.camera.height_px);
+                let opener: Opener = Box::new(move || address.open(epoch, size_px));
+                let (src, feed) =
+                    VisionSource::start_with(vision, opener, reopen).context("vision pipeline")?;
                 pose_feed = Some(feed);
                 Some(Box::new(src))
             }
@@ -269,6 +281,7 @@ impl Daemon {
             fsm_queue: Vec::new(),
             off_map: None,
             pose_feed,
+            no_source,
             source_unavailable: None,
             last_source_stats_s: f64::NEG_INFINITY,
         })
@@ -308,7 +321,8 @@ impl Daemon {
             "estimator": source, "homing_enabled": self.cfg.homing.enabled,
         }));
         if source.is_none() && self.cfg.homing.enabled {
-            self.emit(json!({"event": "warning", "text": "no position source for GPS outages: mapping and monitoring only, control will not be taken"}));
+            let why = self.no_source.clone().unwrap_or_default();
+            self.emit(json!({"event": "warning", "text": "no position source for GPS outages: mapping and monitoring only, control will not be taken", "why": why}));
         }
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
         loop {
@@ -925,12 +939,14 @@ impl Daemon {
             self.streams_requested_s = Some(t);
             let telemetry = self.cfg.link.telemetry_hz as f32;
             for (id, hz, _) in STREAMS {
+                let mut hz = hz.unwrap_or(telemetry);
+                if id == 30 && self.pose_feed.is_some() {
+                    // Each camera frame's attitude is interpolated between ATTITUDE samples:
+                    // at 30 m height 0.01 rad is 0.3 m on the ground (docs/vision.md).
+                    hz = hz.max(VISION_ATTITUDE_HZ);
+                }
                 self.link
-                    .send(&mav::message_interval(
-                        self.target,
-                        id,
-                        hz.unwrap_or(telemetry),
-                    ))
+                    .send(&mav::message_interval(self.target, id, hz))
                     .await;
             }
             self.emit(json!({"event": "streams_requested", "messages": STREAMS.iter().map(|s| s.2).collect::<Vec<_>>()}));
@@ -1208,6 +1224,9 @@ impl Daemon {
         let (Some(feed), Some(a)) = (&self.pose_feed, self.vehicle.attitude) else {
             return;
         };
+        if a.time_s != t {
+            return; // this ATTITUDE was refused (not finite): no pose from a stale one
+        }
         let Some(height_m) = self.height_up_m().filter(|h| *h >= MIN_VISION_HEIGHT_M) else {
             return;
         };

@@ -305,7 +305,7 @@ impl KeyframeMap {
 
     /// Inserts a keyframe (culling the oldest beyond `max_keyframes`).
     pub fn insert(&mut self, kf: MapKeyframe) {
-        self.next_id = self.next_id.max(kf.id + 1);
+        self.next_id = self.next_id.max(kf.id.saturating_add(1));
         self.index
             .insert(GeomWithData::new(kf.ground_center_m, kf.id));
         self.keyframes.insert(kf.id, kf);

@@ -149,6 +149,12 @@ impl PoseFeed {
 pub struct VisionStats {
     /// Frames processed.
     pub frames: u64,
+    /// Frames refused (wrong size, a failed OpenCV call): not processed.
+    pub frame_errors: u64,
+    /// Frames the odometry tracked (not lost, not restarted).
+    pub tracked: u64,
+    /// Gaps in the frames during an outage that were coasted across.
+    pub gaps: u64,
     /// Frames without a pose at their time (skipped).
     pub no_pose: u64,
     /// Keyframes in the map.
@@ -176,6 +182,8 @@ struct Worker {
     /// During an outage: estimate = offset + odometry.
     outage: Option<OutageState>,
     stats: VisionStats,
+    /// Velocity of the last tracked frame (for coasting across a gap), m/s.
+    last_vel_m_s: [f64; 2],
     /// Where the keyframes are persisted (after the daemon said where).
     store: Option<VisionMapStore>,
     /// Notes for the flight record.
@@ -186,29 +194,43 @@ struct OutageState {
     offset: [f64; 2],
     since_fix_m: f64,
     sigma0_m: f64,
-    last_distance_m: f64,
     last_pos: [f64; 2],
+    /// Time of the last processed frame, autopilot microseconds.
+    last_t_us: Option<u64>,
 }
+
+/// The odometry sample paired with the last good GPS position must be this close to it in
+/// time (seconds), or the pairing counts as uncertain.
+const MAX_PAIRING_S: f64 = 0.3;
 
 impl Worker {
     fn command(&mut self, c: Cmd) {
         match c {
             Cmd::Pose(p) => self.poses.push(p),
             Cmd::Begin { at, at_time_s } => {
-                let vo_at = self
+                let nearest = self
                     .vo_history
                     .iter()
                     .min_by(|a, b| (a.0 - at_time_s).abs().total_cmp(&(b.0 - at_time_s).abs()))
-                    .map(|h| h.1)
-                    .unwrap_or(self.vo.position_m());
+                    .copied();
+                let (vo_at, apart_s) = nearest.map_or((self.vo.position_m(), f64::INFINITY), |h| {
+                    (h.1, (h.0 - at_time_s).abs())
+                });
                 let now = self.vo.position_m();
-                let moved = (now[0] - vo_at[0]).hypot(now[1] - vo_at[1]);
+                let mut since_fix_m = (now[0] - vo_at[0]).hypot(now[1] - vo_at[1]);
+                if apart_s > MAX_PAIRING_S {
+                    // No odometry near the last good GPS time (the camera stalled): the
+                    // pairing is off by up to the distance flown in between; count it as
+                    // flown without a fix, which widens the drift gate and the sigma.
+                    let speed = self.last_vel_m_s[0].hypot(self.last_vel_m_s[1]);
+                    since_fix_m += speed * apart_s.min(10.0) + 5.0;
+                }
                 self.outage = Some(OutageState {
                     offset: [at.x - vo_at[0], at.y - vo_at[1]],
-                    since_fix_m: moved,
+                    since_fix_m,
                     sigma0_m: 1.0,
-                    last_distance_m: f64::NAN,
                     last_pos: now,
+                    last_t_us: None,
                 });
             }
             Cmd::End => self.outage = None,
@@ -226,6 +248,10 @@ impl Worker {
             .store
             .as_ref()
             .is_some_and(|st| st.path().parent() == Some(dir));
+        if !reuse {
+            // Whatever the disk says: keyframes of another flight or home must not be used.
+            self.map = KeyframeMap::new(self.cfg.map.clone());
+        }
         let result = match (same_store, self.store.as_mut()) {
             // The daemon's geometric map decided (same home within its tolerance).
             (true, Some(_)) if reuse => return,
@@ -279,13 +305,17 @@ impl Worker {
             self.stats.no_pose += 1;
             return Ok(());
         };
-        self.stats.frames += 1;
         let pose = FramePose {
             t_us: f.t_us,
             attitude: p.attitude,
             height_m: p.height_m,
         };
         let step = self.vo.process(&f.image, &pose)?;
+        self.stats.frames += 1;
+        if !step.lost {
+            self.stats.tracked += 1;
+            self.last_vel_m_s = step.vel_m_s;
+        }
         self.vo_history.push_back((p.daemon_s, step.position_m));
         while self
             .vo_history
@@ -312,10 +342,22 @@ impl Worker {
             }
             return Ok(());
         };
+        let gap_s = o
+            .last_t_us
+            .map_or(0.0, |t| f.t_us.saturating_sub(t) as f64 * 1e-6);
+        o.last_t_us = Some(f.t_us);
+        if gap_s > super::vo::MAX_GAP_S {
+            // The odometry restarted without motion across the gap: coast on the last
+            // tracked velocity, and count the distance as flown without a fix (the gate and
+            // the sigma widen with it).
+            let v = self.last_vel_m_s;
+            o.offset = [o.offset[0] + v[0] * gap_s, o.offset[1] + v[1] * gap_s];
+            o.since_fix_m += v[0].hypot(v[1]) * gap_s;
+            self.stats.gaps += 1;
+        }
         let moved = (step.position_m[0] - o.last_pos[0]).hypot(step.position_m[1] - o.last_pos[1]);
         o.last_pos = step.position_m;
         o.since_fix_m += moved;
-        let _ = o.last_distance_m;
         let position = [
             o.offset[0] + step.position_m[0],
             o.offset[1] + step.position_m[1],
@@ -397,6 +439,8 @@ enum Report {
     Camera(CameraState),
     /// Something for the flight record (the map store opened, failed, ...).
     Note(serde_json::Value),
+    /// Frames are being refused for this reason (`None`: they are accepted again).
+    FrameError(Option<String>),
 }
 
 /// How long the thread waits between attempts to open a live camera.
@@ -418,6 +462,8 @@ pub struct VisionSource {
     frames_seen_s: Option<f64>,
     /// Notes from the thread not yet taken by [`PositionSource::notes`].
     notes: Vec<serde_json::Value>,
+    /// Why the latest frames were refused, if they were.
+    frame_error: Option<String>,
     thread: Option<JoinHandle<Result<(), VisionError>>>,
 }
 
@@ -460,6 +506,7 @@ impl VisionSource {
         let (rep_tx, rep_rx) = mpsc::channel::<Report>();
         let mut worker = Worker {
             store: None,
+            last_vel_m_s: [0.0; 2],
             notes: rep_tx.clone(),
             poses: PoseBuffer::default(),
             vo: VisualOdometry::new(cfg.vo.clone(), cam.clone(), [0.0, 0.0]),
@@ -482,6 +529,8 @@ impl VisionSource {
                     tracing::warn!(error = %e, "vision: cannot limit OpenCV to one thread");
                 }
                 let mut source: Option<Box<dyn FrameSource>> = None;
+                let mut last_error: Option<String> = None;
+                let mut next_open = std::time::Instant::now();
                 let camera = |st: CameraState| {
                     let _ = rep_tx.send(Report::Camera(st));
                 };
@@ -495,6 +544,20 @@ impl VisionSource {
                             Err(mpsc::TryRecvError::Empty) => break,
                             Err(mpsc::TryRecvError::Disconnected) => return Ok(()),
                         }
+                    }
+                    if source.is_none() {
+                        // At most one attempt per REOPEN_EVERY, whatever ended the last one;
+                        // commands (poses at 50 Hz) are served meanwhile.
+                        let wait = next_open.saturating_duration_since(std::time::Instant::now());
+                        if !wait.is_zero() {
+                            match cmd_rx.recv_timeout(wait) {
+                                Ok(c) => worker.command(c),
+                                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                                Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                            }
+                            continue;
+                        }
+                        next_open = std::time::Instant::now() + REOPEN_EVERY;
                     }
                     let src = match source.as_mut() {
                         Some(s) => s,
@@ -510,12 +573,6 @@ impl VisionSource {
                                 camera(CameraState::Opening {
                                     error: e.to_string(),
                                 });
-                                // Sleep, but keep serving commands.
-                                match cmd_rx.recv_timeout(REOPEN_EVERY) {
-                                    Ok(c) => worker.command(c),
-                                    Err(mpsc::RecvTimeoutError::Timeout) => {}
-                                    Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
-                                }
                                 continue;
                             }
                             Err(e) => {
@@ -552,8 +609,22 @@ impl VisionSource {
                     while let Ok(c) = cmd_rx.try_recv() {
                         worker.command(c);
                     }
-                    if let Err(e) = worker.frame(f, clock, &out_tx) {
-                        tracing::warn!(error = %e, "vision frame");
+                    match worker.frame(f, clock, &out_tx) {
+                        Ok(()) if last_error.is_some() => {
+                            last_error = None;
+                            let _ = rep_tx.send(Report::FrameError(None));
+                        }
+                        Ok(()) => {}
+                        Err(e) => {
+                            worker.stats.frame_errors += 1;
+                            let text = e.to_string();
+                            // Said once per kind of error, not for every frame.
+                            if last_error.as_deref() != Some(text.as_str()) {
+                                tracing::warn!(error = %text, "vision: frame refused");
+                                last_error = Some(text.clone());
+                                let _ = rep_tx.send(Report::FrameError(Some(text)));
+                            }
+                        }
                     }
                     let _ = rep_tx.send(Report::Stats(worker.stats));
                 }
@@ -573,6 +644,7 @@ impl VisionSource {
                 },
                 frames_seen_s: None,
                 notes: Vec::new(),
+                frame_error: None,
                 thread: Some(thread),
             },
             PoseFeed(cmd_tx),
@@ -599,13 +671,19 @@ impl VisionSource {
         while let Ok(r) = self.reports.try_recv() {
             match r {
                 Report::Stats(s) => {
-                    if s.frames > self.last_stats.frames {
+                    if s.tracked > self.last_stats.tracked {
                         self.frames_seen_s = Some(now_s);
                     }
                     self.last_stats = s;
                 }
                 Report::Camera(c) => self.camera = c,
                 Report::Note(n) => self.notes.push(n),
+                Report::FrameError(e) => {
+                    if let Some(text) = &e {
+                        self.notes.push(serde_json::json!({"frames_refused": text}));
+                    }
+                    self.frame_error = e;
+                }
             }
         }
     }
@@ -647,6 +725,9 @@ impl PositionSource for VisionSource {
             .frames_seen_s
             .is_some_and(|t| now_s - t <= FRAMES_STALE_S);
         if !fresh {
+            if let Some(e) = &self.frame_error {
+                return Some(format!("camera frames refused: {e}"));
+            }
             return Some(match &self.camera {
                 CameraState::Opening { error } if !error.is_empty() => {
                     format!("camera not available: {error}")
@@ -658,7 +739,7 @@ impl PositionSource for VisionSource {
                      clocks apart)"
                 ),
                 CameraState::Streaming { source } => {
-                    format!("no camera frame for {FRAMES_STALE_S} s from {source}")
+                    format!("no tracked camera frame for {FRAMES_STALE_S} s from {source}")
                 }
                 CameraState::Ended { why } => format!("camera ended: {why}"),
             });
@@ -682,7 +763,8 @@ impl PositionSource for VisionSource {
     fn stats(&self) -> Option<serde_json::Value> {
         let s = self.last_stats;
         Some(serde_json::json!({
-            "frames": s.frames, "no_pose": s.no_pose, "keyframes": s.keyframes,
+            "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
+            "frame_errors": s.frame_errors, "no_pose": s.no_pose, "keyframes": s.keyframes,
             "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
         }))
     }
@@ -704,6 +786,23 @@ mod tests {
             height_m: 50.0,
             gps_m: gps.map(|x| EnuM::new(x, 0.0)),
         }
+    }
+
+    #[test]
+    fn host_frame_times_map_onto_the_autopilot_clock_by_the_least_delayed_sample() {
+        let mut b = PoseBuffer::default();
+        assert_eq!(b.autopilot_us(1_000_000), None);
+        // Autopilot 1.000 s arrived at daemon 5.030 s (30 ms late), 1.050 s at 5.055 s (5 ms
+        // late): the offset is that of the second, -4.005 s.
+        let mut p = s(1000, 0.0, None);
+        p.daemon_s = 5.030;
+        b.push(p);
+        let mut q = s(1050, 0.0, None);
+        q.daemon_s = 5.055;
+        b.push(q);
+        assert_eq!(b.autopilot_us(5_100_000), Some(1_095_000));
+        // A host time before the autopilot booted has no autopilot time.
+        assert_eq!(b.autopilot_us(1_000), None);
     }
 
     #[test]

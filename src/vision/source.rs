@@ -98,18 +98,17 @@ impl FrameAddress {
     }
 
     /// Opens the source. `epoch` is the daemon's start: live devices stamp frames with the
-    /// host time since it ([`FrameClock::Host`]).
-    pub fn open(&self, epoch: Instant) -> Result<Box<dyn FrameSource>, VisionError> {
+    /// host time since it ([`FrameClock::Host`]). `size_px` (width, height) is asked of live
+    /// devices (a camera that delivers another size is then refused frame by frame).
+    pub fn open(
+        &self,
+        epoch: Instant,
+        size_px: (u32, u32),
+    ) -> Result<Box<dyn FrameSource>, VisionError> {
         Ok(match self {
             Self::Sitl(a) => Box::new(SitlStreamSource::connect(a, Duration::from_secs(2))?),
             Self::Dir(d) => Box::new(ImageDirSource::open(d)?),
-            Self::Capture(t) => {
-                let t0_us = match t {
-                    CaptureTarget::File(_) => 0,
-                    _ => epoch.elapsed().as_micros() as u64,
-                };
-                Box::new(VideoCaptureSource::open(t.clone(), t0_us)?)
-            }
+            Self::Capture(t) => Box::new(VideoCaptureSource::open(t.clone(), epoch, size_px)?),
         })
     }
 }
@@ -370,15 +369,13 @@ impl CaptureTarget {
 }
 
 /// OpenCV `VideoCapture`. Timestamps: for files, the position in the stream
-/// (`CAP_PROP_POS_MSEC`) plus `t0_us`; for devices and pipelines, microseconds of the host's
-/// monotonic clock since opening plus `t0_us` — matching them to the autopilot's
-/// `time_boot_ms` needs the host-to-autopilot clock offset (the daemon's job: pass it as
-/// `t0_us`).
+/// (`CAP_PROP_POS_MSEC`); for devices and pipelines, microseconds of the host's monotonic
+/// clock since `epoch` when the frame was read ([`FrameClock::Host`]; the consumer maps them
+/// onto the autopilot's clock). The delivery latency of the device is not subtracted.
 pub struct VideoCaptureSource {
     target: CaptureTarget,
     cap: videoio::VideoCapture,
-    opened: Instant,
-    t0_us: u64,
+    epoch: Instant,
     seq: u64,
 }
 
@@ -392,9 +389,13 @@ impl std::fmt::Debug for VideoCaptureSource {
 }
 
 impl VideoCaptureSource {
-    /// Opens the target; fails if OpenCV cannot.
-    pub fn open(target: CaptureTarget, t0_us: u64) -> Result<Self, VisionError> {
-        let cap = match &target {
+    /// Opens the target (asking devices for `size_px`); fails if OpenCV cannot.
+    pub fn open(
+        target: CaptureTarget,
+        epoch: Instant,
+        size_px: (u32, u32),
+    ) -> Result<Self, VisionError> {
+        let mut cap = match &target {
             CaptureTarget::Device(i) => videoio::VideoCapture::new(*i, videoio::CAP_V4L2)?,
             CaptureTarget::File(p) => videoio::VideoCapture::from_file(p, videoio::CAP_ANY)?,
             CaptureTarget::Gstreamer(p) => {
@@ -406,11 +407,15 @@ impl VideoCaptureSource {
                 reason: format!("VideoCapture could not open {target:?}"),
             });
         }
+        if let CaptureTarget::Device(_) = target {
+            // A request: a device that cannot is caught by the frame size check.
+            cap.set(videoio::CAP_PROP_FRAME_WIDTH, f64::from(size_px.0))?;
+            cap.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(size_px.1))?;
+        }
         Ok(Self {
             target,
             cap,
-            opened: Instant::now(),
-            t0_us,
+            epoch,
             seq: 0,
         })
     }
@@ -438,9 +443,9 @@ impl FrameSource for VideoCaptureSource {
         let t_us = match self.target {
             CaptureTarget::File(_) => {
                 let ms = self.cap.get(videoio::CAP_PROP_POS_MSEC)?;
-                self.t0_us + (ms.max(0.0) * 1000.0).round() as u64
+                (ms.max(0.0) * 1000.0).round() as u64
             }
-            _ => self.t0_us + self.opened.elapsed().as_micros() as u64,
+            _ => self.epoch.elapsed().as_micros() as u64,
         };
         let seq = self.seq;
         self.seq += 1;

@@ -411,6 +411,18 @@ fn decode_keyframe(payload: &[u8]) -> Result<MapKeyframe, String> {
     let camera_m = [f.f64("camera_m")?, f.f64("camera_m")?];
     let ground_center_m = [f.f64("ground_center_m")?, f.f64("ground_center_m")?];
     let footprint_m = f.f32("footprint_m")?;
+    // These go into the spatial index and the selection arithmetic: they must be numbers.
+    if !(camera_m
+        .iter()
+        .chain(&ground_center_m)
+        .all(|v| v.is_finite())
+        && footprint_m.is_finite()
+        && footprint_m > 0.0)
+    {
+        return Err(format!(
+            "keyframe {id}: camera_m {camera_m:?}, ground_center_m {ground_center_m:?} or footprint_m {footprint_m} is not a finite position / positive size"
+        ));
+    }
     let n = u32::from_le_bytes(f.take("the feature count")?) as usize;
     if n > MAX_FEATURES {
         return Err(format!(

@@ -297,3 +297,17 @@ def test_a_camera_failure_while_homing_lands_instead_of_flying_blind() -> None:
     assert failed and "position source silent" in failed["reason"], failed
     assert not r.first(event="arrived")
     assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, 30.0)), modes_after(r, 30.0)
+
+
+def test_a_camera_that_does_not_match_its_configuration_is_refused_by_name() -> None:
+    """The renderer sends 640 x 480 frames, the configuration says 800 x 600: every frame is
+    refused, the daemon says why (naming the keys), and never takes control."""
+    cam = {"width_px": 800, "height_px": 600, "fx_px": 400.0, "fy_px": 400.0, "cx_px": 399.5, "cy_px": 299.5}
+    r = fly(Flight("px4", short_scenario(18.0), duration_s=22.0, vision=True, config={"vision.camera": cam}))
+    whys = [e["why_not"] for e in r.all(event="position_source", ready=False)]
+    assert any("camera frames refused" in w and "width_px" in w for w in whys), whys
+    assert not r.first(event="position_source", ready=True)
+    notes = [e["note"] for e in r.all(event="position_source_note")]
+    assert any("frames_refused" in n for n in notes), notes
+    assert r.first(event="gps", health="lost")
+    assert not r.first(event="command", command="RequestControl")
