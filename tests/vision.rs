@@ -226,6 +226,11 @@ struct Replay {
     feed: Option<homeward::vision::position_source::PoseFeed>,
     at_outage: std::sync::mpsc::Sender<homeward::vision::eval::TruthRow>,
     go: std::sync::mpsc::Receiver<()>,
+    /// Frames of the outage leg (seq from its first frame) that the camera drops: their
+    /// poses still arrive, the images do not.
+    drop_outage: std::ops::Range<u64>,
+    /// First seq of the leg being replayed.
+    leg_first_seq: u64,
 }
 
 impl FrameSource for Replay {
@@ -244,8 +249,9 @@ impl FrameSource for Replay {
                 let (dir, gps) = self.frames.remove(0);
                 let truth = load_truth(&dir.join("truth.jsonl"))?;
                 self.inner = Some((ImageDirSource::open(&dir)?, truth, gps));
+                let first = truth_first(&self.inner.as_ref().unwrap().1);
+                self.leg_first_seq = first.seq;
                 if !gps {
-                    let first = truth_first(&self.inner.as_ref().unwrap().1);
                     self.at_outage.send(first).ok();
                     self.go.recv().ok();
                 }
@@ -265,6 +271,9 @@ impl FrameSource for Replay {
                             gps_m: gps.then(|| homeward::planner::EnuM::new(t.x_e_m, t.y_n_m)),
                         });
                     }
+                    if !*gps && self.drop_outage.contains(&(f.seq - self.leg_first_seq)) {
+                        continue;
+                    }
                     return Ok(Some(f));
                 }
             }
@@ -278,9 +287,18 @@ fn truth_first(
     *t.values().min_by_key(|r| r.seq).unwrap()
 }
 
-#[test]
-fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
-    use homeward::daemon::estimator::{Output, PositionSource};
+type TruthByT = std::collections::HashMap<u64, homeward::vision::eval::TruthRow>;
+
+/// Maps `map0` with GPS, then flies `cross0` without (begun 4 m off), the camera dropping
+/// the outage frames `drop`; returns the outputs, the counters and the truth by time.
+fn fly_outage(
+    drop: std::ops::Range<u64>,
+) -> (
+    Vec<homeward::daemon::estimator::Output>,
+    homeward::vision::position_source::VisionStats,
+    TruthByT,
+) {
+    use homeward::daemon::estimator::PositionSource;
     use homeward::vision::position_source::VisionSource;
     let (at_tx, at_rx) = std::sync::mpsc::channel();
     let (go_tx, go_rx) = std::sync::mpsc::channel();
@@ -314,6 +332,8 @@ fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
         feed: None,
         at_outage: at_tx,
         go: go_rx,
+        drop_outage: drop,
+        leg_first_seq: 0,
     };
     let (mut vs, feed) = VisionSource::start(
         VisionConfig::sitl_default(),
@@ -338,27 +358,45 @@ fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
     out.extend(vs.poll(0.0));
     let stats = vs.last_stats;
     vs.join().unwrap();
-    assert!(stats.keyframes >= 4, "{stats:?}");
     let truth = load_truth(&scenarios().join("cross0").join("truth.jsonl")).unwrap();
-    let by_t: std::collections::HashMap<u64, _> = truth.values().map(|r| (r.t_us, *r)).collect();
-    let err = |e: &homeward::daemon::estimator::Estimate| {
-        let t = by_t[&((e.time_s * 1e6).round() as u64)];
-        (e.position.x - t.x_e_m).hypot(e.position.y - t.y_n_m)
-    };
-    let fixes: Vec<_> = out
+    let by_t: TruthByT = truth.values().map(|r| (r.t_us, *r)).collect();
+    (out, stats, by_t)
+}
+
+fn split_outputs(
+    out: &[homeward::daemon::estimator::Output],
+) -> (
+    Vec<homeward::daemon::estimator::Estimate>,
+    Vec<homeward::daemon::estimator::Estimate>,
+) {
+    use homeward::daemon::estimator::Output;
+    let fixes = out
         .iter()
         .filter_map(|o| match o {
             Output::Fix(f) => Some(*f),
             _ => None,
         })
         .collect();
-    let ests: Vec<_> = out
+    let ests = out
         .iter()
         .filter_map(|o| match o {
             Output::Estimate(e) => Some(*e),
             _ => None,
         })
         .collect();
+    (ests, fixes)
+}
+
+#[test]
+fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
+    let (out, stats, by_t) = fly_outage(0..0);
+    assert!(stats.keyframes >= 4, "{stats:?}");
+    assert_eq!(stats.gaps, 0);
+    let err = |e: &homeward::daemon::estimator::Estimate| {
+        let t = by_t[&((e.time_s * 1e6).round() as u64)];
+        (e.position.x - t.x_e_m).hypot(e.position.y - t.y_n_m)
+    };
+    let (ests, fixes) = split_outputs(&out);
     assert!(ests.len() > 50, "{} estimates", ests.len());
     assert!(!fixes.is_empty(), "no fix: {stats:?}");
     for f in &fixes {
@@ -389,4 +427,41 @@ fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
         s.windows(2).all(|w| w[1] >= w[0]) && s.last() > s.first(),
         "{s:?}"
     );
+}
+
+#[test]
+fn a_camera_gap_in_the_outage_is_coasted_across_not_frozen() {
+    // The camera drops 1.2 s of frames early in the outage leg (before any fix), while the
+    // poses go on: the odometry restarts after the gap, and the estimate must coast across
+    // it on the last velocity (frozen, it would fall ~10 m behind) and count the distance.
+    // 15 frames/s: frames 8..26 are 0.53-1.73 s into the leg.
+    let (out, stats, by_t) = fly_outage(8..26);
+    assert!(stats.gaps >= 1, "{stats:?}");
+    let (ests, fixes) = split_outputs(&out);
+    let err = |e: &homeward::daemon::estimator::Estimate| {
+        let t = by_t[&((e.time_s * 1e6).round() as u64)];
+        (e.position.x - t.x_e_m).hypot(e.position.y - t.y_n_m)
+    };
+    let t_fix = fixes.first().map_or(f64::INFINITY, |f| f.time_s);
+    // The gap's edges: the last estimate before it and the first after.
+    let gap = ests
+        .windows(2)
+        .find(|w| w[1].time_s - w[0].time_s > 0.5)
+        .expect("a gap in the estimates");
+    assert!(
+        gap[1].time_s < t_fix,
+        "the gap must come before the first fix"
+    );
+    let (before, after) = (err(&gap[0]), err(&gap[1]));
+    assert!(
+        (after - before).abs() < 2.0,
+        "error {before:.2} m before the gap, {after:.2} m after"
+    );
+    let flown = gap[1].since_fix_m - gap[0].since_fix_m;
+    let dt = gap[1].time_s - gap[0].time_s;
+    assert!(
+        flown > 0.6 * 10.0 * dt.min(1.5),
+        "counted {flown:.1} m over {dt:.2} s"
+    );
+    assert!(gap[1].sigma_m > gap[0].sigma_m);
 }

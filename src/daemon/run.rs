@@ -743,24 +743,30 @@ impl Daemon {
         let Some(local) = self.vehicle.local else {
             return;
         };
-        let position = match (self.outage, self.estimate) {
+        let now_us = self.started.elapsed().as_micros() as u64;
+        // Stamped with the instant the estimate is for (its camera frame's, on the daemon's
+        // clock), not the send time: the autopilot's jitter correction learns the link's
+        // offset from the least-delayed messages, and the pipeline's latency then shows as
+        // the lag it is (VISO_DELAY_MS on ArduPilot).
+        let (position, usec) = match (self.outage, self.estimate) {
             (Some(_), Some(e)) => {
                 let (dn, de) = self.ned_offset.unwrap_or((0.0, 0.0));
-                NedM {
+                let at_us = (e.time_s.max(0.0) * 1e6) as u64;
+                let ned = NedM {
                     north_m: e.position.y + dn,
                     east_m: e.position.x + de,
                     down_m: local.position.down_m,
-                }
+                };
+                (ned, at_us.min(now_us))
             }
             (Some(_), None) => return,
-            (None, _) if flavour == Flavour::ArduPilot => local.position,
+            (None, _) if flavour == Flavour::ArduPilot => (local.position, now_us),
             (None, _) => return,
         };
         let att = self
             .vehicle
             .attitude
             .map_or([0.0; 3], |a| [a.roll_rad, a.pitch_rad, a.yaw_rad]);
-        let usec = self.started.elapsed().as_micros() as u64;
         self.link
             .send(&mav::vision_estimate(usec, position, att))
             .await;
