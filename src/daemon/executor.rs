@@ -17,6 +17,7 @@
 
 use super::estimator::nearest_on_map;
 use crate::planner::flight::first_crossing;
+use crate::planner::geom::project_on_segment;
 use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy, UnitDir};
 
 /// Tunables.
@@ -43,6 +44,17 @@ pub struct ExecutorConfig {
     /// Vertical speed limit, m/s.
     pub max_vz_m_s: f64,
 }
+
+/// A fix farther than this from the map point it is snapped to (metres) first flies to that
+/// point before a shortcut starts there.
+pub const JOIN_M: f64 = 3.0;
+
+/// A mapped segment within this of a shortcut's origin (metres) is one the leg started on.
+const START_SEGMENT_M: f64 = 0.5;
+
+/// A mapped segment whose ends are within this of the line of the origin's segment (metres)
+/// is part of the same straight edge (keyframes every few metres along a straight flight).
+const ON_LINE_M: f64 = 1.5;
 
 /// A setpoint: horizontal velocity (ENU) and vertical speed (up), m/s.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -71,6 +83,8 @@ pub enum ActiveLeg {
     Shortcut {
         /// Where it was planned (the line's origin), estimate frame.
         origin: EnuM,
+        /// The mapped segment the origin lies on.
+        origin_seg: usize,
         /// Direction in the estimate's frame.
         direction: UnitDir,
         /// Flown on this leg, metres.
@@ -170,18 +184,32 @@ impl Executor {
         out: &mut Vec<Progress>,
     ) -> Result<(), PlanError> {
         self.plans += 1;
-        if pos.pos.dist(self.map.goal()) <= self.cfg.arrive_m {
-            self.leg = ActiveLeg::Home;
-            out.push(Progress::Arrived);
-            return Ok(());
-        }
-        let step = self.cfg.strategy.step(&self.map, pos, self.cfg.drift)?;
-        let case = step.case.name();
-        match step.leg {
-            Leg::Arrived => {
+        let goal = self.map.goal();
+        let step = if pos.pos.dist(goal) <= self.cfg.arrive_m {
+            None
+        } else {
+            Some(self.cfg.strategy.step(&self.map, pos, self.cfg.drift)?)
+        };
+        let Some(step) = step.filter(|s| !matches!(s.leg, Leg::Arrived)) else {
+            // The map point is home; the vehicle may not be (a camera fix comes up to a
+            // footprint away from the path it recognised): the last metres straight.
+            if from.dist(goal) <= self.cfg.arrive_m {
                 self.leg = ActiveLeg::Home;
                 out.push(Progress::Arrived);
+            } else {
+                self.leg = ActiveLeg::Direct;
+                out.push(Progress::Leg {
+                    kind: "direct (home in sight)",
+                    case: "fix",
+                    direction: None,
+                    from,
+                });
             }
+            return Ok(());
+        };
+        let case = step.case.name();
+        match step.leg {
+            Leg::Arrived => unreachable!("filtered above"),
             Leg::Follow { waypoints, end } => {
                 self.leg = ActiveLeg::Follow {
                     waypoints,
@@ -193,6 +221,22 @@ impl Executor {
                     kind: "follow",
                     case,
                     direction: None,
+                    from,
+                });
+            }
+            Leg::Shortcut { direction } if from.dist(pos.pos) > JOIN_M => {
+                // The planner's cone starts at the map point, not where the fix found the
+                // vehicle (up to a footprint away): fly there first, then the shortcut.
+                self.leg = ActiveLeg::Follow {
+                    waypoints: vec![pos.pos],
+                    next: 0,
+                    end: *pos,
+                    then: Some(direction),
+                };
+                out.push(Progress::Leg {
+                    kind: "join",
+                    case,
+                    direction: Some(direction),
                     from,
                 });
             }
@@ -225,6 +269,7 @@ impl Executor {
         let max_m = self.map.reach_from(from) + 2.0 * self.cfg.leave_m + 20.0;
         self.leg = ActiveLeg::Shortcut {
             origin: from,
+            origin_seg: at.seg,
             direction,
             flown_m: 0.0,
             max_m,
@@ -243,14 +288,23 @@ impl Executor {
     pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
         let mut out = Vec::new();
         if let ActiveLeg::Shortcut {
-            flown_m, leave_m, ..
+            origin,
+            origin_seg,
+            flown_m,
+            leave_m,
+            ..
         } = self.leg
             && flown_m >= leave_m
         {
             let (seg, q, _) = nearest_on_map(&self.map, fix);
+            if self.left_behind(origin, origin_seg, seg) {
+                // The camera still sees the ground the leg left: the fix corrects the
+                // estimate, the leg goes on.
+                return out;
+            }
             match self.map.locate_on_edge(seg, q) {
                 Ok(pos) => {
-                    if let Err(e) = self.plan(&pos, q, &mut out) {
+                    if let Err(e) = self.plan(&pos, fix, &mut out) {
                         out.push(Progress::Fault(format!("planner: {e}")));
                     }
                 }
@@ -258,6 +312,34 @@ impl Executor {
             }
         }
         out
+    }
+
+    /// Whether mapped segment `seg` is ground a shortcut from `origin` (on segment
+    /// `origin_seg`) has left and cannot cross again: a segment through the origin, or one
+    /// lying on the straight line of the origin's segment (a straight leg leaves that line
+    /// once, at the origin). A camera sees mapped ground well before and after crossing it,
+    /// so fixes next to such segments come for a while after every start.
+    fn left_behind(&self, origin: EnuM, origin_seg: usize, seg: usize) -> bool {
+        let pts = self.map.points();
+        let Some(w) = pts.get(seg..seg + 2) else {
+            return false;
+        };
+        if project_on_segment(origin, w[0], w[1]).0.dist(origin) <= START_SEGMENT_M {
+            return true;
+        }
+        let Some(o) = pts.get(origin_seg..origin_seg + 2) else {
+            return false;
+        };
+        let along = o[1] - o[0];
+        let len = along.norm();
+        if len < 1e-9 {
+            return false;
+        }
+        let off_line = |p: EnuM| {
+            let d = p - origin;
+            (d.x * along.y - d.y * along.x).abs() / len
+        };
+        off_line(w[0]) <= ON_LINE_M && off_line(w[1]) <= ON_LINE_M
     }
 
     /// GPS is back and homing goes on: straight home from here.
@@ -507,6 +589,122 @@ mod tests {
                 .any(|p| matches!(p, Progress::Fault(m) if m.contains("drift bound"))),
             "{log:?}"
         );
+    }
+
+    fn the_l() -> Vec<EnuM> {
+        vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ]
+    }
+
+    /// Starts at the map's far end and flies the first shortcut for 10 m.
+    fn on_a_shortcut_of(pts: Vec<EnuM>) -> (Executor, EnuM) {
+        let start = *pts.last().unwrap();
+        let (mut ex, log) = Executor::start(cfg(), pts, start).unwrap();
+        assert!(
+            log.iter().any(|p| matches!(
+                p,
+                Progress::Leg {
+                    kind: "shortcut",
+                    ..
+                }
+            )),
+            "{log:?}"
+        );
+        let mut est = start;
+        for _ in 0..40 {
+            let (sp, _) = ex.step(est, 30.0);
+            est = est + sp.vel_m_s * 0.05;
+        }
+        (ex, est)
+    }
+
+    fn on_a_shortcut() -> (Executor, EnuM) {
+        on_a_shortcut_of(the_l())
+    }
+
+    #[test]
+    fn a_fix_off_the_map_next_to_home_flies_the_last_metres() {
+        // A camera fix 12 m east of home: the nearest map point is home, the vehicle is not.
+        let (mut ex, _) = on_a_shortcut();
+        let fix = EnuM::new(12.0, 0.5);
+        let p = ex.on_fix(fix);
+        assert!(!p.contains(&Progress::Arrived), "{p:?}");
+        assert_eq!(ex.leg(), &ActiveLeg::Direct, "{p:?}");
+        let mut est = fix;
+        for _ in 0..400 {
+            let (sp, p) = ex.step(est, 30.0);
+            if p.contains(&Progress::Arrived) {
+                assert!(est.norm() <= 1.0, "{est:?}");
+                return;
+            }
+            est = est + sp.vel_m_s * 0.05;
+        }
+        panic!("never arrived: {est:?}");
+    }
+
+    #[test]
+    fn a_fix_next_to_the_edge_the_shortcut_left_does_not_end_it() {
+        // The camera still sees the L's top edge, 8 m away: the leg goes on (it used to be
+        // re-planned from the edge again and again, a few metres of progress each time).
+        let (mut ex, _) = on_a_shortcut();
+        let before = ex.leg().clone();
+        assert!(ex.on_fix(EnuM::new(-90.0, 92.0)).is_empty());
+        assert_eq!(ex.leg(), &before);
+    }
+
+    #[test]
+    fn a_fix_next_to_a_densely_mapped_straight_edge_the_leg_left_does_not_end_it() {
+        // Keyframes every 5 m along the top edge: the fix snaps to a segment next to the
+        // origin's, on the same straight edge.
+        let mut pts = vec![EnuM::new(0.0, 0.0), EnuM::new(0.0, 100.0)];
+        pts.extend((1..=20).map(|k| EnuM::new(-5.0 * f64::from(k), 100.0)));
+        let (mut ex, _) = on_a_shortcut_of(pts);
+        let before = ex.leg().clone();
+        assert!(ex.on_fix(EnuM::new(-85.0, 92.0)).is_empty());
+        assert_eq!(ex.leg(), &before);
+        // The other edge still ends the leg.
+        assert!(!ex.on_fix(EnuM::new(-6.0, 50.0)).is_empty());
+    }
+
+    #[test]
+    fn a_fix_off_the_map_joins_it_before_a_shortcut() {
+        // Fixes up to 9 m off an edge the leg did not start on: whatever the planner says
+        // from the snapped point, no shortcut starts away from the vehicle, and where it
+        // says shortcut, the vehicle first joins the map point.
+        // A U: home, north 100 m, west 100 m, south 100 m; the leg starts at its far end.
+        let mut u = the_l();
+        u.push(EnuM::new(-100.0, 0.0));
+        let mut joins = 0;
+        for x in [-90.0, -75.0, -60.0, -45.0, -30.0, -15.0] {
+            for dy in [-9.0, -5.0, 5.0, 9.0] {
+                let (mut ex, _) = on_a_shortcut_of(u.clone());
+                let fix = EnuM::new(x, 100.0 + dy);
+                for p in ex.on_fix(fix) {
+                    if let Progress::Leg { kind, from, .. } = p {
+                        assert!(
+                            kind != "shortcut" || from.dist(fix) <= JOIN_M,
+                            "{kind} from {from:?}, fix {fix:?}"
+                        );
+                        joins += usize::from(kind == "join");
+                    }
+                }
+                if let ActiveLeg::Follow {
+                    waypoints,
+                    then: Some(_),
+                    ..
+                } = ex.leg()
+                {
+                    assert!(
+                        waypoints[0].dist(EnuM::new(x, 100.0)) < 1e-6,
+                        "{waypoints:?}"
+                    );
+                }
+            }
+        }
+        assert!(joins > 0, "no fix needed a join: the test does not test it");
     }
 
     #[test]
