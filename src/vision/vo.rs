@@ -125,6 +125,28 @@ impl VisualOdometry {
         self.position_m
     }
 
+    /// Starts a new reference on `image` without moving: the step of a first frame, or
+    /// (`lost`) of the frame after a gap.
+    fn restart(
+        &mut self,
+        image: &Mat,
+        proj: &GroundProjector,
+        t_us: u64,
+        lost: bool,
+    ) -> Result<VoStep, VisionError> {
+        let n = self.start_reference(image, proj)?;
+        image.copy_to(&mut self.prev_image)?;
+        Ok(VoStep {
+            t_us,
+            position_m: self.position_m,
+            vel_m_s: self.vel_m_s,
+            distance_m: self.distance_m,
+            inliers: n,
+            new_reference: true,
+            lost,
+        })
+    }
+
     fn start_reference(
         &mut self,
         image: &Mat,
@@ -177,35 +199,15 @@ impl VisualOdometry {
             .map(|t| pose.t_us.saturating_sub(t) as f64 * 1e-6)
             .unwrap_or(0.0);
         self.last_t_us = Some(pose.t_us);
-        if dt_s > MAX_GAP_S {
+        let gap = dt_s > MAX_GAP_S;
+        if gap {
             // A gap (dropped stream, replay jump): the previous image says nothing about
             // this one. Restart tracking here without inventing motion.
             self.reference = None;
             self.vel_m_s = [0.0; 2];
-            let n = self.start_reference(image, &proj)?;
-            image.copy_to(&mut self.prev_image)?;
-            return Ok(VoStep {
-                t_us: pose.t_us,
-                position_m: self.position_m,
-                vel_m_s: self.vel_m_s,
-                distance_m: self.distance_m,
-                inliers: n,
-                new_reference: true,
-                lost: true,
-            });
         }
         let Some(reference) = self.reference.as_mut() else {
-            let n = self.start_reference(image, &proj)?;
-            image.copy_to(&mut self.prev_image)?;
-            return Ok(VoStep {
-                t_us: pose.t_us,
-                position_m: self.position_m,
-                vel_m_s: self.vel_m_s,
-                distance_m: self.distance_m,
-                inliers: n,
-                new_reference: true,
-                lost: false,
-            });
+            return self.restart(image, &proj, pose.t_us, gap);
         };
         let mut next: Vector<Point2f> = Vector::new();
         let mut status: Vector<u8> = Vector::new();
