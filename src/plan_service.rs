@@ -225,6 +225,11 @@ mod tests {
                 "edge",
             ),
             (
+                // `edge + 1` wrapped here in release builds (a panic in debug).
+                r#"{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": 3, "edge": 18446744073709551615}"#,
+                "edge",
+            ),
+            (
                 r#"{"keyframes": [[0,0],[1,1e999]], "position": [0,0], "alpha_deg": 3}"#,
                 "bad request",
             ),

@@ -16,6 +16,7 @@ import copy
 import logging
 import math
 import random
+import struct
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
@@ -269,8 +270,13 @@ class FakeAutopilot:
             name = names[msg.param_index]
         if name not in params:
             return
+        value, ptype = params[name], mavlink.MAV_PARAM_TYPE_REAL32
+        if name in self.rules.int_parameters:
+            # PX4's bytewise encoding: the int32's bytes carried in the float field.
+            value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+            ptype = mavlink.MAV_PARAM_TYPE_INT32
         self._outbox.append(mavlink.MAVLink_param_value_message(
-            name.encode("ascii"), params[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name)))
+            name.encode("ascii"), value, ptype, len(names), names.index(name)))
 
     def truth_record(self) -> dict[str, Any]:
         """Ground truth now (what really happens, whatever the autopilot reports)."""
@@ -305,6 +311,7 @@ class FakeAutopilot:
             "wind_e_m_s": round(self.wind_e_m_s, 3),
             "wind_n_m_s": round(self.wind_n_m_s, 3),
             "link_up": not self.link_down,
+            "ekf_source_set": getattr(self.rules, "source_set", None),
         }
 
     # ================================================================ actions (also used by rules)

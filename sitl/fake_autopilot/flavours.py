@@ -330,6 +330,9 @@ class Rules:
         """Parameters answered to PARAM_REQUEST_READ (by name); none by default."""
         return {}
 
+    int_parameters: frozenset = frozenset()
+    """Names sent as MAV_PARAM_TYPE_INT32 in the bytewise encoding (PX4); the rest REAL32."""
+
     def failsafe_active(self) -> bool:
         """Any failsafe active (HEARTBEAT system_status CRITICAL)."""
         return False
@@ -380,6 +383,15 @@ class Px4Rules(Rules):
         """Position-loss failsafe active."""
         self.offboard_failsafe = False
         """Offboard-loss failsafe active (until OFFBOARD is entered again)."""
+
+    def parameters(self) -> dict[str, float]:
+        """EKF2_EV_CTRL as PX4 reports it: an INT32 (bit 0 horizontal position, bit 1
+        vertical, bit 2 velocity, bit 3 yaw); see ``int_parameters``."""
+        return {"EKF2_EV_CTRL": float(1 if self.p.ev_ctrl else 0)}
+
+    int_parameters = frozenset({"EKF2_EV_CTRL"})
+    """Sent as MAV_PARAM_TYPE_INT32 with PX4's bytewise encoding (the int's bytes in the
+    float field), as real PX4 does."""
 
     def decode_set_mode(self, base_mode, p2, p3):
         if not int(base_mode) & 1:

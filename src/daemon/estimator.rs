@@ -34,6 +34,20 @@ pub struct Estimate {
     pub autopilot_t_s: Option<f64>,
 }
 
+impl Estimate {
+    /// Every number in it finite (and the uncertainty not negative): the daemon takes no
+    /// other estimate, so one NaN cannot poison the executor's state.
+    pub fn is_finite(&self) -> bool {
+        self.time_s.is_finite()
+            && self.position.is_finite()
+            && self.vel_m_s.is_finite()
+            && self.sigma_m.is_finite()
+            && self.sigma_m >= 0.0
+            && self.since_fix_m.is_finite()
+            && self.autopilot_t_s.is_none_or(f64::is_finite)
+    }
+}
+
 /// What a source produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Output {

@@ -287,6 +287,9 @@ impl Executor {
     /// next leg from the fix, snapped onto the map). Otherwise nothing to do.
     pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
         let mut out = Vec::new();
+        if !fix.is_finite() {
+            return out; // refused at the daemon's boundary already; never planned from
+        }
         if let ActiveLeg::Shortcut {
             origin,
             origin_seg,
@@ -392,6 +395,19 @@ impl Executor {
     /// happened on the way.
     pub fn step(&mut self, pos: EnuM, alt_up_m: f64) -> (Setpoint, Vec<Progress>) {
         let mut out = Vec::new();
+        if !pos.is_finite() || !alt_up_m.is_finite() {
+            // Never flown on, never added to the distance flown (a NaN there would disable
+            // the fly-away guard below for good): the homing ends.
+            self.leg = ActiveLeg::Home;
+            out.push(Progress::Fault(format!(
+                "non-finite input to the executor: position {pos:?}, height {alt_up_m}"
+            )));
+            let hold = Setpoint {
+                vel_m_s: EnuM::new(0.0, 0.0),
+                up_m_s: 0.0,
+            };
+            return (hold, out);
+        }
         if let Some(last) = self.last_pos {
             let d = pos.dist(last);
             self.flown_m += d;
@@ -437,8 +453,9 @@ impl Executor {
                 }
             }
         }
+        // Trips on NaN too.
         if let ActiveLeg::Shortcut { flown_m, max_m, .. } = self.leg
-            && flown_m > max_m
+            && (flown_m.is_nan() || flown_m > max_m)
         {
             out.push(Progress::Fault(format!(
                 "shortcut flown {flown_m:.0} m without crossing the mapped path (bound {max_m:.0} m): the drift bound was broken"
@@ -724,5 +741,44 @@ mod tests {
         assert!((sp.up_m_s - 1.5).abs() < 1e-12, "climbs to 30 m: {sp:?}");
         let (_, p) = ex.step(EnuM::new(0.5, 0.0), 30.0);
         assert_eq!(p, vec![Progress::Arrived]);
+    }
+
+    fn any_f64() -> impl proptest::strategy::Strategy<Value = f64> {
+        use proptest::prelude::*;
+        prop_oneof![
+            8 => -300.0..300.0f64,
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => Just(f64::NEG_INFINITY),
+        ]
+    }
+
+    proptest::proptest! {
+        /// Whatever the position source delivers, every setpoint is finite, and the first
+        /// non-finite input ends the homing with a fault (never flown on, never summed into
+        /// the distance that guards against a fly-away).
+        #[test]
+        fn non_finite_inputs_never_reach_a_setpoint(
+            inputs in proptest::collection::vec((any_f64(), any_f64(), any_f64(), proptest::bool::ANY), 1..200)
+        ) {
+            let (mut ex, _) = Executor::start(cfg(), the_l(), EnuM::new(-60.0, 55.0)).unwrap();
+            let mut faulted = false;
+            for (x, y, alt, fix) in inputs {
+                let pos = EnuM::new(x, y);
+                if fix {
+                    for p in ex.on_fix(pos) {
+                        faulted |= matches!(p, Progress::Fault(_));
+                    }
+                }
+                let (sp, p) = ex.step(pos, alt + 30.0);
+                proptest::prop_assert!(sp.vel_m_s.is_finite() && sp.up_m_s.is_finite(), "{sp:?}");
+                let fault_now = p.iter().any(|p| matches!(p, Progress::Fault(_)));
+                if !(pos.is_finite() && alt.is_finite()) && !faulted {
+                    proptest::prop_assert!(fault_now, "no fault for {pos:?} / {alt}");
+                }
+                faulted |= fault_now;
+                proptest::prop_assert!(!ex.flown_m.is_nan());
+            }
+        }
     }
 }

@@ -10,6 +10,7 @@ use mavlink::dialects::ardupilotmega::{
     COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag,
     MavSeverity, MavState, MavType, PARAM_REQUEST_READ_DATA, PositionTargetTypemask,
     SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, VISION_POSITION_ESTIMATE_DATA,
+    VISION_SPEED_ESTIMATE_DATA,
 };
 
 /// Who we talk to.
@@ -89,16 +90,67 @@ pub fn velocity_setpoint(target: Target, time_boot_ms: u32, sp: Setpoint) -> Mav
     })
 }
 
-/// Our position estimate for the autopilot's estimator, in its local NED frame.
-pub fn vision_estimate(usec: u64, position: NedM, attitude_rad: [f64; 3]) -> MavMessage {
+/// What the daemon tells the autopilot's estimator about one estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VisionFeed {
+    /// The instant the estimate is for, microseconds on the daemon's clock.
+    pub usec: u64,
+    /// Position in the autopilot's local NED frame.
+    pub position: NedM,
+    /// Attitude (roll, pitch, yaw), radians: the autopilot's own.
+    pub attitude_rad: [f64; 3],
+    /// Velocity (north, east, down), m/s.
+    pub vel_ned_m_s: [f64; 3],
+    /// One-sigma horizontal position uncertainty, metres.
+    pub sigma_m: f64,
+    /// One-sigma velocity uncertainty, m/s.
+    pub vel_sigma_m_s: f64,
+    /// Incremented at every relocalization (the estimate jumps).
+    pub reset_counter: u8,
+}
+
+/// Upper-right triangle of a 6x6 covariance with `diag` on its diagonal (row-major, 21
+/// entries: the layout of VISION_POSITION_ESTIMATE and ODOMETRY).
+fn cov6_diag(diag: [f64; 6]) -> [f32; 21] {
+    let mut c = [0.0f32; 21];
+    let mut i = 0;
+    for (row, d) in diag.iter().enumerate() {
+        c[i] = *d as f32;
+        i += 6 - row;
+    }
+    c
+}
+
+/// VISION_POSITION_ESTIMATE: position (local NED) with its covariance and reset counter.
+pub fn vision_estimate(f: &VisionFeed) -> MavMessage {
+    let var_m2 = f.sigma_m * f.sigma_m;
+    // Attitude is the autopilot's own, echoed: a small variance.
+    let att_var = 0.05f64.powi(2);
     MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
-        usec,
-        x: position.north_m as f32,
-        y: position.east_m as f32,
-        z: position.down_m as f32,
-        roll: attitude_rad[0] as f32,
-        pitch: attitude_rad[1] as f32,
-        yaw: attitude_rad[2] as f32,
+        usec: f.usec,
+        x: f.position.north_m as f32,
+        y: f.position.east_m as f32,
+        z: f.position.down_m as f32,
+        roll: f.attitude_rad[0] as f32,
+        pitch: f.attitude_rad[1] as f32,
+        yaw: f.attitude_rad[2] as f32,
+        covariance: cov6_diag([var_m2, var_m2, var_m2, att_var, att_var, att_var]),
+        reset_counter: f.reset_counter,
+    })
+}
+
+/// VISION_SPEED_ESTIMATE: velocity (local NED) with its covariance. ArduPilot takes its
+/// ExtNav velocity (EK3_SRCn_VELXY = 6) from it; without it the velocity comes from position
+/// differences (measured: 9 m/s flown for 5 m/s asked).
+pub fn vision_speed(f: &VisionFeed) -> MavMessage {
+    let var = (f.vel_sigma_m_s * f.vel_sigma_m_s) as f32;
+    MavMessage::VISION_SPEED_ESTIMATE(VISION_SPEED_ESTIMATE_DATA {
+        usec: f.usec,
+        x: f.vel_ned_m_s[0] as f32,
+        y: f.vel_ned_m_s[1] as f32,
+        z: f.vel_ned_m_s[2] as f32,
+        covariance: [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, var],
+        reset_counter: f.reset_counter,
     })
 }
 
@@ -152,18 +204,98 @@ pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
     MavMessage::STATUSTEXT(STATUSTEXT_DATA {
         severity,
         text: text.chars().take(50).collect::<String>().as_str().into(),
+        ..Default::default()
     })
 }
 
-/// The ArduPilot parameters the vision hand-over needs, with the values expected (facts
-/// file: the measured ArduCopter SITL set-up). Checked at start-up with PARAM_REQUEST_READ.
-pub const ARDUPILOT_PARAMS: [(&str, f32); 5] = [
-    ("VISO_TYPE", 1.0),
-    ("EK3_SRC2_POSXY", 6.0),
-    ("EK3_SRC2_VELXY", 6.0),
-    ("EK3_SRC2_POSZ", 1.0),
-    ("EK3_SRC2_YAW", 1.0),
+/// A parameter the vision hand-over rests on, checked at start-up with PARAM_REQUEST_READ.
+#[derive(Debug, Clone, Copy)]
+pub struct ParamRule {
+    /// The autopilot's name for it.
+    pub name: &'static str,
+    /// What it must be, for reports.
+    pub want: &'static str,
+    /// Whether a value is right.
+    pub ok: fn(f64) -> bool,
+    /// A wrong value means the autopilot would ignore the daemon's estimates: no takeover.
+    /// Otherwise it is a warning.
+    pub required: bool,
+}
+
+/// ArduPilot (ardupilot.org "mavlink-nongps-position-estimation"; the measured ArduCopter
+/// SITL set-up): VISO_TYPE 1 (MAVLink; takes effect after a reboot), source set 2 with
+/// ExtNav horizontal position and velocity, barometric height and compass yaw (the daemon
+/// echoes the autopilot's own height and attitude).
+pub const ARDUPILOT_PARAMS: [ParamRule; 5] = [
+    ParamRule {
+        name: "VISO_TYPE",
+        want: "1 (MAVLink)",
+        ok: |v| v == 1.0,
+        required: true,
+    },
+    ParamRule {
+        name: "EK3_SRC2_POSXY",
+        want: "6 (ExtNav)",
+        ok: |v| v == 6.0,
+        required: true,
+    },
+    ParamRule {
+        name: "EK3_SRC2_VELXY",
+        want: "6 (ExtNav)",
+        ok: |v| v == 6.0,
+        required: false,
+    },
+    ParamRule {
+        name: "EK3_SRC2_POSZ",
+        want: "1 (Baro)",
+        ok: |v| v == 1.0,
+        required: false,
+    },
+    ParamRule {
+        name: "EK3_SRC2_YAW",
+        want: "1 (Compass)",
+        ok: |v| v == 1.0,
+        required: false,
+    },
 ];
+
+/// PX4 (docs "ros/external_position_estimation"): EKF2_EV_CTRL bit 0 fuses the horizontal
+/// position from vision. PX4's default is 0: measured on PX4 SITL (SIH), the estimates were
+/// then ignored and PX4's failsafe threw the companion out 4 s after it took OFFBOARD.
+pub const PX4_PARAMS: [ParamRule; 1] = [ParamRule {
+    name: "EKF2_EV_CTRL",
+    want: "bit 0 set (horizontal position from vision)",
+    ok: |v| v.fract() == 0.0 && v >= 0.0 && (v as u32) & 1 == 1,
+    required: true,
+}];
+
+/// The parameters to check on this autopilot.
+pub fn param_rules(flavour: Flavour) -> &'static [ParamRule] {
+    match flavour {
+        Flavour::Px4 => &PX4_PARAMS,
+        Flavour::ArduPilot => &ARDUPILOT_PARAMS,
+    }
+}
+
+/// A PARAM_VALUE's value as a number. PX4 sends integer parameters in the bytewise
+/// encoding (the integer's bytes in the float field, MAVLink parameter protocol), ArduPilot
+/// casts them to float.
+pub fn param_number(
+    flavour: Flavour,
+    p: &mavlink::dialects::ardupilotmega::PARAM_VALUE_DATA,
+) -> f64 {
+    use mavlink::dialects::ardupilotmega::MavParamType as T;
+    let bits = p.param_value.to_bits();
+    match (flavour, p.param_type) {
+        (Flavour::Px4, T::MAV_PARAM_TYPE_INT32) => f64::from(bits as i32),
+        (Flavour::Px4, T::MAV_PARAM_TYPE_UINT32) => f64::from(bits),
+        (Flavour::Px4, T::MAV_PARAM_TYPE_INT16) => f64::from(bits as u16 as i16),
+        (Flavour::Px4, T::MAV_PARAM_TYPE_UINT16) => f64::from(bits as u16),
+        (Flavour::Px4, T::MAV_PARAM_TYPE_INT8) => f64::from(bits as u8 as i8),
+        (Flavour::Px4, T::MAV_PARAM_TYPE_UINT8) => f64::from(bits as u8),
+        _ => f64::from(p.param_value),
+    }
+}
 
 #[cfg(test)]
 mod tests {
@@ -236,5 +368,77 @@ mod tests {
             panic!()
         };
         assert_eq!(s.text.to_str().map(str::len).unwrap_or(0), 50);
+    }
+
+    #[test]
+    fn covariance_diagonal_sits_where_the_upper_triangle_puts_it() {
+        let c = cov6_diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        for (i, d) in [
+            (0, 1.0),
+            (6, 2.0),
+            (11, 3.0),
+            (15, 4.0),
+            (18, 5.0),
+            (20, 6.0),
+        ] {
+            assert_eq!(c[i], d, "{c:?}");
+        }
+        assert_eq!(c.iter().filter(|v| **v != 0.0).count(), 6);
+    }
+
+    #[test]
+    fn px4_integer_parameters_are_decoded_bytewise() {
+        use mavlink::dialects::ardupilotmega::{MavParamType, PARAM_VALUE_DATA};
+        let p = |v: f32, t: MavParamType| PARAM_VALUE_DATA {
+            param_value: v,
+            param_type: t,
+            param_id: "EKF2_EV_CTRL".into(),
+            ..Default::default()
+        };
+        // PX4 sends EKF2_EV_CTRL = 1 as the int's bytes (a denormal float).
+        let px4_one = p(f32::from_bits(1), MavParamType::MAV_PARAM_TYPE_INT32);
+        assert_eq!(param_number(Flavour::Px4, &px4_one), 1.0);
+        let px4_fifteen = p(f32::from_bits(15), MavParamType::MAV_PARAM_TYPE_INT32);
+        assert!((PX4_PARAMS[0].ok)(param_number(Flavour::Px4, &px4_fifteen)));
+        let px4_zero = p(f32::from_bits(0), MavParamType::MAV_PARAM_TYPE_INT32);
+        assert!(!(PX4_PARAMS[0].ok)(param_number(Flavour::Px4, &px4_zero)));
+        // Bit 1 alone (vertical position) does not give a horizontal position.
+        let px4_two = p(f32::from_bits(2), MavParamType::MAV_PARAM_TYPE_INT32);
+        assert!(!(PX4_PARAMS[0].ok)(param_number(Flavour::Px4, &px4_two)));
+        // ArduPilot casts: the float is the value.
+        let ap = p(6.0, MavParamType::MAV_PARAM_TYPE_INT8);
+        assert_eq!(param_number(Flavour::ArduPilot, &ap), 6.0);
+        assert!(ARDUPILOT_PARAMS.iter().filter(|r| r.required).count() == 2);
+    }
+
+    #[test]
+    fn vision_messages_carry_uncertainty_and_resets() {
+        let f = VisionFeed {
+            usec: 7,
+            position: NedM {
+                north_m: 1.0,
+                east_m: 2.0,
+                down_m: -30.0,
+            },
+            attitude_rad: [0.0; 3],
+            vel_ned_m_s: [3.0, 4.0, 0.5],
+            sigma_m: 2.0,
+            vel_sigma_m_s: 0.5,
+            reset_counter: 3,
+        };
+        let MavMessage::VISION_POSITION_ESTIMATE(p) = vision_estimate(&f) else {
+            panic!()
+        };
+        assert_eq!((p.usec, p.x, p.y, p.z), (7, 1.0, 2.0, -30.0));
+        assert_eq!((p.covariance[0], p.covariance[6]), (4.0, 4.0));
+        assert_eq!(p.reset_counter, 3);
+        let MavMessage::VISION_SPEED_ESTIMATE(v) = vision_speed(&f) else {
+            panic!()
+        };
+        assert_eq!((v.x, v.y, v.z), (3.0, 4.0, 0.5));
+        assert_eq!(
+            (v.covariance[0], v.covariance[4], v.covariance[8]),
+            (0.25, 0.25, 0.25)
+        );
     }
 }

@@ -22,7 +22,7 @@ use super::executor::{Executor, ExecutorConfig, Progress, Setpoint};
 use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
 use super::link::{Incoming, Link};
 use super::map::KeyframeMap;
-use super::mav::{self, ARDUPILOT_PARAMS, Target, Wanted};
+use super::mav::{self, Target, VisionFeed, Wanted};
 use super::vehicle::{Flavour, NedM, VehicleState};
 use crate::geo::LatLonDeg;
 use crate::planner::{DriftBound, EnuM, Strategy};
@@ -78,12 +78,39 @@ struct SourceSet {
     attempts: u32,
 }
 
-/// The start-up parameter check (ArduPilot).
+/// The start-up parameter check (both flavours: `mav::param_rules`).
 #[derive(Debug, Default)]
 struct ParamCheck {
     asked_s: Option<f64>,
     answered: Vec<String>,
     reported: bool,
+    /// A required parameter is wrong: the autopilot would ignore the estimates (why).
+    blocking: Option<String>,
+}
+
+/// What has gone to the autopilot's estimator: only new estimates are sent, never one twice.
+#[derive(Debug, Clone)]
+struct FeedState {
+    /// Time of the last estimate sent (daemon s).
+    last_estimate_s: f64,
+    /// Time of the last LOCAL_POSITION_NED echoed (ArduPilot, GPS good).
+    last_local_s: f64,
+    /// Relocalizations so far (VISION_POSITION_ESTIMATE `reset_counter`).
+    resets: u8,
+    /// The daemon gave up on this outage (why): nothing more is fed, so the autopilot's own
+    /// failsafe acts on its own estimate.
+    stopped: Option<String>,
+}
+
+impl Default for FeedState {
+    fn default() -> Self {
+        Self {
+            last_estimate_s: f64::NEG_INFINITY,
+            last_local_s: f64::NEG_INFINITY,
+            resets: 0,
+            stopped: None,
+        }
+    }
 }
 
 /// Figures of a homing, for the summary.
@@ -142,6 +169,10 @@ struct Daemon {
     source_unavailable: Option<String>,
     /// When its counters were last put in the flight record.
     last_source_stats_s: f64,
+    /// The estimator feed.
+    feed: FeedState,
+    /// Estimates refused for a non-finite number in them.
+    rejected_estimates: u64,
 }
 
 /// Below this height above home (metres) no pose goes to the vision thread: the footprint
@@ -154,6 +185,15 @@ const VISION_ATTITUDE_HZ: f32 = 50.0;
 /// During homing, an estimate older than this (seconds) means the position source stopped:
 /// flying on would be flying blind.
 const ESTIMATE_STALE_S: f64 = 2.0;
+
+/// ArduPilot stays on the vision source set only while estimates younger than this
+/// (seconds) flow: with source set 2 and no vision data its EKF dead-reckons and, measured on
+/// ArduCopter SITL, LAND ran off at 10-13 m/s. Source set 1 (GPS, gone) makes its own EKF
+/// failsafe land in place, as with no companion.
+const FEED_FRESH_S: f64 = 1.0;
+
+/// One-sigma velocity uncertainty reported with the vision velocity, m/s.
+const VISION_VEL_SIGMA_M_S: f64 = 0.3;
 
 /// Runs the daemon until SIGTERM or Ctrl-C.
 pub async fn run(cfg: Config) -> Result<()> {
@@ -284,6 +324,8 @@ impl Daemon {
             no_source,
             source_unavailable: None,
             last_source_stats_s: f64::NEG_INFINITY,
+            feed: FeedState::default(),
+            rejected_estimates: 0,
         })
     }
 
@@ -294,7 +336,9 @@ impl Daemon {
     fn emit(&mut self, mut v: Value) {
         v["t_s"] = json!(self.now());
         v["wall_s"] = json!(wall_s());
-        println!("{v}");
+        // Not println!: it panics when stdout is closed (a journal restart, `| head`), and a
+        // panic mid-homing would skip the land-on-stop path.
+        let _ = writeln!(std::io::stdout().lock(), "{v}");
         if let Some(f) = &mut self.records
             && writeln!(f, "{v}").is_err()
         {
@@ -383,23 +427,62 @@ impl Daemon {
             && let Some(f) = self.vehicle.flavour
         {
             // Stopped while in control (systemd stop, Ctrl-C): without GPS, landing where it
-            // is beats leaving the vehicle to an offboard-loss failsafe.
-            self.link
-                .send(&mav::set_mode(
-                    f,
-                    self.target,
-                    Wanted::HandBack(super::fsm::HandBackMode::Land),
-                ))
-                .await;
+            // is beats leaving the vehicle to an offboard-loss failsafe. Nothing more is fed
+            // and ArduPilot goes back to a source set that does not wait for vision.
+            self.feed.stopped = Some("daemon stopped".into());
+            self.hand_back_land(f).await;
             self.say(
                 MavSeverity::MAV_SEVERITY_CRITICAL,
                 "Homeward stopped while homing: LAND",
             )
             .await;
-            self.emit(json!({"event": "stopped_while_homing", "handed_back": "land"}));
+            let acked = self.await_mode_ack(Duration::from_millis(1500)).await;
+            self.emit(json!({"event": "stopped_while_homing", "handed_back": "land", "land_acked": acked}));
         }
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
         self.emit(json!({"event": "stopped"}));
+    }
+
+    /// LAND, after (ArduPilot) MAV_CMD_SET_EKF_SOURCE_SET 1 when the vision set is in use.
+    async fn hand_back_land(&mut self, f: Flavour) {
+        if f == Flavour::ArduPilot && self.source_set.is_some_and(|s| s.wanted != 1) {
+            self.want_source_set(1).await;
+        }
+        self.link
+            .send(&mav::set_mode(
+                f,
+                self.target,
+                Wanted::HandBack(super::fsm::HandBackMode::Land),
+            ))
+            .await;
+    }
+
+    /// Waits (bounded) for the autopilot to acknowledge a DO_SET_MODE, re-sending LAND every
+    /// 0.5 s; on the way out only (the control loop is not running).
+    async fn await_mode_ack(&mut self, limit: Duration) -> bool {
+        let Some(f) = self.vehicle.flavour else {
+            return false;
+        };
+        let until = tokio::time::Instant::now() + limit;
+        let mut resend = tokio::time::interval(Duration::from_millis(500));
+        resend.tick().await;
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep_until(until) => return false,
+                _ = resend.tick() => self.hand_back_land(f).await,
+                m = self.link.recv() => match m {
+                    Some(Incoming::Message(h, m)) if h.system_id == u32::from(self.target.system) => {
+                        if let MavMessage::COMMAND_ACK(a) = *m
+                            && a.command == MavCmd::MAV_CMD_DO_SET_MODE
+                        {
+                            return a.result == MavResult::MAV_RESULT_ACCEPTED;
+                        }
+                    }
+                    Some(_) => {}
+                    None => return false,
+                },
+            }
+        }
     }
 
     /// Queues an event for the state machine (handled by the next [`Self::fsm_event`] or
@@ -473,9 +556,14 @@ impl Daemon {
             }
             Command::HandBack(mode) => {
                 if let Some(f) = self.vehicle.flavour {
-                    self.link
-                        .send(&mav::set_mode(f, self.target, Wanted::HandBack(mode)))
-                        .await;
+                    if mode == super::fsm::HandBackMode::Land && self.feed.stopped.is_some() {
+                        // Given up: the autopilot's own failsafe lands on its own estimate.
+                        self.hand_back_land(f).await;
+                    } else {
+                        self.link
+                            .send(&mav::set_mode(f, self.target, Wanted::HandBack(mode)))
+                            .await;
+                    }
                     self.emit(json!({"event": "command", "command": format!("HandBack({mode:?})"), "executed": true}));
                 }
             }
@@ -610,6 +698,10 @@ impl Daemon {
                 }
                 Progress::Fault(why) => {
                     self.emit(json!({"event": "homing_failed", "reason": why}));
+                    if self.outage.is_some() {
+                        self.feed.stopped = Some(why.clone());
+                        self.emit(json!({"event": "feed_stopped", "reason": why}));
+                    }
                     self.say(
                         MavSeverity::MAV_SEVERITY_CRITICAL,
                         "Homeward: homing failed, LAND",
@@ -670,11 +762,20 @@ impl Daemon {
             _ => Vec::new(),
         };
         for o in outputs {
+            let (Output::Estimate(e) | Output::Fix(e)) = o;
+            if !e.is_finite() {
+                self.rejected_estimates += 1;
+                if self.rejected_estimates.is_power_of_two() {
+                    self.emit(json!({"event": "rejected", "reason": format!("position source: non-finite estimate {e:?}"), "count": self.rejected_estimates}));
+                }
+                continue;
+            }
             match o {
                 Output::Estimate(e) => self.estimate = Some(e),
                 Output::Fix(e) => {
                     self.estimate = Some(e);
                     self.stats.fixes += 1;
+                    self.feed.resets = self.feed.resets.wrapping_add(1);
                     let p = match &mut self.executor {
                         Some(ex) => ex.on_fix(e.position),
                         None => Vec::new(),
@@ -723,6 +824,7 @@ impl Daemon {
                 .await;
         }
         self.feed_vision().await;
+        self.update_source_set().await;
         self.fsm_event(Event::Tick).await;
         if t - self.last_watchdog_s >= 1.0 {
             self.last_watchdog_s = t;
@@ -730,9 +832,12 @@ impl Daemon {
         }
     }
 
-    /// VISION_POSITION_ESTIMATE: during an outage our estimate (in the autopilot's local
-    /// frame); on ArduPilot before it too, the autopilot's own position echoed (its VisOdom
-    /// pre-arm check and the source switch want the stream running; source set 1 ignores it).
+    /// VISION_POSITION_ESTIMATE (+ VISION_SPEED_ESTIMATE on ArduPilot): during an outage
+    /// each new estimate once, in the autopilot's local frame; on ArduPilot before it too,
+    /// each new LOCAL_POSITION_NED echoed (its VisOdom pre-arm check and the source switch
+    /// want the stream running; source set 1 ignores it). Nothing is ever sent twice: when
+    /// the source stops producing, the feed stops, and the autopilot's own no-aid failsafe
+    /// can act (a frozen position re-sent as new would keep its position "valid").
     async fn feed_vision(&mut self) {
         let Some(flavour) = self.vehicle.flavour else {
             return;
@@ -744,32 +849,59 @@ impl Daemon {
             return;
         };
         let now_us = self.started.elapsed().as_micros() as u64;
+        let vel_down_m_s = self.vehicle.global.map_or(0.0, |g| g.vel_ned_m_s[2]);
+        let attitude_rad = self
+            .vehicle
+            .attitude
+            .map_or([0.0; 3], |a| [a.roll_rad, a.pitch_rad, a.yaw_rad]);
         // Stamped with the instant the estimate is for (its camera frame's, on the daemon's
         // clock), not the send time: the autopilot's jitter correction learns the link's
         // offset from the least-delayed messages, and the pipeline's latency then shows as
         // the lag it is (VISO_DELAY_MS on ArduPilot).
-        let (position, usec) = match (self.outage, self.estimate) {
+        let feed = match (self.outage, self.estimate) {
             (Some(_), Some(e)) => {
+                if self.feed.stopped.is_some() || e.time_s <= self.feed.last_estimate_s {
+                    return;
+                }
+                self.feed.last_estimate_s = e.time_s;
                 let (dn, de) = self.ned_offset.unwrap_or((0.0, 0.0));
                 let at_us = (e.time_s.max(0.0) * 1e6) as u64;
-                let ned = NedM {
-                    north_m: e.position.y + dn,
-                    east_m: e.position.x + de,
-                    down_m: local.position.down_m,
-                };
-                (ned, at_us.min(now_us))
+                VisionFeed {
+                    usec: at_us.min(now_us),
+                    position: NedM {
+                        north_m: e.position.y + dn,
+                        east_m: e.position.x + de,
+                        down_m: local.position.down_m,
+                    },
+                    attitude_rad,
+                    vel_ned_m_s: [e.vel_m_s.y, e.vel_m_s.x, vel_down_m_s],
+                    sigma_m: e.sigma_m.max(0.1),
+                    vel_sigma_m_s: VISION_VEL_SIGMA_M_S,
+                    reset_counter: self.feed.resets,
+                }
             }
-            (Some(_), None) => return,
-            (None, _) if flavour == Flavour::ArduPilot => (local.position, now_us),
-            (None, _) => return,
+            (None, _) if flavour == Flavour::ArduPilot => {
+                if local.time_s <= self.feed.last_local_s {
+                    return;
+                }
+                self.feed.last_local_s = local.time_s;
+                let v = self.vehicle.global.map_or([0.0; 3], |g| g.vel_ned_m_s);
+                VisionFeed {
+                    usec: (local.time_s.max(0.0) * 1e6) as u64,
+                    position: local.position,
+                    attitude_rad,
+                    vel_ned_m_s: v,
+                    sigma_m: 0.5,
+                    vel_sigma_m_s: VISION_VEL_SIGMA_M_S,
+                    reset_counter: self.feed.resets,
+                }
+            }
+            _ => return,
         };
-        let att = self
-            .vehicle
-            .attitude
-            .map_or([0.0; 3], |a| [a.roll_rad, a.pitch_rad, a.yaw_rad]);
-        self.link
-            .send(&mav::vision_estimate(usec, position, att))
-            .await;
+        self.link.send(&mav::vision_estimate(&feed)).await;
+        if flavour == Flavour::ArduPilot {
+            self.link.send(&mav::vision_speed(&feed)).await;
+        }
     }
 
     async fn on_health(&mut self, h: GpsHealth) {
@@ -836,10 +968,13 @@ impl Daemon {
             src.set_map(&pts);
         }
         src.begin_outage(at, at_s, t);
+        let vel_m_s = self.vehicle.global.map_or(EnuM::new(0.0, 0.0), |g| {
+            EnuM::new(g.vel_ned_m_s[1], g.vel_ned_m_s[0])
+        });
         self.estimate = Some(Estimate {
             time_s: t,
             position: at,
-            vel_m_s: EnuM::new(0.0, 0.0),
+            vel_m_s,
             sigma_m: 0.5,
             autopilot_t_s: None,
             since_fix_m: 0.0,
@@ -873,9 +1008,7 @@ impl Daemon {
             .await;
         }
         self.update_ready().await;
-        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.cfg.homing.enabled {
-            self.want_source_set(2).await;
-        }
+        self.update_source_set().await;
     }
 
     async fn end_outage(&mut self) {
@@ -886,15 +1019,36 @@ impl Daemon {
             s.end_outage();
         }
         self.estimate = None;
+        self.feed.stopped = None;
         self.emit(json!({"event": "outage_over", "lasted_s": lasted}));
-        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.source_set.is_some() {
-            self.want_source_set(1).await;
-        }
+        self.update_source_set().await;
         if self.cfg.homing.on_gps_recovery == OnGpsRecovery::Finish
             && let Some(ex) = &mut self.executor
         {
             let p = ex.gps_back();
             self.on_progress(p).await;
+        }
+    }
+
+    /// ArduPilot's EKF source set follows one rule: set 2 (vision) while the daemon feeds
+    /// fresh estimates in an outage, set 1 otherwise (only once it ever left set 1). So a
+    /// camera that dies, or a daemon that gives up, leaves ArduPilot on a set whose failsafe
+    /// lands in place, not on one that waits for vision data that never comes.
+    async fn update_source_set(&mut self) {
+        if self.vehicle.flavour != Some(Flavour::ArduPilot) {
+            return;
+        }
+        let t = self.now();
+        let vision = self.outage.is_some()
+            && self.cfg.homing.enabled
+            && self.feed.stopped.is_none()
+            && self.params.blocking.is_none()
+            && self.estimate.is_some_and(|e| t - e.time_s < FEED_FRESH_S);
+        let wanted = if vision { 2 } else { 1 };
+        match self.source_set {
+            Some(s) if s.wanted == wanted => {}
+            None if wanted == 1 => {}
+            _ => self.want_source_set(wanted).await,
         }
     }
 
@@ -981,20 +1135,25 @@ impl Daemon {
                 self.emit(json!({"event": "warning", "text": format!("MAV_CMD_SET_EKF_SOURCE_SET {} not acknowledged", ss.wanted)}));
             }
         }
-        // ArduPilot's parameters for the vision hand-over.
-        if self.vehicle.flavour == Some(Flavour::ArduPilot) && self.source.is_some() {
+        // The autopilot's parameters for the vision hand-over.
+        if let Some(f) = self.vehicle.flavour
+            && self.source.is_some()
+        {
+            let rules = mav::param_rules(f);
             match self.params.asked_s {
                 None => {
                     self.params.asked_s = Some(t);
-                    for (name, _) in ARDUPILOT_PARAMS {
-                        self.link.send(&mav::param_request(self.target, name)).await;
+                    for r in rules {
+                        self.link
+                            .send(&mav::param_request(self.target, r.name))
+                            .await;
                     }
                 }
                 Some(a) if t - a > 5.0 && !self.params.reported => {
                     self.params.reported = true;
-                    let missing: Vec<&str> = ARDUPILOT_PARAMS
+                    let missing: Vec<&str> = rules
                         .iter()
-                        .map(|p| p.0)
+                        .map(|p| p.name)
                         .filter(|n| !self.params.answered.iter().any(|a| a == n))
                         .collect();
                     if !missing.is_empty() {
@@ -1022,12 +1181,15 @@ impl Daemon {
             && self.source.is_some()
             && unavailable.is_none()
             && self.executor_config().is_some()
-            && self.off_map.is_none();
+            && self.off_map.is_none()
+            && self.params.blocking.is_none();
         if ready != self.ready {
             self.ready = ready;
             let why = self
-                .off_map
+                .params
+                .blocking
                 .clone()
+                .or_else(|| self.off_map.clone())
                 .or_else(|| self.map.as_ref().and_then(KeyframeMap::unusable_reason))
                 .or(unavailable)
                 .unwrap_or_default();
@@ -1126,11 +1288,27 @@ impl Daemon {
                     .unwrap_or("")
                     .trim_end_matches('\0')
                     .to_string();
-                if let Some((_, want)) = ARDUPILOT_PARAMS.iter().find(|(n, _)| *n == name) {
-                    let ok = (p.param_value - want).abs() < 1e-3;
-                    self.emit(json!({"event": "param", "name": name, "value": p.param_value, "expected": want, "ok": ok}));
-                    if !ok {
-                        let text = format!("Homeward: {name} is {} (want {want})", p.param_value);
+                let Some(f) = self.vehicle.flavour else {
+                    return;
+                };
+                if let Some(rule) = mav::param_rules(f).iter().find(|r| r.name == name)
+                    && !self.params.answered.contains(&name)
+                {
+                    let value = mav::param_number(f, p);
+                    let ok = (rule.ok)(value);
+                    self.emit(json!({"event": "param", "name": name, "value": value, "expected": rule.want, "ok": ok, "required": rule.required}));
+                    if !ok && rule.required {
+                        let why = format!(
+                            "{name} = {value}: the autopilot ignores the daemon's estimates (want {}); no takeover",
+                            rule.want
+                        );
+                        self.emit(json!({"event": "no_takeover", "reason": why}));
+                        self.params.blocking = Some(why);
+                        let text = format!("Homeward: {name}={value}, no vision takeover");
+                        self.say(MavSeverity::MAV_SEVERITY_CRITICAL, &text).await;
+                        self.update_ready().await;
+                    } else if !ok {
+                        let text = format!("Homeward: {name} is {value} (want {})", rule.want);
                         self.say(MavSeverity::MAV_SEVERITY_WARNING, &text).await;
                     }
                     self.params.answered.push(name);

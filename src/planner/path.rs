@@ -162,7 +162,8 @@ impl MappedPath {
     /// extent), else the request is inconsistent and is refused.
     pub fn locate_on_edge(&self, edge: usize, position: EnuM) -> Result<PathPos, PlanError> {
         check_position(position)?;
-        if edge + 1 >= self.pts.len() {
+        // `edge` comes from requests: `edge + 1` would wrap at usize::MAX.
+        if edge >= self.pts.len().saturating_sub(1) {
             return Err(PlanError::EdgeOutOfRange {
                 edge,
                 segments: self.segment_count(),

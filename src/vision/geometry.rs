@@ -88,17 +88,21 @@ impl GroundProjector {
     pub fn ground_offset(&self, u: f64, v: f64) -> Option<[f64; 2]> {
         let ray =
             self.r_enu_cam * Vector3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0);
-        if ray.z > -0.05 * ray.norm() {
+        // Written so that a NaN anywhere (pixel, attitude, height) gives `None`, never
+        // `Some(NaN)`: `!(a <= b)` holds for NaN where `a > b` does not.
+        if ray.z.is_nan() || ray.z > -0.05 * ray.norm() {
             return None;
         }
         let s = self.height_m / -ray.z;
-        Some([s * ray.x, s * ray.y])
+        let g = [s * ray.x, s * ray.y];
+        (g[0].is_finite() && g[1].is_finite()).then_some(g)
     }
 
     /// The pixel (undistorted) that sees the ground offset (east, north); `None` behind.
     pub fn pixel_of(&self, offset: [f64; 2]) -> Option<[f64; 2]> {
         let d = self.r_enu_cam.transpose() * Vector3::new(offset[0], offset[1], -self.height_m);
-        (d.z > 1e-9).then(|| [self.cx + self.fx * d.x / d.z, self.cy + self.fy * d.y / d.z])
+        let px = [self.cx + self.fx * d.x / d.z, self.cy + self.fy * d.y / d.z];
+        (d.z > 1e-9 && px[0].is_finite() && px[1].is_finite()).then_some(px)
     }
 
     /// The ground offset of the principal point (where the optical axis meets the ground).
@@ -178,6 +182,32 @@ mod tests {
             .center_offset()
             .unwrap();
         assert!(c[0] < -4.9 && c[1].abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn a_nan_anywhere_gives_no_ground_point() {
+        let cam = CameraConfig::sitl_default();
+        let level = AttitudeRad::default();
+        let p = GroundProjector::new(&cam, level, 50.0);
+        assert_eq!(p.ground_offset(f64::NAN, 10.0), None);
+        assert_eq!(p.ground_offset(10.0, f64::INFINITY), None);
+        assert_eq!(p.pixel_of([f64::NAN, 0.0]), None);
+        let nan_att = AttitudeRad {
+            roll: f64::NAN,
+            ..Default::default()
+        };
+        assert_eq!(
+            GroundProjector::new(&cam, nan_att, 50.0).center_offset(),
+            None
+        );
+        assert_eq!(
+            GroundProjector::new(&cam, level, f64::NAN).center_offset(),
+            None
+        );
+        assert_eq!(
+            GroundProjector::new(&cam, level, f64::INFINITY).center_offset(),
+            None
+        );
     }
 
     proptest! {

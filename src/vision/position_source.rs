@@ -165,6 +165,8 @@ pub struct VisionStats {
     pub fixes: u64,
     /// Verified candidates refused by the drift gate.
     pub gate_rejections: u64,
+    /// Frames a live camera delivered while the pipeline was busy, dropped for a newer one.
+    pub backlog_dropped: u64,
 }
 
 /// Relocalization frequency: every n-th frame during an outage.
@@ -605,6 +607,7 @@ impl VisionSource {
                             return Err(e);
                         }
                     };
+                    worker.stats.backlog_dropped = src.skipped();
                     // Poses for this frame may still be in the channel.
                     while let Ok(c) = cmd_rx.try_recv() {
                         worker.command(c);
@@ -765,7 +768,7 @@ impl PositionSource for VisionSource {
         Some(serde_json::json!({
             "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
             "frame_errors": s.frame_errors, "no_pose": s.no_pose, "keyframes": s.keyframes,
-            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
+            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections, "backlog_dropped": s.backlog_dropped,
         }))
     }
 }

@@ -47,7 +47,159 @@ pub trait FrameSource: Send {
     fn clock(&self) -> FrameClock {
         FrameClock::Autopilot
     }
+    /// Frames dropped so far because a newer one arrived before they were taken (see
+    /// [`Newest`]); 0 for sources that deliver every frame.
+    fn skipped(&self) -> u64 {
+        0
+    }
 }
+
+/// What the grabber thread of [`Newest`] left for the consumer.
+#[derive(Default)]
+struct Slot {
+    frame: Option<Frame>,
+    /// The source's end or error, after which the grabber stops.
+    end: Option<Result<(), VisionError>>,
+    skipped: u64,
+}
+
+struct Shared {
+    slot: std::sync::Mutex<Slot>,
+    ready: std::sync::Condvar,
+    stop: std::sync::atomic::AtomicBool,
+}
+
+/// A live source read on a thread of its own, handing over only the **newest** frame: when
+/// the pipeline is slower than the camera (a busy CPU), the backlog is dropped instead of
+/// growing, so the estimate never falls behind real time (issue 10: on ArduCopter SITL the
+/// vision thread handled 11 of 15 frames/s, its backlog grew, and the estimate went stale).
+/// Replays (directories, files) are not wrapped: every frame of a replay counts.
+pub struct Newest {
+    what: String,
+    clock: FrameClock,
+    shared: std::sync::Arc<Shared>,
+    wait: Duration,
+    last_skipped: u64,
+}
+
+impl std::fmt::Debug for Newest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Newest").field("what", &self.what).finish()
+    }
+}
+
+impl Newest {
+    /// Starts reading `inner` on its own thread. `wait` bounds how long
+    /// [`FrameSource::next_frame`] waits for a frame before it reports a timeout.
+    pub fn spawn(mut inner: Box<dyn FrameSource>, wait: Duration) -> Result<Self, VisionError> {
+        let what = inner.describe();
+        let clock = inner.clock();
+        let shared = std::sync::Arc::new(Shared {
+            slot: std::sync::Mutex::new(Slot::default()),
+            ready: std::sync::Condvar::new(),
+            stop: std::sync::atomic::AtomicBool::new(false),
+        });
+        let theirs = shared.clone();
+        std::thread::Builder::new()
+            .name("camera".into())
+            .spawn(move || {
+                use std::sync::atomic::Ordering;
+                while !theirs.stop.load(Ordering::Relaxed) {
+                    let r = inner.next_frame();
+                    let Ok(mut slot) = theirs.slot.lock() else {
+                        return;
+                    };
+                    let done = match r {
+                        Ok(Some(f)) => {
+                            if slot.frame.replace(f).is_some() {
+                                slot.skipped += 1;
+                            }
+                            false
+                        }
+                        Ok(None) => {
+                            slot.end = Some(Ok(()));
+                            true
+                        }
+                        Err(e) => {
+                            slot.end = Some(Err(e));
+                            true
+                        }
+                    };
+                    drop(slot);
+                    theirs.ready.notify_one();
+                    if done {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| VisionError::Io {
+                what: "spawn camera thread".into(),
+                source: e,
+            })?;
+        Ok(Self {
+            what,
+            clock,
+            shared,
+            wait,
+            last_skipped: 0,
+        })
+    }
+}
+
+impl Drop for Newest {
+    fn drop(&mut self) {
+        // The grabber ends after its current read (bounded by the source's own timeout).
+        self.shared
+            .stop
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl FrameSource for Newest {
+    fn describe(&self) -> String {
+        format!("{} (newest frame)", self.what)
+    }
+    fn clock(&self) -> FrameClock {
+        self.clock
+    }
+    fn skipped(&self) -> u64 {
+        self.last_skipped
+    }
+    fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
+        let poisoned = || VisionError::Frame {
+            reason: format!("{}: camera thread failed", self.what),
+        };
+        let deadline = Instant::now() + self.wait;
+        let mut slot = self.shared.slot.lock().map_err(|_| poisoned())?;
+        loop {
+            self.last_skipped = slot.skipped;
+            if let Some(f) = slot.frame.take() {
+                return Ok(Some(f));
+            }
+            if let Some(end) = slot.end.take() {
+                // Said once; later calls see the end again as "ended".
+                slot.end = Some(Ok(()));
+                return end.map(|()| None);
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(VisionError::Timeout {
+                    what: format!("frame from {}", self.what),
+                    after: self.wait,
+                });
+            }
+            slot = self
+                .shared
+                .ready
+                .wait_timeout(slot, left)
+                .map_err(|_| poisoned())?
+                .0;
+        }
+    }
+}
+
+/// How long a live source may stay silent before a read reports a timeout.
+const LIVE_FRAME_WAIT: Duration = Duration::from_secs(5);
 
 /// Where the daemon's frames come from (`vision.frames` in the configuration).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -105,11 +257,17 @@ impl FrameAddress {
         epoch: Instant,
         size_px: (u32, u32),
     ) -> Result<Box<dyn FrameSource>, VisionError> {
-        Ok(match self {
+        let src: Box<dyn FrameSource> = match self {
             Self::Sitl(a) => Box::new(SitlStreamSource::connect(a, Duration::from_secs(2))?),
             Self::Dir(d) => Box::new(ImageDirSource::open(d)?),
             Self::Capture(t) => Box::new(VideoCaptureSource::open(t.clone(), epoch, size_px)?),
-        })
+        };
+        if self.reopens() {
+            // Live: the newest frame only, the backlog dropped.
+            Ok(Box::new(Newest::spawn(src, LIVE_FRAME_WAIT)?))
+        } else {
+            Ok(src)
+        }
     }
 }
 
@@ -460,6 +618,70 @@ impl FrameSource for VideoCaptureSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A camera at `period` per frame, `n` frames, then the end.
+    struct Ticker {
+        n: u64,
+        seq: u64,
+        period: Duration,
+    }
+
+    impl FrameSource for Ticker {
+        fn describe(&self) -> String {
+            "ticker".into()
+        }
+        fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
+            if self.seq == self.n {
+                return Ok(None);
+            }
+            std::thread::sleep(self.period);
+            self.seq += 1;
+            Ok(Some(Frame {
+                seq: self.seq,
+                t_us: self.seq * 1000,
+                image: Mat::default(),
+            }))
+        }
+    }
+
+    #[test]
+    fn a_slow_consumer_gets_the_newest_frame_and_the_backlog_is_dropped() {
+        let cam = Ticker {
+            n: 40,
+            seq: 0,
+            period: Duration::from_millis(2),
+        };
+        let mut src = Newest::spawn(Box::new(cam), Duration::from_secs(5)).unwrap();
+        let mut seen = Vec::new();
+        while let Some(f) = src.next_frame().unwrap() {
+            seen.push(f.seq);
+            // A pipeline ten times slower than the camera.
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+        assert_eq!(
+            seen.last(),
+            Some(&40),
+            "the newest frame is never lost: {seen:?}"
+        );
+        assert!(seen.len() < 15, "a backlog was delivered: {seen:?}");
+        assert_eq!(src.skipped() + seen.len() as u64, 40);
+        // The end is reported again, not turned into a hang.
+        assert!(src.next_frame().unwrap().is_none());
+    }
+
+    #[test]
+    fn a_silent_live_camera_times_out_instead_of_blocking() {
+        let cam = Ticker {
+            n: 2,
+            seq: 0,
+            period: Duration::from_secs(3),
+        };
+        let mut src = Newest::spawn(Box::new(cam), Duration::from_millis(50)).unwrap();
+        let t = Instant::now();
+        assert!(matches!(src.next_frame(), Err(VisionError::Timeout { .. })));
+        assert!(t.elapsed() < Duration::from_secs(2));
+    }
 
     #[test]
     fn capture_targets_parse() {

@@ -286,17 +286,27 @@ def test_the_vision_map_survives_a_daemon_restart() -> None:
     assert done and done["source"]["fixes"] >= 1, (done, r.first(event="homing_failed"))
 
 
-def test_a_camera_failure_while_homing_lands_instead_of_flying_blind() -> None:
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_camera_failure_while_homing_lands_instead_of_flying_blind(flavour: str) -> None:
     """The camera dies during the homing: no estimate for 2 s ends the homing with LAND (the
-    daemon must not fly on its last estimate), and it says why."""
+    daemon must not fly on its last estimate), and it says why. Nothing stale is fed after
+    the camera died, and ArduPilot is back on source set 1 before the LAND: on source set 2
+    with no vision data the real ArduCopter ran off at 10-13 m/s instead of landing."""
     scn = short_scenario(30.0, takeoff_alt_m=30)
-    r = fly(Flight("px4", scn, duration_s=60.0, vision=True, kill_camera_at_s=33.0,
-                   stop_when=arrived, linger_s=2.0))
+    r = fly(Flight(flavour, scn, duration_s=60.0, vision=True, kill_camera_at_s=33.0,
+                   stop_when=arrived, linger_s=4.0))
     assert r.first(event="homing_started")
     failed = r.first(event="homing_failed")
     assert failed and "position source silent" in failed["reason"], failed
     assert not r.first(event="arrived")
     assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, 30.0)), modes_after(r, 30.0)
+    if flavour == "ardupilot":
+        sets = [e for e in r.events if e["event"] == "ekf_source_set"]
+        assert [e["set"] for e in sets][-2:] == [2, 1], sets
+        # Set 1 was asked for before the homing gave up (the feed went stale first).
+        assert sets[-1]["t_s"] <= failed["t_s"], (sets, failed)
+        land = [t for t in r.truth if t["mode"] == "LAND"]
+        assert land and land[0]["ekf_source_set"] == 1, land[:1]
 
 
 def test_a_camera_that_does_not_match_its_configuration_is_refused_by_name() -> None:
