@@ -773,7 +773,8 @@ mod tests {
                 let (sp, p) = ex.step(pos, alt + 30.0);
                 proptest::prop_assert!(sp.vel_m_s.is_finite() && sp.up_m_s.is_finite(), "{sp:?}");
                 let fault_now = p.iter().any(|p| matches!(p, Progress::Fault(_)));
-                if !(pos.is_finite() && alt.is_finite()) && !faulted {
+                let bad_input = !(pos.is_finite() && alt.is_finite());
+                if bad_input && !faulted {
                     proptest::prop_assert!(fault_now, "no fault for {pos:?} / {alt}");
                 }
                 faulted |= fault_now;
