@@ -1,0 +1,174 @@
+"""`homeward run` against the REAL PX4 SITL (SIH simulator), in real time.
+
+Every figure is measured on SIH's true state (HIL_STATE_QUATERNION through the truth bridge of
+sitl/real_autopilot/px4.py), not on what PX4 or the daemon believe. One flight is a PX4 boot
+(~12 s), a take-off to 30 m, an L-shaped AUTO.MISSION, a GPS cut two thirds along the second
+leg (MAV_CMD_INJECT_FAILURE), and whatever follows until the vehicle disarms: about two
+minutes each.
+
+Only one PX4 runs at a time (a file lock in px4.py; they are also one xdist group for
+``--dist loadgroup``). The no-companion baseline is flown once per session and shared.
+Skipped when ../shared/px4/bin/px4 (or HOMEWARD_PX4_DIR) is absent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterator
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "sitl"))
+
+import homing_run  # noqa: E402
+from real_autopilot import px4  # noqa: E402
+
+BIN = homing_run.default_binary()
+WHY_NOT = px4.px4_available()
+pytestmark = [
+    pytest.mark.skipif(WHY_NOT is not None, reason=f"real PX4 SITL not available: {WHY_NOT}"),
+    pytest.mark.xdist_group("px4"),
+]
+needs_daemon = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
+
+MARGIN_M = 15.0
+"""'No worse than no companion': touchdown at most this much farther from home than the
+baseline's. PX4's blind land after a GPS cut dead-reckons and drifts (measured 19 m from the
+cut point in one run), so two blind landings from the same cut point differ by metres."""
+
+
+def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@pytest.fixture(scope="session")
+def baseline(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The no-companion flight (PX4's own failsafe after the GPS cut), flown once per session
+    whatever the number of xdist workers: its summary is cached beside the workers' temp dirs."""
+    root = _shared_root(tmp_path_factory)
+    cache = root / "px4-baseline.json"
+    with _file_lock(root / "px4-baseline.lock"):
+        if cache.exists():
+            return json.loads(cache.read_text())
+        r, x = px4.fly(px4.SCENARIOS["baseline"])
+        s = px4.summary(r, x)
+        s["texts"] = x.texts
+        s["params"] = x.params
+        cache.write_text(json.dumps(s, default=str))
+        return s
+
+
+def _report(name: str, s: dict[str, Any]) -> str:
+    text = json.dumps(s, default=str, sort_keys=True)
+    print(f"\nPX4 SIH {name}: {text}")
+    return text
+
+
+def _never_worse(s: dict[str, Any], base: dict[str, Any]) -> None:
+    """Touches down, disarms, and no farther from home than the no-companion baseline + margin."""
+    assert s["touchdown_from_home_m"] is not None, s
+    assert s["disarmed"], f"not disarmed after the cut: {s}"
+    limit = base["touchdown_from_home_m"] + MARGIN_M
+    assert s["touchdown_from_home_m"] <= limit, (
+        f"touched down {s['touchdown_from_home_m']:.1f} m from home, the baseline "
+        f"{base['touchdown_from_home_m']:.1f} m (+{MARGIN_M} m): {s}")
+
+
+def test_a_baseline_no_companion_blind_land(baseline: dict[str, Any]) -> None:
+    s = baseline
+    _report("baseline", s)
+    assert s["mission_ok"], s
+    assert s["params"].get("SYS_FAILURE_EN") == 1.0, s["params"]
+    # PX4's failsafe after the GPS cut: "Failsafe activated", Land (blind: no position), it
+    # lands and disarms by itself.
+    assert "AUTO.LAND" in s["modes_after_cut"], s["modes_after_cut"]
+    assert any("ailsafe" in t for t in s["texts"]), s["texts"]
+    assert s["disarmed"] and s["disarm_after_cut_s"] < 100.0, s
+    assert s["touchdown_from_home_m"] is not None
+    # It comes down near the cut point (dead-reckoned drift only), far from home.
+    assert s["touchdown_from_cut_m"] < 40.0, s
+    assert s["touchdown_from_home_m"] > 30.0, s
+
+
+@needs_daemon
+def test_b_ev_ctrl_default_daemon_does_not_count_on_vision(baseline: dict[str, Any]) -> None:
+    """PX4's default EKF2_EV_CTRL 0: EKF2 ignores VISION_POSITION_ESTIMATE, so a vision-fed
+    takeover cannot work (measured: PX4 throws OFFBOARD out ~4 s later, "blind land"). The
+    vehicle must end no worse than without the companion, and the daemon must say why."""
+    r, x = px4.fly(px4.SCENARIOS["vision-ev0"])
+    s = px4.summary(r, x, 5.0)
+    s["ev_ctrl_events"] = px4.events_mentioning(r, "EKF2_EV_CTRL")[:3]
+    _report("EKF2_EV_CTRL 0", s)
+    assert x.params.get("EKF2_EV_CTRL@boot") == 0.0, x.params
+    assert r.first(event="started"), [e.get("event") for e in r.events][:20]
+    _never_worse(s, baseline)
+    assert s["ev_ctrl_events"], (
+        "the daemon never mentioned EKF2_EV_CTRL (it should read it at start-up and refuse a "
+        "vision-fed takeover loudly while it is 0); its events: "
+        + ", ".join(sorted({str(e.get('event')) for e in r.events})))
+
+
+@needs_daemon
+def test_c_vision_homing_with_ev_ctrl_set(baseline: dict[str, Any]) -> None:
+    """EKF2_EV_CTRL 1 (+ EKF2_EV_NOISE_MD 1, EKF2_EVP_NOISE 0.5, EKF2_EV_DELAY 100 at boot): the
+    daemon takes OFFBOARD after the cut, feeds its vision estimate and flies home."""
+    flight = px4.SCENARIOS["vision"]
+    r, x = px4.fly(flight)
+    s = px4.summary(r, x, flight.homing_speed_m_s)
+    _report("vision homing", s)
+    assert x.params.get("EKF2_EV_CTRL") == 1.0, x.params
+    assert r.first(event="position_source", ready=True), r.all(event="position_source")
+    assert r.first(event="homing_started"), [e.get("event") for e in r.events]
+    # Takeover: PX4 reports the GPS bad (GPS_RAW_INT fix 0) about 1 s after the injection; the
+    # daemon debounces 0.5 s and must be in OFFBOARD within 1 s of that report.
+    assert s["takeover_after_gps_bad_s"] is not None and s["takeover_after_gps_bad_s"] <= 1.0, s
+    # It flew on vision: OFFBOARD held until our own hand-back, relocalization fixes.
+    assert r.first(event="arrived"), (r.first(event="homing_failed"), s["modes_after_cut"])
+    assert s["fixes"] is not None and s["fixes"] >= 3, s
+    assert s["max_speed_homing_m_s"] <= flight.homing_speed_m_s + 1.5, s
+    _never_worse(s, baseline)
+    assert s["touchdown_from_home_m"] < baseline["touchdown_from_home_m"] - 30.0, (s, baseline)
+    if s["touchdown_from_home_m"] > 3.0:
+        yaw = (s.get("yaw_error_deg") or {}).get("mean_after_cut")
+        fix = s.get("fix_error_m_median")
+        pytest.xfail(
+            f"home by vision on real PX4 SIH, but {s['touchdown_from_home_m']:.1f} m from home (target 3 m): "
+            f"relocalization fixes {fix if fix is None else round(fix, 1)} m off the truth (median); PX4's "
+            f"estimated yaw (ATTITUDE) is {yaw if yaw is None else round(yaw, 1)} deg off SIH's true yaw "
+            "and the vision pipeline maps and relocalizes with PX4's yaw")
+
+
+@needs_daemon
+def test_d_camera_killed_mid_homing_lands_near_where_it_was(baseline: dict[str, Any]) -> None:
+    """The camera renderer dies 6 s into the homing: the daemon must stop homing (no estimate
+    for 2 s) and stop its vision feed so PX4's no-aid failsafe lands where the vehicle is."""
+    flight = px4.SCENARIOS["camera-kill"]
+    r, x = px4.fly(flight)
+    s = px4.summary(r, x, flight.homing_speed_m_s)
+    _report("camera killed", s)
+    assert r.first(event="homing_started"), [e.get("event") for e in r.events]
+    assert r.first(event="test_camera_killed"), s
+    failed = r.first(event="homing_failed")
+    assert failed and "position source silent" in failed["reason"], failed
+    assert not r.first(event="arrived")
+    assert any(m == "AUTO.LAND" for m in s["modes_after_cut"]), s["modes_after_cut"]
+    _never_worse(s, baseline)
+    assert s["touchdown_from_camera_kill_m"] is not None and s["touchdown_from_camera_kill_m"] <= 30.0, s
