@@ -31,8 +31,9 @@ enum Command {
     BenchStep(BenchStepArgs),
     /// Every strategy on the three Table 1 data sets, as a Markdown table.
     Compare(Table1Args),
-    /// The daemon, monitor only for now: MAVLink link, GPS-loss detection, state machine;
-    /// reports JSON lines on stdout and never commands the vehicle.
+    /// The daemon: maps the flown path while GPS is good, detects GPS loss, takes control
+    /// (PX4 OFFBOARD, ArduPilot GUIDED) when armed, airborne, enabled and ready, and flies
+    /// home on drift-bounded shortcuts; JSON-line events on stdout (docs/daemon.md).
     Run {
         /// Configuration file.
         #[arg(long, default_value = "config/homeward.toml")]
@@ -537,26 +538,27 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
     Ok(())
 }
 
+/// `check-config`: three stages, each only if the one before passed: the file (a regular
+/// file, not too big), the configuration itself (parse and ranges), and the machine (state
+/// directory writable, link host resolvable, serial device present).
 fn cmd_check_config(path: &std::path::Path) -> Result<()> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    match homeward::daemon::config::parse(&text) {
-        Ok(_) => {
-            println!("{}: ok", path.display());
-            Ok(())
-        }
-        Err(errors) => {
-            for e in &errors {
-                eprintln!("{}: {e}", path.display());
-            }
-            bail!("{}: {} problem(s)", path.display(), errors.len())
-        }
+    let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
+    let errors = match homeward::daemon::config::parse(&text) {
+        Ok(cfg) => cfg.check_machine(),
+        Err(errors) => errors,
+    };
+    if errors.is_empty() {
+        println!("{}: ok", path.display());
+        return Ok(());
     }
+    for e in &errors {
+        eprintln!("{}: {e}", path.display());
+    }
+    bail!("{}: {} problem(s)", path.display(), errors.len())
 }
 
 fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
     let mut cfg = homeward::daemon::config::parse(&text).map_err(|errors| {
         anyhow::anyhow!(
             "{}: {}",

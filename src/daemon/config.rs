@@ -377,7 +377,25 @@ impl Config {
             l.telemetry_hz.to_string(),
             "must be within 1-100 Hz",
         );
+        check(
+            l.source_component != 0,
+            "link.source_component",
+            l.source_component.to_string(),
+            "must be 1-255 (0 is MAV_COMP_ID_ALL, a broadcast)",
+        );
+        check(
+            !(l.source_system == l.target_system && l.source_component == l.target_component),
+            "link.source_component",
+            l.source_component.to_string(),
+            "must differ from link.target_component on the same system id (the daemon would answer for the autopilot)",
+        );
         let g = &self.gps_loss;
+        check(
+            g.min_satellites <= 40,
+            "gps_loss.min_satellites",
+            g.min_satellites.to_string(),
+            "must be 0-40 (a receiver sees about 30 at most: more would never map)",
+        );
         check(
             (2..=6).contains(&g.min_fix_type),
             "gps_loss.min_fix_type",
@@ -508,11 +526,144 @@ impl Config {
         }
         errors
     }
+
+    /// Checks against this machine (the last stage of `check-config`, after the parse and
+    /// [`Self::validate`]): the state directory can be created and written (not on a
+    /// read-only filesystem, not under a file), the link's host resolves, a serial device
+    /// exists. Writes and removes one probe file in the state directory.
+    pub fn check_machine(&self) -> Vec<ConfigError> {
+        let mut errors = Vec::new();
+        let dir = &self.mapping.state_dir;
+        let probe = dir.join(".homeward-check-config");
+        let r = std::fs::create_dir_all(dir)
+            .and_then(|()| std::fs::write(&probe, b"probe"))
+            .and_then(|()| std::fs::remove_file(&probe));
+        if let Err(e) = r {
+            errors.push(ConfigError {
+                key: "mapping.state_dir".into(),
+                value: format!("{dir:?}"),
+                problem: format!("cannot create and write files there: {e}"),
+            });
+        }
+        let c = &self.link.connection;
+        let parts: Vec<&str> = c.split(':').collect();
+        match parts.as_slice() {
+            ["serial", dev, _] => {
+                if !std::path::Path::new(dev).exists() {
+                    errors.push(ConfigError {
+                        key: "link.connection".into(),
+                        value: format!("{c:?}"),
+                        problem: format!("serial device {dev} does not exist"),
+                    });
+                }
+            }
+            [_, host, port] => {
+                use std::net::ToSocketAddrs;
+                if let Err(e) = format!("{host}:{port}").to_socket_addrs() {
+                    errors.push(ConfigError {
+                        key: "link.connection".into(),
+                        value: format!("{c:?}"),
+                        problem: format!("host {host:?} does not resolve: {e}"),
+                    });
+                }
+            }
+            _ => {}
+        }
+        errors
+    }
+}
+
+/// The largest configuration file read, bytes.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Reads a configuration file: a regular file (a FIFO or a device would block the reader
+/// forever) of at most [`MAX_CONFIG_BYTES`].
+pub fn read_file(path: &std::path::Path) -> Result<String, String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if !meta.is_file() {
+        return Err(format!(
+            "{}: not a regular file (a FIFO, device or directory is refused)",
+            path.display()
+        ));
+    }
+    if meta.len() > MAX_CONFIG_BYTES {
+        return Err(format!(
+            "{}: {} bytes, more than the {MAX_CONFIG_BYTES} a configuration may have",
+            path.display(),
+            meta.len()
+        ));
+    }
+    std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn keys(errors: &[ConfigError]) -> Vec<String> {
+        errors.iter().map(|e| e.key.clone()).collect()
+    }
+
+    #[test]
+    fn ids_and_satellites_that_can_never_work_are_refused_by_name() {
+        for (toml, key) in [
+            (
+                "[gps_loss]\nmin_satellites = 255\n",
+                "gps_loss.min_satellites",
+            ),
+            ("[link]\nsource_component = 0\n", "link.source_component"),
+            (
+                "[link]\nsource_system = 1\ntarget_system = 1\nsource_component = 1\ntarget_component = 1\n",
+                "link.source_component",
+            ),
+        ] {
+            let errors = parse(toml).expect_err(toml);
+            assert!(keys(&errors).iter().any(|k| k == key), "{toml}: {errors:?}");
+        }
+    }
+
+    #[test]
+    fn the_machine_stage_finds_unwritable_state_dirs_and_unresolvable_hosts() {
+        let base = std::env::temp_dir().join(format!("homeward-cfg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        std::fs::create_dir_all(&base).unwrap();
+        let file = base.join("a-file");
+        std::fs::write(&file, b"x").unwrap();
+        let mut cfg = Config::default();
+        cfg.link.connection = "udpin:127.0.0.1:14540".into();
+        cfg.mapping.state_dir = base.join("state");
+        assert_eq!(cfg.check_machine(), vec![], "a good machine");
+        for dir in [
+            file.join("under"),
+            std::path::PathBuf::from("/proc/homeward-state"),
+        ] {
+            cfg.mapping.state_dir = dir.clone();
+            assert_eq!(keys(&cfg.check_machine()), ["mapping.state_dir"], "{dir:?}");
+        }
+        cfg.mapping.state_dir = base.join("state");
+        cfg.link.connection = "tcpout:no-such-host.invalid:5760".into();
+        assert_eq!(keys(&cfg.check_machine()), ["link.connection"]);
+        cfg.link.connection = "serial:/dev/no-such-tty:57600".into();
+        assert_eq!(keys(&cfg.check_machine()), ["link.connection"]);
+        let _ = std::fs::remove_dir_all(&base);
+    }
+
+    #[test]
+    fn a_fifo_or_a_directory_is_not_read_as_a_configuration() {
+        let base = std::env::temp_dir().join(format!("homeward-fifo-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        std::fs::create_dir_all(&base).unwrap();
+        let fifo = base.join("cfg.toml");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            // Before: read_to_string on a FIFO blocked until a writer came.
+            let e = read_file(&fifo).unwrap_err();
+            assert!(e.contains("not a regular file"), "{e}");
+        }
+        assert!(read_file(&base).unwrap_err().contains("not a regular file"));
+        assert!(read_file(&base.join("missing.toml")).is_err());
+        let _ = std::fs::remove_dir_all(&base);
+    }
 
     #[test]
     fn the_shipped_config_is_valid_and_equals_the_defaults() {

@@ -4,7 +4,10 @@
 //! # Storage
 //! `STATE_DIR/map.jsonl`: a header line (`{"homeward_map":1,"home":{...}}`), then one line
 //! per keyframe, appended and `fdatasync`ed as it is made (at 5 m spacing and 10 m/s, two
-//! small writes a second). A crash can only cut the last line short; the reader skips a line
+//! small writes a second) by a writer thread ([`super::writer`]), never by the control loop.
+//! A keyframe is in memory the moment it is made, whatever the disk does: when the disk
+//! fails (full, I/O error) the write is retried every second, and lines the writer's queue
+//! cannot take wait in [`KeyframeMap`] until it can ([`KeyframeMap::pump`]). A crash can only cut the last line short; the reader skips a line
 //! it cannot parse (and says so), and the writer starts a fresh line after a cut one. A map
 //! whose home differs from the autopilot's by more than [`SAME_HOME_M`] is archived
 //! (`map-<unix seconds>.jsonl`) rather than reused, and so is the map of a finished flight
@@ -14,12 +17,18 @@
 //! A keyframe is about 100 bytes here (the vision part adds its descriptors elsewhere): at
 //! 5 m spacing, 20 KiB per km. No culling is needed for the geometry.
 
+use super::writer::{AppendWriter, Push, Sink, Status};
 use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
 use crate::planner::EnuM;
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Keyframe lines the writer thread may hold queued.
+const WRITER_QUEUE: usize = 4096;
 
 /// A stored map is reused only if its home is within this of the autopilot's, metres.
 pub const SAME_HOME_M: f64 = 2.0;
@@ -67,7 +76,22 @@ pub struct KeyframeMap {
     spacing_m: f64,
     keyframes: Vec<Keyframe>,
     dir: PathBuf,
-    file: File,
+    writer: AppendWriter,
+    /// Lines the writer's queue could not take yet, oldest first.
+    unsaved: VecDeque<Vec<u8>>,
+    /// Lines handed to the writer.
+    queued: u64,
+}
+
+/// How the map's file is doing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DiskState {
+    /// The writer's counters and current error.
+    pub writer: Status,
+    /// Keyframes in memory not yet handed to the writer.
+    pub unsaved: usize,
+    /// Keyframes handed over and not yet written.
+    pub pending: u64,
 }
 
 fn map_path(dir: &Path) -> PathBuf {
@@ -144,13 +168,23 @@ impl KeyframeMap {
                 }
             }
         }
+        let writer = AppendWriter::spawn(
+            "map.jsonl",
+            Sink::File {
+                file,
+                durable: true,
+            },
+            WRITER_QUEUE,
+        )?;
         Ok((
             Self {
                 frame,
                 spacing_m,
                 keyframes,
                 dir: dir.to_path_buf(),
-                file,
+                writer,
+                unsaved: VecDeque::new(),
+                queued: 0,
             },
             report,
         ))
@@ -183,6 +217,8 @@ impl KeyframeMap {
             return Ok(OpenReport::default());
         }
         let dir = self.dir.clone();
+        // Lines still queued land in the archived file (the writer holds its handle).
+        self.pump();
         let archived = archive(&dir, wall_s)?;
         let (fresh, mut report) = Self::open(&dir, home, self.spacing_m, wall_s)?;
         *self = fresh;
@@ -191,7 +227,8 @@ impl KeyframeMap {
     }
 
     /// Offers a pose: it becomes a keyframe if it is at least the spacing (horizontally) from
-    /// the last one. Returns the keyframe made. The write is durable when this returns.
+    /// the last one. Returns the keyframe made. It is in memory at once and written (and
+    /// synced) by the writer thread; [`Self::disk`] tells how that goes.
     pub fn offer(
         &mut self,
         position: LatLonDeg,
@@ -215,10 +252,51 @@ impl KeyframeMap {
             pitch_rad: attitude_rad[1],
             yaw_rad: attitude_rad[2],
         };
-        writeln!(self.file, "{}", serde_json::to_string(&k)?)?;
-        self.file.sync_data()?;
+        let mut line = serde_json::to_vec(&k)?;
+        line.push(b'\n');
         self.keyframes.push(k);
+        self.unsaved.push_back(line);
+        self.pump();
         Ok(Some(k))
+    }
+
+    /// Hands waiting lines to the writer, in order, as far as its queue takes them.
+    pub fn pump(&mut self) {
+        while let Some(line) = self.unsaved.pop_front() {
+            match self.writer.push(line) {
+                Push::Queued => self.queued += 1,
+                Push::Full(l) | Push::Closed(l) => {
+                    self.unsaved.push_front(l);
+                    break;
+                }
+            }
+        }
+    }
+
+    /// How the file is doing.
+    pub fn disk(&self) -> DiskState {
+        let writer = self.writer.status();
+        DiskState {
+            pending: self.queued.saturating_sub(writer.written),
+            unsaved: self.unsaved.len(),
+            writer,
+        }
+    }
+
+    /// Waits up to `limit` until every keyframe is on the disk (tests, shutdown).
+    pub fn flush(&mut self, limit: Duration) -> bool {
+        let until = Instant::now() + limit;
+        loop {
+            self.pump();
+            let d = self.disk();
+            if d.unsaved == 0 && d.pending == 0 {
+                return true;
+            }
+            if Instant::now() >= until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
     }
 
     /// The keyframes, in flight order.
@@ -304,6 +382,7 @@ mod tests {
             9,
             "home and the first keyframe coincide: {pts:?}"
         );
+        assert!(m.flush(Duration::from_secs(10)));
         drop(m);
         let (m2, r2) = KeyframeMap::open(&dir, HOME, 5.0, 200.0).unwrap();
         assert_eq!(r2.loaded, 9);
@@ -320,6 +399,7 @@ mod tests {
             m.offer(north_of_home(10.0 * f64::from(i)), [0.0; 3], 0.0)
                 .unwrap();
         }
+        assert!(m.flush(Duration::from_secs(10)));
         drop(m);
         // Simulate a crash in the middle of writing a line.
         let mut f = OpenOptions::new()
@@ -331,6 +411,7 @@ mod tests {
         let (mut m, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
         assert_eq!((r.loaded, r.skipped_lines), (3, 1));
         m.offer(north_of_home(30.0), [0.0; 3], 0.0).unwrap();
+        assert!(m.flush(Duration::from_secs(10)));
         drop(m);
         let (m, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
         assert_eq!((r.loaded, r.skipped_lines), (4, 1));
@@ -343,6 +424,7 @@ mod tests {
         let dir = tmp("archive");
         let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 1000.0).unwrap();
         m.offer(north_of_home(0.0), [0.0; 3], 0.0).unwrap();
+        assert!(m.flush(Duration::from_secs(10)));
         drop(m);
         let elsewhere = north_of_home(50.0);
         let (m, r) = KeyframeMap::open(&dir, elsewhere, 5.0, 2000.0).unwrap();
@@ -354,6 +436,44 @@ mod tests {
         let r = m.new_flight(elsewhere, 3000.0).unwrap();
         assert!(r.archived.is_some());
         assert!(m.keyframes().is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_full_disk_keeps_every_keyframe_in_memory_and_the_loop_never_waits() {
+        // The writer of a map whose file is /dev/full: every write fails (ENOSPC).
+        let Ok(full) = OpenOptions::new().append(true).open("/dev/full") else {
+            return;
+        };
+        let dir = tmp("full");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        m.writer = AppendWriter::spawn(
+            "full",
+            Sink::File {
+                file: full,
+                durable: true,
+            },
+            4,
+        )
+        .unwrap();
+        let t = Instant::now();
+        for i in 0..2000 {
+            m.offer(north_of_home(5.0 * f64::from(i)), [0.0; 3], 0.0)
+                .unwrap();
+        }
+        // Before the writer thread, each offer wrote and synced inline, and a failed write
+        // dropped the keyframe from memory too.
+        assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+        assert_eq!(m.keyframes().len(), 2000);
+        assert!(m.planner_points().is_some());
+        let until = Instant::now() + Duration::from_secs(5);
+        while m.disk().writer.error.is_none() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let d = m.disk();
+        assert!(d.writer.error.is_some(), "{d:?}");
+        assert!(d.unsaved >= 1990, "{d:?}");
+        assert!(!m.flush(Duration::from_millis(50)));
         let _ = std::fs::remove_dir_all(&dir);
     }
 

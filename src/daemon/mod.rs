@@ -22,4 +22,6 @@ pub mod link;
 pub mod map;
 pub mod mav;
 pub mod run;
+pub mod timing;
 pub mod vehicle;
+pub mod writer;

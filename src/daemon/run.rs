@@ -23,7 +23,9 @@ use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
 use super::link::{Incoming, Link};
 use super::map::KeyframeMap;
 use super::mav::{self, Target, VisionFeed, Wanted};
+use super::timing::LoopTiming;
 use super::vehicle::{Flavour, NedM, VehicleState};
+use super::writer::{AppendWriter, Push, Sink};
 use crate::geo::LatLonDeg;
 use crate::planner::{DriftBound, EnuM, Strategy};
 use crate::vision::geometry::AttitudeRad;
@@ -33,8 +35,6 @@ use anyhow::{Context, Result};
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{GpsFixType, MavCmd, MavMessage, MavResult, MavSeverity};
 use serde_json::{Value, json};
-use std::fs::File;
-use std::io::Write;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// Messages requested from the autopilot: (id, rate or `None` for the telemetry rate, name).
@@ -156,7 +156,20 @@ struct Daemon {
     stats: HomingStats,
     last_progress_s: f64,
     last_watchdog_s: f64,
-    records: Option<File>,
+    /// `STATE_DIR/events.jsonl`, written off the loop.
+    records: Option<AppendWriter>,
+    /// Standard output, written off the loop (a slow or closed journal never stalls it).
+    console: Option<AppendWriter>,
+    /// Event lines dropped because a writer's queue was full (policy: drop and count).
+    events_dropped: u64,
+    /// Events dropped as last reported.
+    events_dropped_reported: u64,
+    /// The map file's write error as last reported.
+    map_disk_error: Option<String>,
+    /// Loop-timing counters (iterations, setpoint gaps).
+    timing: LoopTiming,
+    /// When they were last put in the flight record.
+    last_timing_s: f64,
     /// Events for the state machine posted while handling another.
     fsm_queue: Vec<Event>,
     /// The outage started off the mapped path (why): no takeover from there.
@@ -174,6 +187,9 @@ struct Daemon {
     /// Estimates refused for a non-finite number in them.
     rejected_estimates: u64,
 }
+
+/// Event lines each event writer may hold queued (stdout, events.jsonl).
+const EVENT_QUEUE: usize = 4096;
 
 /// Below this height above home (metres) no pose goes to the vision thread: the footprint
 /// is too small to map or track, and the vehicle is taking off or landing.
@@ -273,9 +289,22 @@ impl Daemon {
                     .append(true)
                     .open(cfg.mapping.state_dir.join("events.jsonl"))
             })
+            .and_then(|file| {
+                AppendWriter::spawn(
+                    "events.jsonl",
+                    Sink::File {
+                        file,
+                        durable: false,
+                    },
+                    EVENT_QUEUE,
+                )
+            })
             .map_err(|e| {
                 tracing::warn!(error = %e, dir = ?cfg.mapping.state_dir, "no flight record");
             })
+            .ok();
+        let console = AppendWriter::spawn("stdout", Sink::Stdout, EVENT_QUEUE)
+            .map_err(|e| tracing::warn!(error = %e, "no event output on stdout"))
             .ok();
         let fsm = Fsm::new(FsmConfig {
             enabled: cfg.homing.enabled,
@@ -318,6 +347,12 @@ impl Daemon {
             last_progress_s: f64::NEG_INFINITY,
             last_watchdog_s: f64::NEG_INFINITY,
             records,
+            console,
+            events_dropped: 0,
+            events_dropped_reported: 0,
+            map_disk_error: None,
+            timing: LoopTiming::default(),
+            last_timing_s: 0.0,
             fsm_queue: Vec::new(),
             off_map: None,
             pose_feed,
@@ -336,13 +371,15 @@ impl Daemon {
     fn emit(&mut self, mut v: Value) {
         v["t_s"] = json!(self.now());
         v["wall_s"] = json!(wall_s());
-        // Not println!: it panics when stdout is closed (a journal restart, `| head`), and a
-        // panic mid-homing would skip the land-on-stop path.
-        let _ = writeln!(std::io::stdout().lock(), "{v}");
-        if let Some(f) = &mut self.records
-            && writeln!(f, "{v}").is_err()
-        {
-            self.records = None;
+        // Never println!: it panics when stdout is closed (a journal restart, `| head`),
+        // and a panic mid-homing would skip the land-on-stop path; and never a blocking write
+        // on the loop that streams the setpoints. Queue full: dropped and counted.
+        let mut line = v.to_string().into_bytes();
+        line.push(b'\n');
+        for w in [&self.console, &self.records].into_iter().flatten() {
+            if !matches!(w.push(line.clone()), Push::Queued) {
+                self.events_dropped += 1;
+            }
         }
     }
 
@@ -378,6 +415,7 @@ impl Daemon {
                 _ = slow.tick() => Wake::Slow,
                 m = self.link.recv() => Wake::Link(m),
             };
+            let woke = Instant::now();
             match wake {
                 Wake::Stop => break,
                 Wake::Heartbeat => {
@@ -404,6 +442,7 @@ impl Daemon {
                 }
             }
             self.drain_fsm().await;
+            self.timing.iteration.add(woke.elapsed().as_secs_f64());
         }
         self.shutdown().await;
         Ok(())
@@ -440,7 +479,15 @@ impl Daemon {
             self.emit(json!({"event": "stopped_while_homing", "handed_back": "land", "land_acked": acked}));
         }
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-        self.emit(json!({"event": "stopped"}));
+        let map_saved = self
+            .map
+            .as_mut()
+            .is_none_or(|m| m.flush(Duration::from_secs(2)));
+        let timing = self.timing.report();
+        self.emit(json!({"event": "stopped", "map_saved": map_saved, "timing": timing}));
+        for w in [&mut self.console, &mut self.records].into_iter().flatten() {
+            w.close(Duration::from_secs(1));
+        }
     }
 
     /// LAND, after (ArduPilot) MAV_CMD_SET_EKF_SOURCE_SET 1 when the vision set is in use.
@@ -807,6 +854,7 @@ impl Daemon {
             self.link
                 .send(&mav::velocity_setpoint(self.target, ms, sp))
                 .await;
+            self.timing.setpoint_sent(t);
             self.on_progress(progress).await;
             if t - self.last_progress_s >= 10.0 {
                 self.last_progress_s = t;
@@ -822,6 +870,9 @@ impl Daemon {
             self.link
                 .send(&mav::velocity_setpoint(self.target, ms, hold))
                 .await;
+            self.timing.setpoint_sent(t);
+        } else {
+            self.timing.setpoints_paused();
         }
         self.feed_vision().await;
         self.update_source_set().await;
@@ -1064,8 +1115,37 @@ impl Daemon {
         self.emit(json!({"event": "ekf_source_set", "set": set}));
     }
 
+    /// The map's file and the event writers: hand over waiting keyframes, say when writing
+    /// fails and when it recovers (once each), and how many event lines were dropped.
+    fn check_writers(&mut self) {
+        let disk = self.map.as_mut().map(|m| {
+            m.pump();
+            m.disk()
+        });
+        if let Some(d) = disk
+            && d.writer.error != self.map_disk_error
+        {
+            self.map_disk_error.clone_from(&d.writer.error);
+            match &d.writer.error {
+                Some(e) => self.emit(json!({"event": "error", "text": format!("map.jsonl: {e}: keyframes kept in memory, writing retried every second"), "unsaved": d.unsaved, "pending": d.pending})),
+                None => self.emit(json!({"event": "map_disk_ok", "unsaved": d.unsaved, "pending": d.pending})),
+            }
+        }
+        if self.events_dropped != self.events_dropped_reported {
+            self.events_dropped_reported = self.events_dropped;
+            let n = self.events_dropped;
+            self.emit(json!({"event": "warning", "text": "event lines dropped: an output queue was full", "dropped": n}));
+        }
+    }
+
     async fn on_slow_tick(&mut self) {
         let t = self.now();
+        self.check_writers();
+        if t - self.last_timing_s >= 10.0 {
+            self.last_timing_s = t;
+            let timing = self.timing.report();
+            self.emit(json!({"event": "loop_timing", "timing": timing}));
+        }
         self.update_ready().await;
         let notes = self.source.as_mut().map(|s| s.notes()).unwrap_or_default();
         for n in notes {

@@ -270,6 +270,27 @@ def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
     assert "homeward.service" not in out.stderr, out.stderr
 
 
+def test_the_shipped_unit_can_open_the_shipped_camera_and_serial_links() -> None:
+    """The shipped configuration reads frames from a V4L2 device: the shipped unit must let
+    the service open it (DevicePolicy=closed allows only what DeviceAllow lists, and
+    /dev/videoN belongs to the video group), and serial autopilot links too."""
+    import tomllib
+
+    unit = (REPO / "config" / "homeward.service").read_text()
+    lines = [ln.strip() for ln in unit.splitlines() if not ln.strip().startswith("#")]
+    allow = {ln.split("=", 1)[1].split()[0] for ln in lines if ln.startswith("DeviceAllow=")}
+    groups = {g for ln in lines if ln.startswith("SupplementaryGroups=") for g in ln.split("=", 1)[1].split()}
+    assert "DevicePolicy=closed" in lines
+    cfg = tomllib.loads((REPO / "config" / "homeward.toml").read_text())
+    frames = cfg["vision"]["frames"]
+    if frames.startswith("device:"):
+        assert "char-video4linux" in allow, (frames, allow)
+        assert "video" in groups, groups
+    for tty in ("char-ttyS", "char-ttyAMA", "char-ttyACM", "char-ttyUSB"):
+        assert tty in allow, allow
+    assert "dialout" in groups, groups
+
+
 def test_the_vision_map_survives_a_daemon_restart() -> None:
     """SIGKILL mid-mission: the restarted daemon reloads the descriptor keyframes it had
     stored (each was fsynced as it was taken) and homes on them."""
