@@ -73,13 +73,11 @@ VISION_PARAMS: dict[str, float] = {
     # so only the horizontal position is worth fusing; height stays on the baro
     # (EKF2_HGT_REF 1) and yaw on the magnetometer.
     "EKF2_EV_CTRL": 1,
-    # 1: the observation noise comes from the parameters. The daemon's
-    # VISION_POSITION_ESTIMATE carries no covariance (all zeros), so with the default 0 PX4
-    # would use its lower bound EKF2_EVP_NOISE = 0.1 m: far too confident for visual odometry
-    # that drifts and relocalizes in metre steps.
-    "EKF2_EV_NOISE_MD": 1,
-    # One sigma of the vision position, metres (the daemon's fixes are within about 1 m).
-    "EKF2_EVP_NOISE": 0.5,
+    # 0 (PX4's default, set explicitly): the observation noise is the covariance the message
+    # carries (the daemon reports its estimate's sigma: ~0.5 m after a relocalization, growing
+    # with the odometry's drift), bounded below by EKF2_EVP_NOISE (0.1 m). 1 would replace it
+    # with EKF2_EVP_NOISE whatever the estimate's quality.
+    "EKF2_EV_NOISE_MD": 0,
 }
 """Parameters for a vision-fed takeover, set over MAVLink (PARAM_SET) before arming."""
 
@@ -285,6 +283,7 @@ class Px4Gcs:
         self._log = open(self.log_path, "w")
         self._truth = open(self.truth_path, "w")
         self._att = open(self.att_path, "w")
+        self._vision = open(workdir / "vision_feed.jsonl", "w")
         self.t0 = time.monotonic()
         # vehicle state (from the autopilot, component 1)
         self.mode: Optional[str] = None
@@ -405,8 +404,12 @@ class Px4Gcs:
         elif t == "COMMAND_ACK":
             self._event("ack", command=m.command, result=m.result)
         elif t == "VISION_POSITION_ESTIMATE":
-            # Forwarded from the companion's link: what the daemon feeds PX4's estimator.
-            self.latest["VISION_POSITION_ESTIMATE/rx"] = (now, self.boot_s, m)
+            # Forwarded from the companion's link (PX4 forwards messages without a target):
+            # what the daemon feeds PX4's estimator, with its arrival time.
+            boot_now = (now - min(d for _, d in self._att_env)) if self._att_env else None
+            self._vision.write(json.dumps({"rx_unix_s": time.time(), "rx_boot_s": boot_now, "usec": m.usec,
+                                           "n_m": m.x, "e_m": m.y, "var_m2": list(m.covariance)[0],
+                                           "reset_counter": getattr(m, "reset_counter", None)}) + "\n")
         elif t == "ESTIMATOR_STATUS" and "ESTIMATOR_STATUS" in self.latest:
             prev = self.latest["ESTIMATOR_STATUS"]
             if prev.flags != m.flags:
@@ -566,7 +569,7 @@ class Px4Gcs:
             with contextlib.suppress(Exception):
                 c.close()
         self._pose_sock.close()
-        for f in (self._log, self._truth, self._att):
+        for f in (self._log, self._truth, self._att, self._vision):
             with contextlib.suppress(Exception):
                 f.close()
 
@@ -628,6 +631,8 @@ class Px4Extras:
     disarmed_boot_s: Optional[float]
     mission_ok: bool
     yaw_error_deg: Optional[dict] = None
+    vision_feed: Optional[dict] = None
+    """The daemon's VISION_POSITION_ESTIMATE stream as PX4 got it (``vision_feed_stats``)."""
     """PX4's estimated yaw (ATTITUDE) minus SIH's true yaw, degrees (``yaw_error_deg``)."""
     camera_killed_boot_s: Optional[float] = None
     camera_killed_pos: Optional[tuple[float, float]] = None
@@ -804,6 +809,7 @@ def _fly_locked(flight: Px4Flight, workdir: Path, own: bool) -> tuple[homing_run
                 gcs_log.append(json.loads(line))
     spread = truth_time_error(workdir)
     yaw_err = yaw_error_deg(workdir, cut_boot)
+    feed = vision_feed_stats(workdir, events, truth)
     result = homing_run.Result(
         flavour="px4", events=events, truth=truth, cut_s=cut_boot,
         debounce_s=float(flight.config.get("gps_loss", {}).get("debounce_s", 0.5)),
@@ -816,7 +822,8 @@ def _fly_locked(flight: Px4Flight, workdir: Path, own: bool) -> tuple[homing_run
                        offset_s=gcs.offset_s if gcs else None, truth_time_error=spread,
                        offset_pairs=gcs.offset_pairs if gcs else 0, cut_boot_s=cut_boot, cut_pos=cut_pos,
                        disarmed_boot_s=disarmed_boot, mission_ok=mission_ok, camera_killed_boot_s=kill_boot,
-                       camera_killed_pos=kill_pos, notes=notes, yaw_error_deg=yaw_err)
+                       camera_killed_pos=kill_pos, notes=notes, yaw_error_deg=yaw_err,
+                       vision_feed=feed)
     (workdir / "extras.json").write_text(json.dumps(extras.__dict__, default=str, indent=1))
     if own and os.environ.get("HOMEWARD_KEEP_SITL") is None:
         shutil.rmtree(workdir, ignore_errors=True)
@@ -904,6 +911,46 @@ def yaw_error_deg(workdir: Path, after_s: Optional[float]) -> Optional[dict]:
     return out
 
 
+def vision_feed_stats(workdir: Path, events: list[dict], truth: list[dict]) -> Optional[dict]:
+    """Rate and age of the daemon's VISION_POSITION_ESTIMATEs, and their error against the truth.
+
+    Age at arrival: the message's ``usec`` is the estimate's camera-frame instant on the daemon's
+    clock (seconds since its start); the daemon's events carry that clock (``t_s``) and the Unix
+    time (``wall_s``), so frame time in Unix time = (wall_s - t_s) + usec, compared with our Unix
+    arrival time of the copy PX4 forwards to the GCS link (which adds PX4's forwarding delay,
+    a few ms)."""
+    try:
+        vf = [json.loads(x) for x in (workdir / "vision_feed.jsonl").read_text().splitlines() if x.strip()]
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not vf:
+        return {"count": 0}
+    starts = sorted(e["wall_s"] - e["t_s"] for e in events if isinstance(e.get("wall_s"), (int, float))
+                    and isinstance(e.get("t_s"), (int, float)))
+    out: dict[str, Any] = {"count": len(vf)}
+    span = (vf[-1]["rx_unix_s"] - vf[0]["rx_unix_s"])
+    out["rate_hz"] = (len(vf) - 1) / span if span > 0 else None
+    if starts:
+        start = starts[len(starts) // 2]
+        ages = sorted(1000.0 * (v["rx_unix_s"] - (start + v["usec"] / 1e6)) for v in vf)
+        out["age_ms_median"] = ages[len(ages) // 2]
+        out["age_ms_p90"] = ages[int(0.9 * (len(ages) - 1))]
+    # Error of each estimate against the truth at its arrival (PX4's local NED: the EKF origin,
+    # within a metre of the truth origin; x north, y east).
+    r = homing_run.Result("px4", [], truth, None, 0.0, 0.0, 0.0, 0, 0, [], workdir)
+    errs = []
+    for v in vf:
+        if v.get("rx_boot_s") is None:
+            continue
+        p = r.truth_at(v["rx_boot_s"])
+        if p is not None:
+            errs.append(math.hypot(v["e_m"] - p[0], v["n_m"] - p[1]))
+    if errs:
+        out["error_m_median"] = homing_run._median(errs)
+        out["error_m_max"] = max(errs)
+    return out
+
+
 def summary(r: homing_run.Result, x: Px4Extras, speed_m_s: Optional[float] = None) -> dict:
     """The figures the tests assert on and the README quotes."""
     cut = x.cut_boot_s
@@ -924,6 +971,7 @@ def summary(r: homing_run.Result, x: Px4Extras, speed_m_s: Optional[float] = Non
         "offset_s": x.offset_s, "truth_time_error": x.truth_time_error, "offset_pairs": x.offset_pairs,
         "mission_ok": x.mission_ok, "notes": x.notes,
         "yaw_error_deg": x.yaw_error_deg,
+        "vision_feed": x.vision_feed,
     }
     gps_bad = next((e["boot_s"] for e in x.gcs_log if e.get("event") == "gps" and e.get("fix_type", 3) < 3
                     and cut is not None and (e.get("boot_s") or 0) >= cut), None)

@@ -547,27 +547,24 @@ impl Config {
         }
         let c = &self.link.connection;
         let parts: Vec<&str> = c.split(':').collect();
-        match parts.as_slice() {
-            ["serial", dev, _] => {
-                if !std::path::Path::new(dev).exists() {
-                    errors.push(ConfigError {
-                        key: "link.connection".into(),
-                        value: format!("{c:?}"),
-                        problem: format!("serial device {dev} does not exist"),
-                    });
-                }
-            }
+        let problem = match parts.as_slice() {
+            ["serial", dev, _] => (!std::path::Path::new(dev).exists())
+                .then(|| format!("serial device {dev} does not exist")),
             [_, host, port] => {
                 use std::net::ToSocketAddrs;
-                if let Err(e) = format!("{host}:{port}").to_socket_addrs() {
-                    errors.push(ConfigError {
-                        key: "link.connection".into(),
-                        value: format!("{c:?}"),
-                        problem: format!("host {host:?} does not resolve: {e}"),
-                    });
-                }
+                format!("{host}:{port}")
+                    .to_socket_addrs()
+                    .err()
+                    .map(|e| format!("host {host:?} does not resolve: {e}"))
             }
-            _ => {}
+            _ => None,
+        };
+        if let Some(problem) = problem {
+            errors.push(ConfigError {
+                key: "link.connection".into(),
+                value: format!("{c:?}"),
+                problem,
+            });
         }
         errors
     }

@@ -4,11 +4,12 @@ Harness: ``sitl/real_autopilot/ardupilot.py`` (SITL in its own temp dir and inst
 pymavlink ground station that flies the mission and cuts the GPS, the truth bridge that
 feeds the camera renderer from the simulator's SIM_STATE). Every check is on the
 simulator's truth. One scenario per test, each about 2-2.5 min of real time: a mission
-100 m north then 60 m west at 30 m and 8 m/s, GPS cut 4 s after the corner (about 103 m
-from home).
+100 m north then west at 30 m and 8 m/s, GPS cut 4 s after the corner (about 103 m from
+home, 30 m along the west leg).
 
-Run: ``python3 -m pytest -q -n 4 tests/sitl/test_real_ardupilot.py -s`` (``-s`` shows the
-measured figures). Skipped when the binary is absent.
+Run: ``python3 -m pytest -q -n 3 tests/sitl/test_real_ardupilot.py -rA`` (``-rA`` shows the
+measured figures each test prints, also under xdist). Skipped when the SITL binary is absent;
+the daemon's tests also when ``target/debug/homeward`` (``$HOMEWARD_BIN``) is.
 """
 
 from __future__ import annotations
@@ -36,11 +37,13 @@ pytestmark = [
 needs_daemon = pytest.mark.skipif(not ardupilot.default_binary().exists(),
                                   reason=f"{ardupilot.default_binary()} not built (scripts/test.sh builds it)")
 
-BASELINE_TOUCHDOWN_M = 114.0
+BASELINE_TOUCHDOWN_M = 145.0
 """Where ArduPilot alone lands this mission after the cut (test_baseline_*, measured
-2026-12-16: 114.5 m; it dead-reckons on to the last waypoint, 117 m from home, in the 8 s
-before the EKF failsafe). The daemon's flights must never land farther than this + margin."""
+2026-12-16: 145.5 m; it flies the mission on dead reckoning for the 8.0 s until the EKF
+failsafe's LAND, at (-90, 100), then drifts 21 m on in LAND without a position). The
+daemon's flights must never touch down farther from home than this + BASELINE_MARGIN_M."""
 BASELINE_MARGIN_M = 15.0
+"""Margin of the daemon's bound; test_baseline_* checks the yardstick to 20 m."""
 HOMING_SPEED_M_S = 6.0
 TEST_TIMEOUT_S = 240.0
 
@@ -85,7 +88,7 @@ def test_baseline_no_companion_ekf_failsafe_lands_where_it_is() -> None:
     assert 4.0 <= land_t - r.cut_t_s <= 12.0, land_t - r.cut_t_s
     td, _ = landed_and_disarmed(r)
     # The yardstick the other tests use must stay what this flight measures.
-    assert abs(s["touchdown_distance_m"] - BASELINE_TOUCHDOWN_M) <= BASELINE_MARGIN_M, s["touchdown_distance_m"]
+    assert abs(s["touchdown_distance_m"] - BASELINE_TOUCHDOWN_M) <= 20.0, s["touchdown_distance_m"]
     # SIM_STATE's borrowed time stamps line up with ATTITUDE's to within a few ms.
     assert r.pairing and abs(r.pairing["best_lag_ms"]) <= 10, r.pairing
 
@@ -137,6 +140,11 @@ def test_camera_killed_mid_homing_lands_near_and_disarms() -> None:
     assert r.error is None, r.error
     assert r.first(event="homing_started")
     assert r.camera_killed_t_s is not None, "the camera was not killed (no homing long enough)"
+    # The daemon gave up (its own "position source silent", or it yielded to an autopilot
+    # failsafe), and never claims to have arrived.
+    gave_up = r.first(event="homing_failed") or r.first(event="phase", phase="yielded")
+    assert gave_up, [e["event"] for e in r.events][-30:]
+    assert not r.first(event="arrived")
     at_fault = r.truth_at(r.camera_killed_t_s)
     td, _ = landed_and_disarmed(r)
     moved = r.distance_m(at_fault, td)

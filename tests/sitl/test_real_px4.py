@@ -38,10 +38,11 @@ pytestmark = [
 ]
 needs_daemon = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
 
-MARGIN_M = 15.0
+MARGIN_M = 25.0
 """'No worse than no companion': touchdown at most this much farther from home than the
-baseline's. PX4's blind land after a GPS cut dead-reckons and drifts (measured 19 m from the
-cut point in one run), so two blind landings from the same cut point differ by metres."""
+baseline's. PX4's blind land after a GPS cut dead-reckons and drifts 15-24 m from the cut
+point (measured over five runs, in any direction), so two blind landings from the same cut
+point can be 20 m apart in their distance from home."""
 
 
 def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -128,7 +129,7 @@ def test_b_ev_ctrl_default_daemon_does_not_count_on_vision(baseline: dict[str, A
 
 @needs_daemon
 def test_c_vision_homing_with_ev_ctrl_set(baseline: dict[str, Any]) -> None:
-    """EKF2_EV_CTRL 1 (+ EKF2_EV_NOISE_MD 1, EKF2_EVP_NOISE 0.5, EKF2_EV_DELAY 100 at boot): the
+    """EKF2_EV_CTRL 1 (+ EKF2_EV_NOISE_MD 0, EKF2_EV_DELAY 100 at boot): the
     daemon takes OFFBOARD after the cut, feeds its vision estimate and flies home."""
     flight = px4.SCENARIOS["vision"]
     r, x = px4.fly(flight)
