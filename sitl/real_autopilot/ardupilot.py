@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import errno
 import fcntl
 import json
 import math
@@ -54,7 +53,6 @@ if str(SITL_DIR) not in sys.path:
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-import homing_run  # noqa: E402
 from fake_autopilot.geo import LatLonAlt, LocalTangentPlane, wrap_pi  # noqa: E402
 from homing_run import RENDERER, _Daemon, _median, default_binary, free_tcp_port, free_udp_port, write_config  # noqa: E402
 
@@ -229,6 +227,19 @@ class Sitl:
             self._lock.close()
             self._lock = None
         return rc
+
+
+def _dies_with_us(binary: Path, workdir: Path) -> Path:
+    """A wrapper that execs ``binary`` with PR_SET_PDEATHSIG (util-linux ``setpriv``), so a
+    daemon started by homing_run._Daemon dies with a killed test worker too (same pid, so its
+    CPU and memory sampling still work). Without setpriv: the binary itself."""
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        return binary
+    w = workdir / "homeward-pdeathsig.sh"
+    w.write_text(f'#!/bin/sh\nexec {setpriv} --pdeathsig KILL -- "{binary.resolve()}" "$@"\n')
+    w.chmod(0o755)
+    return w
 
 
 def connect_tcp(port: int, timeout_s: float, alive: Callable[[], bool] = lambda: True) -> Any:
@@ -937,7 +948,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None, progress: Optional[Calla
                 cfg.setdefault(sec, {}).update(keys)
             config_path = workdir / "homeward.toml"
             write_config(config_path, cfg)
-            daemon = _Daemon(Path(flight.binary), config_path, events, lock, lambda: None)
+            daemon = _Daemon(_dies_with_us(Path(flight.binary), workdir), config_path, events, lock, lambda: None)
             conn = connect_tcp(sitl.serial1, 30.0, alive=lambda: sitl.proc.poll() is None)
         else:
             conn = connect_tcp(sitl.serial0, 30.0, alive=lambda: sitl.proc.poll() is None)

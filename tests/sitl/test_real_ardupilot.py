@@ -57,6 +57,10 @@ def _hang_guard() -> Iterator[None]:
     faulthandler.cancel_dump_traceback_later()
 
 
+def _f(v: object, fmt: str = ".1f") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
 def report(name: str, r: Result) -> dict:
     s = r.summary()
     s.pop("counts", None)
@@ -124,10 +128,15 @@ def test_daemon_takes_over_and_brings_it_home() -> None:
     _never_worse_than_no_companion(r, s)
     ideal = s["arrived"] and s["touchdown_distance_m"] <= 3.0
     if not ideal:
+        feed = s["feed"] or {}
         pytest.xfail(
-            f"not home yet: touched down {s['touchdown_distance_m']:.1f} m from home, modes after the cut "
-            f"{s['modes_after_cut']}, arrived={s['arrived']}, {s['fixes']} fixes, "
-            f"texts {[t for t in r.texts(r.cut_t_s) if 'EKF' in t][:4]} (Rust side being fixed)")
+            f"not home yet (Rust side being fixed): touched down {_f(s['touchdown_distance_m'])} m from home "
+            f"(ArduPilot alone {BASELINE_TOUCHDOWN_M:.0f} m), disarmed at {s['disarmed_t_s']}, modes after the cut "
+            f"{s['modes_after_cut']}, homing {_f(s['homing_s'])} s, takeover {_f(takeover, '.2f')} s, "
+            f"arrived={s['arrived']}, {s['fixes']} fixes, max speed homing {_f(s['max_speed_homing_m_s'])} m/s "
+            f"(asked {HOMING_SPEED_M_S}), EKF texts {[t for t in r.texts(r.cut_t_s) if 'EKF' in t][:4]}, "
+            f"feed errors vs truth: position {feed.get('vpe_error_m')}, speed {feed.get('vse_error_m_s')} "
+            f"(claimed sigma {feed.get('vse_claimed_sigma_m_s')}), EKF velocity {feed.get('ekf_vel_error_m_s')}")
 
 
 @needs_daemon
