@@ -14,8 +14,10 @@
 //! when the vehicle arms again.
 //!
 //! # Memory
-//! A keyframe is about 100 bytes here (the vision part adds its descriptors elsewhere): at
-//! 5 m spacing, 20 KiB per km. No culling is needed for the geometry.
+//! A keyframe is 80 bytes in memory (the vision part adds its descriptors elsewhere) and a
+//! line of about 300 bytes on disk (full-precision JSON plus its checksum; ~57 KB per km was
+//! measured at 5 m spacing, 200 keyframes per km): 100 km of flight is 1.6 MB in memory and
+//! about 6 MB on disk.
 
 use super::writer::{AppendWriter, Push, Sink, Status};
 use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
@@ -32,6 +34,41 @@ const WRITER_QUEUE: usize = 4096;
 
 /// A stored map is reused only if its home is within this of the autopilot's, metres.
 pub const SAME_HOME_M: f64 = 2.0;
+
+/// A stored keyframe's `enu` may differ this much from the one recomputed from its WGS84
+/// position (the same computation, so only corruption differs), metres.
+pub const ENU_TOLERANCE_M: f64 = 0.01;
+
+/// One keyframe line: JSON, a tab, the CRC-32 of the JSON in hex.
+fn keyframe_line(k: &Keyframe) -> io::Result<Vec<u8>> {
+    let json = serde_json::to_string(k)?;
+    let crc = crc32fast::hash(json.as_bytes());
+    Ok(format!("{json}\t{crc:08x}\n").into_bytes())
+}
+
+/// A keyframe from a line, checked (see [`KeyframeMap::read`]); `None` if it fails.
+fn parse_line(line: &str, frame: &LocalFrame) -> Option<Keyframe> {
+    let json = match line.rsplit_once('\t') {
+        Some((json, crc)) => {
+            let stored = u32::from_str_radix(crc.trim(), 16).ok()?;
+            (crc32fast::hash(json.as_bytes()) == stored).then_some(json)?
+        }
+        None => line, // a map from before the checksum
+    };
+    let mut k: Keyframe = serde_json::from_str(json).ok()?;
+    if !k.position.is_valid() {
+        return None;
+    }
+    let enu = frame.to_enu(&k.position);
+    let off = (enu.east_m - k.enu.east_m)
+        .hypot(enu.north_m - k.enu.north_m)
+        .hypot(enu.up_m - k.enu.up_m);
+    if off.is_nan() || off > ENU_TOLERANCE_M {
+        return None;
+    }
+    k.enu = enu;
+    Some(k)
+}
 
 /// One keyframe: a pose while GPS was good.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -67,6 +104,8 @@ pub struct OpenReport {
     pub skipped_lines: usize,
     /// A previous map was archived here (different home, or a new flight).
     pub archived: Option<PathBuf>,
+    /// Why it was archived.
+    pub archived_why: Option<String>,
 }
 
 /// The keyframe map and its file.
@@ -137,7 +176,17 @@ impl KeyframeMap {
                     report.loaded = keyframes.len();
                     report.skipped_lines = skipped;
                 }
-                _ => report.archived = Some(archive(dir, wall_s)?),
+                Ok((h, _, _)) => {
+                    report.archived_why = Some(format!(
+                        "its home is {:.1} m from the autopilot's (more than {SAME_HOME_M} m)",
+                        frame.horizontal_dist_m(&h.home, &home)
+                    ));
+                    report.archived = Some(archive(dir, wall_s)?);
+                }
+                Err(e) => {
+                    report.archived_why = Some(format!("unreadable: {e}"));
+                    report.archived = Some(archive(dir, wall_s)?);
+                }
             }
         }
         let fresh = keyframes.is_empty() && report.loaded == 0;
@@ -190,7 +239,11 @@ impl KeyframeMap {
         ))
     }
 
-    /// Reads a map file: header, keyframes, lines skipped.
+    /// Reads a map file: header, keyframes, lines skipped. Each keyframe line ends in a tab
+    /// and the CRC-32 of the JSON before it (8 hex digits; lines of maps written before the
+    /// checksum have none and are taken as they are), and its home-frame position is
+    /// recomputed from the stored WGS84 one: a line whose checksum fails, or whose stored
+    /// `enu` disagrees with its position by more than [`ENU_TOLERANCE_M`], is skipped.
     fn read(path: &Path) -> io::Result<(Header, Vec<Keyframe>, usize)> {
         let mut lines = BufReader::new(File::open(path)?).lines();
         let header: Header = match lines.next() {
@@ -198,12 +251,13 @@ impl KeyframeMap {
                 .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("header: {e}")))?,
             _ => return Err(io::Error::new(io::ErrorKind::InvalidData, "no header")),
         };
+        let frame = LocalFrame::new(header.home);
         let mut kfs = Vec::new();
         let mut skipped = 0;
         for line in lines {
-            match line.map(|l| serde_json::from_str::<Keyframe>(&l)) {
-                Ok(Ok(k)) if k.position.is_valid() => kfs.push(k),
-                _ => skipped += 1,
+            match line.ok().and_then(|l| parse_line(&l, &frame)) {
+                Some(k) => kfs.push(k),
+                None => skipped += 1,
             }
         }
         Ok((header, kfs, skipped))
@@ -223,6 +277,11 @@ impl KeyframeMap {
         let (fresh, mut report) = Self::open(&dir, home, self.spacing_m, wall_s)?;
         *self = fresh;
         report.archived = Some(archived);
+        report.archived_why = Some(if moved {
+            "home moved".into()
+        } else {
+            "a new flight".into()
+        });
         Ok(report)
     }
 
@@ -252,8 +311,7 @@ impl KeyframeMap {
             pitch_rad: attitude_rad[1],
             yaw_rad: attitude_rad[2],
         };
-        let mut line = serde_json::to_vec(&k)?;
-        line.push(b'\n');
+        let line = keyframe_line(&k)?;
         self.keyframes.push(k);
         self.unsaved.push_back(line);
         self.pump();
@@ -474,6 +532,45 @@ mod tests {
         assert!(d.writer.error.is_some(), "{d:?}");
         assert!(d.unsaved >= 1990, "{d:?}");
         assert!(!m.flush(Duration::from_millis(50)));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_corrupt_or_moved_keyframe_line_is_skipped_not_trusted() {
+        let dir = tmp("crc");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        for i in 0..4 {
+            m.offer(north_of_home(10.0 * f64::from(i)), [0.0; 3], 0.0)
+                .unwrap();
+        }
+        assert!(m.flush(Duration::from_secs(10)));
+        drop(m);
+        let path = map_path(&dir);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        // Line 2: a digit of the position changed (the checksum catches it). Line 3: an old
+        // map's line without checksum whose `enu` was moved 90 m (recomputed: refused).
+        lines[2] = lines[2].replacen("\"lat_deg\":47.", "\"lat_deg\":48.", 1);
+        let (json, _) = lines[3].rsplit_once('\t').unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(json).unwrap();
+        v["enu"]["east_m"] = serde_json::json!(90.0);
+        lines[3] = v.to_string();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        let (m, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        assert_eq!((r.loaded, r.skipped_lines), (2, 2), "{r:?}");
+        assert!(m.keyframes().iter().all(|k| k.enu.east_m.abs() < 0.01));
+        // A broken header archives the map and says why.
+        lines[0] = "{\"homeward_map\":1,".into();
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        drop(m);
+        let (_, r) = KeyframeMap::open(&dir, HOME, 5.0, 0.0).unwrap();
+        assert!(r.archived.is_some());
+        assert!(
+            r.archived_why
+                .as_deref()
+                .is_some_and(|w| w.contains("header")),
+            "{r:?}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 

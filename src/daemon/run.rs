@@ -1435,7 +1435,8 @@ impl Daemon {
                 self.emit(json!({
                     "event": "map", "home": [home.lat_deg, home.lon_deg, home.alt_m],
                     "loaded": r.loaded, "skipped_lines": r.skipped_lines,
-                    "archived": r.archived.map(|p| p.display().to_string()), "keyframes": n,
+                    "archived": r.archived.map(|p| p.display().to_string()),
+                    "archived_why": r.archived_why, "keyframes": n,
                 }));
             }
             Err(e) => {
@@ -1458,7 +1459,7 @@ impl Daemon {
             match m.new_flight(home, wall_s()) {
                 Ok(r) => {
                     let archived = r.archived.map(|p| p.display().to_string());
-                    self.emit(json!({"event": "map", "new_flight": true, "archived": archived, "keyframes": 0}));
+                    self.emit(json!({"event": "map", "new_flight": true, "archived": archived, "archived_why": r.archived_why, "keyframes": 0}));
                 }
                 Err(e) => {
                     let text = format!("new flight map: {e}");

@@ -278,7 +278,7 @@ impl Worker {
             Ok(r) => serde_json::json!({
                 "vision_map": self.store.as_ref().map(|s| s.path().display().to_string()),
                 "loaded": r.loaded, "in_memory": self.map.len(), "culled": self.map.culled,
-                "skipped_bytes": r.skipped_bytes,
+                "skipped_bytes": r.skipped_bytes, "resyncs": r.resyncs,
                 "archived": r.archived.map(|p| p.display().to_string()),
             }),
             Err(e) => {

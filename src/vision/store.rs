@@ -24,10 +24,13 @@
 //! [`VisionMapStore::append`] returns, the keyframe is durable. A crash can only cut the
 //! last record short (or leave zeros where it should be); a failed write or sync is
 //! truncated back by the writer itself. The reader loads every complete record whose CRC
-//! matches, in order, and stops at the first one that is short, too long, fails its CRC or
-//! does not decode; the file is then truncated to the end of the last good record (the bytes
-//! dropped are reported as `skipped_bytes`), so new records never follow garbage. A fresh
-//! file (magic and header) is written to `vision_map.bin.tmp`, synced and renamed into
+//! matches, in order. A record that is short, too long, fails its CRC or does not decode is
+//! skipped: the reader resynchronises on the next offset that holds a good record (its
+//! length agrees with its feature count, its CRC matches and it decodes), so one flipped
+//! byte or a bad length loses only its own record, and the bytes skipped stay in the file.
+//! Only a tail that holds no good record is cut away (the bytes dropped are reported in
+//! `skipped_bytes`), so new records never follow garbage and nothing good is ever cut. A
+//! fresh file (magic and header) is written to `vision_map.bin.tmp`, synced and renamed into
 //! place, so a crash never leaves a file without a header.
 //!
 //! # Lifecycle
@@ -80,8 +83,12 @@ const TMP_NAME: &str = "vision_map.bin.tmp";
 pub struct StoreReport {
     /// Keyframes loaded from disk.
     pub loaded: usize,
-    /// Bytes dropped after the last good record (a crash cuts the last one short).
+    /// Bytes that were not good records: between good ones (skipped over, kept in the file),
+    /// plus after the last good one (a crash cuts the last one short; cut away, as they hold
+    /// no good record).
     pub skipped_bytes: u64,
+    /// Bad records skipped over with good ones after them.
+    pub resyncs: usize,
     /// The previous file was archived here (another home, not reused, unreadable, or a new
     /// flight).
     pub archived: Option<PathBuf>,
@@ -175,8 +182,9 @@ impl VisionMapStore {
             .append(true)
             .open(&path)
             .map_err(|e| context(&path, "opening for appending", e))?;
-        let skipped_bytes = m.file_len - m.good_end;
-        if skipped_bytes > 0 {
+        let tail_bytes = m.file_len - m.good_end;
+        let skipped_bytes = tail_bytes + m.skipped_inside;
+        if tail_bytes > 0 {
             tracing::warn!(
                 file = %path.display(),
                 offset = m.good_end,
@@ -191,6 +199,7 @@ impl VisionMapStore {
         let report = StoreReport {
             loaded: m.keyframes.len(),
             skipped_bytes,
+            resyncs: m.resyncs,
             archived: None,
         };
         let store = Self {
@@ -511,8 +520,12 @@ struct Loaded {
     good_end: u64,
     /// Length of the file, bytes.
     file_len: u64,
-    /// Why reading stopped before the end of the file.
+    /// The first bad record's offset and why.
     stop: Option<String>,
+    /// Bytes of bad records skipped over between good ones (kept in the file).
+    skipped_inside: u64,
+    /// Times reading resynchronised past a bad record.
+    resyncs: usize,
 }
 
 /// What reading a file found.
@@ -557,35 +570,100 @@ fn load(path: &Path) -> io::Result<Found> {
             header.len()
         )));
     };
+    // The keyframe records, read whole: a bad record is skipped over by resynchronising on
+    // the next position that holds a good one, so one flipped byte or a bad length loses
+    // only its own record (peak memory: the file once more during the load).
+    let mut rest = Vec::new();
+    r.read_to_end(&mut rest).map_err(ctx)?;
+    let base = pos;
+    let mut at = 0usize;
     let mut keyframes = Vec::new();
     let mut stop = None;
-    loop {
-        match next_record(&mut r, file_len - pos, MAX_PAYLOAD_BYTES).map_err(ctx)? {
-            Next::End => break,
-            Next::Bad(why) => {
-                stop = Some(format!("at byte {pos}: {why}"));
-                break;
+    let mut skipped_inside = 0u64;
+    let mut resyncs = 0usize;
+    let mut good_end = base;
+    while at < rest.len() {
+        match record_at(&rest, at) {
+            Ok((kf, next)) => {
+                keyframes.push(kf);
+                at = next;
+                good_end = base + at as u64;
             }
-            Next::Payload(p) => match decode_keyframe(&p) {
-                Ok(kf) => {
-                    keyframes.push(kf);
-                    pos += RECORD_HEAD_BYTES + p.len() as u64;
+            Err(why) => {
+                let offset = base + at as u64;
+                match (at + 1..rest.len()).find(|&q| record_at(&rest, q).is_ok()) {
+                    Some(q) => {
+                        tracing::warn!(offset, skipped = q - at, reason = %why, "vision map: bad record skipped, resynchronised on the next good one");
+                        stop.get_or_insert(format!("at byte {offset}: {why}"));
+                        skipped_inside += (q - at) as u64;
+                        resyncs += 1;
+                        at = q;
+                    }
+                    None => {
+                        stop = Some(format!("at byte {offset}: {why}"));
+                        break;
+                    }
                 }
-                Err(why) => {
-                    stop = Some(format!("at byte {pos}: {why}"));
-                    break;
-                }
-            },
+            }
         }
     }
     Ok(Found::Map(Loaded {
         home_deg: [lat, lon],
         created_wall_s,
         keyframes,
-        good_end: pos,
+        good_end,
         file_len,
         stop,
+        skipped_inside,
+        resyncs,
     }))
+}
+
+/// The keyframe record starting at `at` of `buf` and where the next one starts; why not.
+/// Cheap to refuse: the length must fit, and match the feature count in the payload, before
+/// the CRC is computed.
+fn record_at(buf: &[u8], at: usize) -> Result<(MapKeyframe, usize), String> {
+    let word = |i: usize| -> Option<u32> {
+        let b = buf.get(i..i.checked_add(4)?)?;
+        Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    };
+    let (Some(len), Some(crc)) = (word(at), word(at + 4)) else {
+        return Err(format!(
+            "{} bytes left, less than a record head",
+            buf.len() - at
+        ));
+    };
+    let len = len as usize;
+    if len > MAX_PAYLOAD_BYTES {
+        return Err(format!(
+            "payload length {len} bytes, more than the {MAX_PAYLOAD_BYTES} allowed"
+        ));
+    }
+    let start = at + RECORD_HEAD_BYTES as usize;
+    let left = buf.len() - start.min(buf.len());
+    if len > left {
+        return Err(format!(
+            "record cut short: payload length {len} bytes, {left} left in the file"
+        ));
+    }
+    // The feature count sits after the fixed fields: the length must agree with it.
+    let n = word(start + KEYFRAME_FIXED_BYTES - 4).map(|n| n as usize);
+    if len < KEYFRAME_FIXED_BYTES
+        || n.is_none_or(|n| n > MAX_FEATURES || KEYFRAME_FIXED_BYTES + n * FEATURE_BYTES != len)
+    {
+        return Err(format!(
+            "payload length {len} bytes does not match its feature count"
+        ));
+    }
+    let payload = &buf[start..start + len];
+    let actual = crc32fast::hash(payload);
+    if actual != crc {
+        return Err(format!(
+            "CRC mismatch: stored {crc:#010x}, payload {actual:#010x}"
+        ));
+    }
+    let kf = decode_keyframe(payload)?;
+    Ok((kf, start + len))
 }
 
 /// Moves `dir/vision_map.bin` to `dir/vision_map-<unix seconds>[-N].bin`.
@@ -813,6 +891,7 @@ mod tests {
             StoreReport {
                 loaded: 4,
                 skipped_bytes: 0,
+                resyncs: 0,
                 archived: None
             }
         );
@@ -855,28 +934,57 @@ mod tests {
     }
 
     #[test]
-    fn a_flipped_payload_byte_stops_loading_at_its_record() {
+    fn a_flipped_payload_byte_loses_only_its_record() {
         let dir = TmpDir::new("crc");
         let (mut s, _, _) = open(&dir.0, HOME, true);
-        let written = vec![kf(0, 4), kf(1, 4), kf(2, 4)];
+        let written: Vec<MapKeyframe> = (0..8).map(|i| kf(i, 4)).collect();
         for k in &written {
             s.append(k).unwrap();
         }
         let path = s.path().to_path_buf();
         drop(s);
         let mut bytes = std::fs::read(&path).unwrap();
-        let second = fresh_len() as usize + 60 + 4 * 40;
+        let rec = 60 + 4 * 40;
+        let second = fresh_len() as usize + rec;
         // The last byte of the second record: a descriptor byte, only the CRC can tell.
-        let flip = second + 60 + 4 * 40 - 1;
-        bytes[flip] ^= 0x01;
+        bytes[second + rec - 1] ^= 0x01;
+        std::fs::write(&path, &bytes).unwrap();
+        // Before: loading stopped there and the file was cut: 7 of 8 keyframes lost.
+        let (mut s, kfs, r) = open(&dir.0, HOME, true);
+        assert_eq!((r.loaded, r.skipped_bytes, r.resyncs), (7, rec as u64, 1));
+        let mut expect = written.clone();
+        expect.remove(1);
+        assert_same(&kfs, &expect);
+        // Nothing with good data in it was cut; appending goes on after the last record.
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), bytes.len() as u64);
+        s.append(&kf(8, 4)).unwrap();
+        drop(s);
+        let (_, kfs, r) = open(&dir.0, HOME, true);
+        assert_eq!((r.loaded, r.resyncs), (8, 1));
+        assert_eq!(kfs.last().map(|k| k.id), Some(8));
+    }
+
+    #[test]
+    fn a_bad_length_loses_only_its_record() {
+        let dir = TmpDir::new("badlen");
+        let (mut s, _, _) = open(&dir.0, HOME, true);
+        let written: Vec<MapKeyframe> = (0..6).map(|i| kf(i, 3)).collect();
+        for k in &written {
+            s.append(k).unwrap();
+        }
+        let path = s.path().to_path_buf();
+        drop(s);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let rec = 60 + 3 * 40;
+        let third = fresh_len() as usize + 2 * rec;
+        bytes[third..third + 4].copy_from_slice(&1_000_000u32.to_le_bytes());
         std::fs::write(&path, &bytes).unwrap();
         let (_, kfs, r) = open(&dir.0, HOME, true);
+        assert_eq!((r.loaded, r.resyncs), (5, 1));
         assert_eq!(
-            (r.loaded, r.skipped_bytes),
-            (1, (bytes.len() - second) as u64)
+            kfs.iter().map(|k| k.id).collect::<Vec<_>>(),
+            [0, 1, 3, 4, 5]
         );
-        assert_same(&kfs, &written[..1]);
-        assert_eq!(std::fs::metadata(&path).unwrap().len(), second as u64);
     }
 
     #[test]
