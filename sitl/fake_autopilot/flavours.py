@@ -550,7 +550,9 @@ class ArduPilotRules(Rules):
         the EK3 source sets (POSZ 1 = baro, YAW 1 = compass: what the measured set-up used),
         FS_EKF_ACTION, GUID_TIMEOUT."""
         out = {"VISO_TYPE": float(self.p.viso_type), "FS_EKF_ACTION": float(self.p.fs_ekf_action),
-               "GUID_TIMEOUT": float(self.p.guid_timeout_s)}
+               "GUID_TIMEOUT": float(self.p.guid_timeout_s),
+               # The fake fuses vision without delay; reported as a user would set it.
+               "VISO_DELAY_MS": 100.0}
         for n, src in sorted(self.p.source_sets.items()):
             code = self._SOURCE_CODES.get(src, 0.0)
             out[f"EK3_SRC{n}_POSXY"] = code

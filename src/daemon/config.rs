@@ -162,6 +162,10 @@ pub struct EstimatorConfig {
     pub source: EstimatorSource,
     /// This configuration drives a simulation; required for simulation-only sources.
     pub simulation: bool,
+    /// Also send the source's velocity (VISION_SPEED_ESTIMATE, ArduPilot only). Off by
+    /// default: measured on ArduCopter SITL the visual-odometry velocity lagged by about
+    /// 0.5 s and was off by 1-6 m/s in turns, and the EKF that trusted it drifted.
+    pub feed_velocity: bool,
     /// `[estimator.sitl]`: settings of the simulation-only source (inert otherwise).
     pub sitl: SitlOdometrySettings,
 }
@@ -171,6 +175,7 @@ impl Default for EstimatorConfig {
         Self {
             source: EstimatorSource::Vision,
             simulation: false,
+            feed_velocity: false,
             sitl: SitlOdometrySettings::default(),
         }
     }

@@ -224,9 +224,10 @@ pub struct ParamRule {
 
 /// ArduPilot (ardupilot.org "mavlink-nongps-position-estimation"; the measured ArduCopter
 /// SITL set-up): VISO_TYPE 1 (MAVLink; takes effect after a reboot), source set 2 with
-/// ExtNav horizontal position and velocity, barometric height and compass yaw (the daemon
-/// echoes the autopilot's own height and attitude).
-pub const ARDUPILOT_PARAMS: [ParamRule; 5] = [
+/// ExtNav horizontal position (velocity from it, or ExtNav velocity when the daemon feeds
+/// it), barometric height and compass yaw (the daemon echoes the autopilot's own height and
+/// attitude), and the pipeline's latency in VISO_DELAY_MS.
+pub const ARDUPILOT_PARAMS: [ParamRule; 6] = [
     ParamRule {
         name: "VISO_TYPE",
         want: "1 (MAVLink)",
@@ -241,8 +242,8 @@ pub const ARDUPILOT_PARAMS: [ParamRule; 5] = [
     },
     ParamRule {
         name: "EK3_SRC2_VELXY",
-        want: "6 (ExtNav)",
-        ok: |v| v == 6.0,
+        want: "0 (None), or 6 (ExtNav) with estimator.feed_velocity",
+        ok: |v| v == 0.0 || v == 6.0,
         required: false,
     },
     ParamRule {
@@ -255,6 +256,14 @@ pub const ARDUPILOT_PARAMS: [ParamRule; 5] = [
         name: "EK3_SRC2_YAW",
         want: "1 (Compass)",
         ok: |v| v == 1.0,
+        required: false,
+    },
+    // Estimates reach the autopilot 80-134 ms (median) after their camera frame, measured on
+    // ArduCopter SITL; the default 10 ms makes the EKF fuse them as fresher than they are.
+    ParamRule {
+        name: "VISO_DELAY_MS",
+        want: "50-250 (the camera-to-estimate latency, about 100 ms)",
+        ok: |v| (50.0..=250.0).contains(&v),
         required: false,
     },
 ];

@@ -950,7 +950,7 @@ impl Daemon {
             _ => return,
         };
         self.link.send(&mav::vision_estimate(&feed)).await;
-        if flavour == Flavour::ArduPilot {
+        if flavour == Flavour::ArduPilot && self.cfg.estimator.feed_velocity {
             self.link.send(&mav::vision_speed(&feed)).await;
         }
     }
@@ -1022,9 +1022,14 @@ impl Daemon {
         let vel_m_s = self.vehicle.global.map_or(EnuM::new(0.0, 0.0), |g| {
             EnuM::new(g.vel_ned_m_s[1], g.vel_ned_m_s[0])
         });
+        // The last good position is from before the debounce (0.5 s at 8 m/s: 4 m behind):
+        // carried to now on its velocity, so the first estimate the autopilot gets does not
+        // step back (measured on ArduCopter SITL: a 4-5 m step, then an EKF failsafe).
+        let ahead_s = (t - at_s).clamp(0.0, 2.0);
+        self.feed.resets = self.feed.resets.wrapping_add(1);
         self.estimate = Some(Estimate {
             time_s: t,
-            position: at,
+            position: at + vel_m_s * ahead_s,
             vel_m_s,
             sigma_m: 0.5,
             autopilot_t_s: None,
