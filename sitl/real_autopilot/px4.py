@@ -92,8 +92,9 @@ VISION_BOOT_PARAMS: dict[str, float] = {
     # so it cannot be set over MAVLink in flight: on a vehicle set it and reboot; here it is
     # set at boot. The daemon answers no TIMESYNC, so PX4 stamps each estimate with its arrival
     # time (Timesync::sync_stamp without a converged sync) and this delay is the whole age of
-    # the estimate at arrival (camera frame to arrival; measured ~0.1 s in SITL, see the README).
-    "EKF2_EV_DELAY": 100.0,
+    # the estimate at arrival: camera frame to arrival, measured median 63 ms, p90 87 ms
+    # (``vision_feed_stats``; README-fake-autopilot.md, "Where real PX4 (SIH) differs").
+    "EKF2_EV_DELAY": 60.0,
 }
 
 INT_PARAMS = {"EKF2_EV_CTRL", "EKF2_EV_NOISE_MD", "SYS_FAILURE_EN", "SDLOG_MODE", "SIM_GPS_USED",
@@ -348,7 +349,8 @@ class Px4Gcs:
                     self._event("io_error", error=repr(exc))
 
     def _event(self, kind: str, **kw: Any) -> None:
-        rec = {"wall_s": round(time.monotonic() - self.t0, 3), "boot_s": self.boot_s, "event": kind, **kw}
+        rec = {"wall_s": round(time.monotonic() - self.t0, 3), "unix_s": round(time.time(), 4), "boot_s": self.boot_s,
+               "event": kind, **kw}
         self._log.write(json.dumps(rec) + "\n")
         self._log.flush()
 
@@ -973,10 +975,17 @@ def summary(r: homing_run.Result, x: Px4Extras, speed_m_s: Optional[float] = Non
         "yaw_error_deg": x.yaw_error_deg,
         "vision_feed": x.vision_feed,
     }
-    gps_bad = next((e["boot_s"] for e in x.gcs_log if e.get("event") == "gps" and e.get("fix_type", 3) < 3
-                    and cut is not None and (e.get("boot_s") or 0) >= cut), None)
-    s["gps_bad_after_cut_s"] = (gps_bad - cut) if gps_bad is not None and cut is not None else None
-    s["takeover_after_gps_bad_s"] = (control - gps_bad) if control is not None and gps_bad is not None else None
+    # Takeover latency, on the Unix clock both sides log: from the first GPS_RAW_INT without a
+    # fix on the GCS link to PX4's COMMAND_ACK of the daemon's DO_SET_MODE (its `ack` event).
+    # (The truth's mode comes from HEARTBEAT, 1 Hz on PX4: `takeover_s` is quantized to 1 s.)
+    bad = next((e for e in x.gcs_log if e.get("event") == "gps" and e.get("fix_type", 3) < 3
+                and cut is not None and (e.get("boot_s") or 0) >= cut), None)
+    s["gps_bad_after_cut_s"] = (bad["boot_s"] - cut) if bad is not None and cut is not None else None
+    ack = None
+    if bad is not None:
+        ack = next((e for e in r.events if e.get("event") == "ack" and e.get("command") == "DO_SET_MODE"
+                    and e.get("result") == "MAV_RESULT_ACCEPTED" and e.get("wall_s", 0) >= bad["unix_s"] - 1.0), None)
+    s["takeover_after_gps_bad_s"] = (ack["wall_s"] - bad["unix_s"]) if ack is not None else None
     if control is not None:
         end = homing_end["t_s"] if homing_end else (td["t_s"] if td else control + 60)
         s["max_speed_homing_m_s"] = max_speed(r.truth, control, end)
