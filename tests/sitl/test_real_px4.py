@@ -40,9 +40,9 @@ needs_daemon = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (sc
 
 MARGIN_M = 25.0
 """'No worse than no companion': touchdown at most this much farther from home than the
-baseline's. PX4's blind land after a GPS cut dead-reckons and drifts 15-24 m from the cut
-point (measured over five runs, in any direction), so two blind landings from the same cut
-point can be 20 m apart in their distance from home."""
+baseline's. PX4's blind land after a GPS cut dead-reckons and drifts 15-27 m from the cut
+point (measured over six runs, in any direction): touchdowns 75.8-87.9 m from home for the
+same cut point."""
 
 
 def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -77,9 +77,21 @@ def baseline(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         return s
 
 
+_REPORT_DIR: list[Path] = []
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _report_dir(tmp_path_factory: pytest.TempPathFactory) -> None:
+    _REPORT_DIR.append(_shared_root(tmp_path_factory))
+
+
 def _report(name: str, s: dict[str, Any]) -> str:
+    """Prints the flight's figures (seen with -s, or -rA) and keeps them as
+    ``px4-<name>.json`` beside the session's temp dirs (pytest-of-USER/pytest-N/)."""
     text = json.dumps(s, default=str, sort_keys=True)
     print(f"\nPX4 SIH {name}: {text}")
+    if _REPORT_DIR:
+        (_REPORT_DIR[-1] / f"px4-{name.replace(' ', '-')}.json").write_text(text)
     return text
 
 
