@@ -45,6 +45,36 @@ pub struct ExecutorConfig {
     pub max_vz_m_s: f64,
 }
 
+/// The closest point to `p` on the segment `a`-`b` and its parameter in [0, 1].
+fn closest_on_segment(a: EnuM, b: EnuM, p: EnuM) -> (EnuM, f64) {
+    let ab = b - a;
+    let len2 = ab.dot(ab);
+    if len2 < 1e-12 {
+        return (a, 1.0);
+    }
+    let t = ((p - a).dot(ab) / len2).clamp(0.0, 1.0);
+    (a + ab * t, t)
+}
+
+/// The segment of the path `start, waypoints...` the vehicle at `pos` follows now, by the
+/// index of the waypoint ending it: the nearest of the next few segments from `next` on,
+/// never one behind (a path that comes back near itself is followed in order).
+fn nearest_segment_ahead(start: EnuM, waypoints: &[EnuM], next: usize, pos: EnuM) -> usize {
+    const AHEAD: usize = 4;
+    let mut best = (next, f64::INFINITY);
+    for j in next..waypoints.len().min(next + AHEAD) {
+        let a = if j == 0 { start } else { waypoints[j - 1] };
+        let (q, _) = closest_on_segment(a, waypoints[j], pos);
+        let d = q.dist(pos);
+        // On a tie (the vehicle beyond a segment's end is as near to the next one) the
+        // later segment.
+        if d <= best.1 + 1e-9 {
+            best = (j, d);
+        }
+    }
+    best.0
+}
+
 /// A fix farther than this from the map point it is snapped to (metres) first flies to that
 /// point before a shortcut starts there.
 pub const JOIN_M: f64 = 3.0;
@@ -68,11 +98,14 @@ pub struct Setpoint {
 /// The leg being flown.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ActiveLeg {
-    /// Along mapped waypoints; `then` is a committed shortcut from the end.
+    /// Along mapped waypoints; `then` is a committed shortcut from the end. Flown by pure
+    /// pursuit of the polyline `start, waypoints...` (see [`Executor::pursue`]).
     Follow {
-        /// Remaining waypoints.
+        /// Where the leg began (the vehicle, by the estimate).
+        start: EnuM,
+        /// The waypoints.
         waypoints: Vec<EnuM>,
-        /// Next waypoint index.
+        /// Index of the waypoint that ends the segment being followed.
         next: usize,
         /// End position on the map.
         end: PathPos,
@@ -212,6 +245,7 @@ impl Executor {
             Leg::Arrived => unreachable!("filtered above"),
             Leg::Follow { waypoints, end } => {
                 self.leg = ActiveLeg::Follow {
+                    start: from,
                     waypoints,
                     next: 0,
                     end,
@@ -228,6 +262,7 @@ impl Executor {
                 // The planner's cone starts at the map point, not where the fix found the
                 // vehicle (up to a footprint away): fly there first, then the shortcut.
                 self.leg = ActiveLeg::Follow {
+                    start: from,
                     waypoints: vec![pos.pos],
                     next: 0,
                     end: *pos,
@@ -378,6 +413,57 @@ impl Executor {
         d * (speed / dist)
     }
 
+    /// Pure pursuit of the polyline `start, waypoints...` from its segment ending at
+    /// `waypoints[next]`: towards the point [`Self::lookahead_m`] further along the path
+    /// than the vehicle's projection on it, slowing down for the end. A copter's velocity
+    /// loop turns with a lag of seconds (ArduCopter's GUIDED shapes velocity changes by its
+    /// acceleration and jerk limits: a reversal at 6 m/s takes about 5 s, measured on
+    /// ArduCopter SITL): aiming at the waypoints themselves, 5 m apart with a 3 m acceptance
+    /// circle, made it overshoot, turn back and circle them for minutes.
+    fn pursue(&self, pos: EnuM, start: EnuM, waypoints: &[EnuM], next: usize) -> EnuM {
+        let Some(&last) = waypoints.last() else {
+            return EnuM::new(0.0, 0.0);
+        };
+        let next = next.min(waypoints.len() - 1);
+        let from = if next == 0 {
+            start
+        } else {
+            waypoints[next - 1]
+        };
+        let (proj, _) = closest_on_segment(from, waypoints[next], pos);
+        // Walk the look-ahead distance along the path from the projection.
+        let mut left_m = self.lookahead_m();
+        let mut target = last;
+        let mut at = proj;
+        let mut remaining_m = 0.0;
+        for &w in &waypoints[next..] {
+            let seg = at.dist(w);
+            if left_m > 0.0 && seg >= left_m {
+                target = at + (w - at) * (left_m / seg);
+            }
+            if left_m > 0.0 {
+                left_m -= seg;
+            }
+            remaining_m += seg;
+            at = w;
+        }
+        let d = target - pos;
+        let dist = d.norm();
+        if dist < 1e-6 {
+            return EnuM::new(0.0, 0.0);
+        }
+        // Slow down for the end of the path (the vehicle's distance to it along the path).
+        let to_end_m = remaining_m + pos.dist(proj);
+        let speed = self.cfg.speed_m_s.min(0.6 * to_end_m);
+        d * (speed / dist)
+    }
+
+    /// How far ahead along a followed path the vehicle aims, metres: two seconds of flight,
+    /// at least 8 m.
+    fn lookahead_m(&self) -> f64 {
+        (2.0 * self.cfg.speed_m_s).max(8.0)
+    }
+
     /// Velocity along the line `origin + t * dir`, steering back onto it: the vehicle turns
     /// and brakes when a leg starts, and the drift bound is about the line, not about a
     /// direction flown from wherever the turn ended.
@@ -419,17 +505,14 @@ impl Executor {
         let home = self.map.goal();
         // Waypoints passed, end of a follow leg: next leg.
         if let ActiveLeg::Follow {
+            start,
             waypoints,
             next,
             end,
             then,
         } = &mut self.leg
         {
-            while *next + 1 < waypoints.len()
-                && pos.dist(waypoints[*next]) <= self.cfg.waypoint_accept_m
-            {
-                *next += 1;
-            }
+            *next = nearest_segment_ahead(*start, waypoints, *next, pos);
             let done = match waypoints.last() {
                 None => true,
                 Some(&w) => {
@@ -468,11 +551,11 @@ impl Executor {
         }
         let vel = match &self.leg {
             ActiveLeg::Follow {
-                waypoints, next, ..
-            } => match waypoints.get(*next) {
-                Some(&target) => self.towards(pos, target, *next + 1 == waypoints.len()),
-                None => EnuM::new(0.0, 0.0),
-            },
+                start,
+                waypoints,
+                next,
+                ..
+            } => self.pursue(pos, *start, waypoints, *next),
             ActiveLeg::Shortcut {
                 origin, direction, ..
             } => self.along_line(pos, *origin, *direction),
@@ -781,5 +864,82 @@ mod tests {
                 proptest::prop_assert!(!ex.flown_m.is_nan());
             }
         }
+    }
+
+    /// A copter whose velocity follows the command late and gently: 0.4 s of transport
+    /// delay, then at most 2.5 m/s^2 (ArduCopter's default WPNAV_ACCEL), like the real
+    /// ArduCopter SITL in GUIDED.
+    struct LaggedCopter {
+        pos: EnuM,
+        vel: EnuM,
+        queue: std::collections::VecDeque<EnuM>,
+    }
+
+    impl LaggedCopter {
+        fn step(&mut self, cmd: EnuM, dt: f64) {
+            self.queue.push_back(cmd);
+            let want = if self.queue.len() > 8 {
+                self.queue.pop_front().unwrap_or(cmd)
+            } else {
+                EnuM::new(self.vel.x, self.vel.y)
+            };
+            let dv = want - self.vel;
+            let max = 2.5 * dt;
+            let n = dv.norm();
+            self.vel = if n > max {
+                self.vel + dv * (max / n)
+            } else {
+                want
+            };
+            self.pos = self.pos + self.vel * dt;
+        }
+    }
+
+    #[test]
+    fn a_lagging_copter_follows_a_densely_mapped_path_without_circling_its_waypoints() {
+        // The path home: keyframes every 5 m down x = 0 from (0, 100), and the vehicle 17 m
+        // west of it doing 6 m/s south-east, as after the shortcut on ArduCopter SITL.
+        let mut pts = vec![EnuM::new(0.0, 0.0)];
+        for i in 1..=20 {
+            pts.push(EnuM::new(0.0, 5.0 * f64::from(i)));
+        }
+        let at = EnuM::new(-17.0, 82.0);
+        let (mut ex, _) = Executor::start(
+            ExecutorConfig {
+                speed_m_s: 6.0,
+                strategy: Strategy::Retrace,
+                ..cfg()
+            },
+            pts,
+            at,
+        )
+        .unwrap();
+        let mut copter = LaggedCopter {
+            pos: at,
+            vel: EnuM::new(3.0, -5.2),
+            queue: Default::default(),
+        };
+        let dt = 0.05;
+        let mut t = 0.0;
+        let mut arrived = false;
+        while t < 120.0 {
+            let (sp, p) = ex.step(copter.pos, 30.0);
+            if p.iter().any(|p| matches!(p, Progress::Arrived)) {
+                arrived = true;
+                break;
+            }
+            assert!(!p.iter().any(|p| matches!(p, Progress::Fault(_))), "{p:?}");
+            copter.step(sp.vel_m_s, dt);
+            t += dt;
+        }
+        // 17 m across and 82 m down: at 6 m/s about 15 s; the waypoint-by-waypoint executor
+        // circled the first waypoints for the whole two minutes.
+        assert!(arrived, "not home after {t:.0} s, at {:?}", copter.pos);
+        assert!(t < 30.0, "{t:.1} s");
+        assert!(
+            ex.flown_m < 1.3 * (82.0 + 17.0),
+            "flown {:.0} m",
+            ex.flown_m
+        );
     }
 }

@@ -90,6 +90,27 @@ pub fn velocity_setpoint(target: Target, time_boot_ms: u32, sp: Setpoint) -> Mav
     })
 }
 
+/// Position-only setpoint: velocity, acceleration, yaw and yaw rate ignored (3576, both
+/// flavours' position mask). Used to hold over home: the autopilot's own position controller
+/// is tuned for its airframe, where a velocity loop around a lagging copter oscillates
+/// (measured on ArduCopter SITL: +-8 m growing to 17 m around home at gain 0.6 /s).
+pub const POSITION_TYPE_MASK: u16 = 3576;
+
+/// A position setpoint in LOCAL_NED (the autopilot's local frame).
+pub fn position_setpoint(target: Target, time_boot_ms: u32, ned: NedM) -> MavMessage {
+    MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms,
+        target_system: target.system,
+        target_component: target.component,
+        coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_TYPE_MASK),
+        x: ned.north_m as f32,
+        y: ned.east_m as f32,
+        z: ned.down_m as f32,
+        ..Default::default()
+    })
+}
+
 /// What the daemon tells the autopilot's estimator about one estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VisionFeed {

@@ -18,7 +18,7 @@
 use super::config::{Config, EstimatorSource, OnGpsRecovery};
 use super::detector::{Detector, GpsHealth, GpsSample};
 use super::estimator::{Estimate, Output, PositionSource, SitlOdometryConfig, SitlOdometryUdp};
-use super::executor::{Executor, ExecutorConfig, Progress, Setpoint};
+use super::executor::{ActiveLeg, Executor, ExecutorConfig, Progress, Setpoint};
 use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
 use super::link::{Incoming, Link};
 use super::map::KeyframeMap;
@@ -170,6 +170,8 @@ struct Daemon {
     timing: LoopTiming,
     /// When they were last put in the flight record.
     last_timing_s: f64,
+    /// When the last setpoint went into the flight record.
+    last_setpoint_log_s: f64,
     /// Events for the state machine posted while handling another.
     fsm_queue: Vec<Event>,
     /// The outage started off the mapped path (why): no takeover from there.
@@ -186,7 +188,23 @@ struct Daemon {
     feed: FeedState,
     /// Estimates refused for a non-finite number in them.
     rejected_estimates: u64,
+    /// When the executor reported the vehicle over home (it is settling there).
+    arrived_s: Option<f64>,
+    /// The position setpoint held over home (autopilot local NED), once there.
+    hold_at: Option<NedM>,
+    /// Messages refused so far, by message name (bounded by the dialect's names).
+    rejected_kinds: std::collections::HashMap<String, u64>,
 }
+
+/// Over home, the vehicle counts as stopped below this horizontal speed, m/s ...
+const SETTLE_SPEED_M_S: f64 = 0.5;
+/// ... within this distance of home by the estimate, metres;
+const SETTLE_RADIUS_M: f64 = 1.5;
+/// the hand-over waits at most this long, seconds.
+const SETTLE_MAX_S: f64 = 15.0;
+
+/// While homing, a setpoint goes into the flight record this often, seconds.
+const SETPOINT_LOG_S: f64 = 0.5;
 
 /// Event lines each event writer may hold queued (stdout, events.jsonl).
 const EVENT_QUEUE: usize = 4096;
@@ -207,6 +225,10 @@ const ESTIMATE_STALE_S: f64 = 2.0;
 /// ArduCopter SITL, LAND ran off at 10-13 m/s. Source set 1 (GPS, gone) makes its own EKF
 /// failsafe land in place, as with no companion.
 const FEED_FRESH_S: f64 = 1.0;
+
+/// A fix that moves the estimate farther than this (metres) counts as a reset
+/// (VISION_POSITION_ESTIMATE `reset_counter`).
+const RESET_JUMP_M: f64 = 3.0;
 
 /// One-sigma velocity uncertainty reported with the vision velocity, m/s.
 const VISION_VEL_SIGMA_M_S: f64 = 0.3;
@@ -353,6 +375,7 @@ impl Daemon {
             map_disk_error: None,
             timing: LoopTiming::default(),
             last_timing_s: 0.0,
+            last_setpoint_log_s: f64::NEG_INFINITY,
             fsm_queue: Vec::new(),
             off_map: None,
             pose_feed,
@@ -361,6 +384,9 @@ impl Daemon {
             last_source_stats_s: f64::NEG_INFINITY,
             feed: FeedState::default(),
             rejected_estimates: 0,
+            arrived_s: None,
+            hold_at: None,
+            rejected_kinds: std::collections::HashMap::new(),
         })
     }
 
@@ -594,6 +620,7 @@ impl Daemon {
                 self.start_homing().await;
             }
             Command::StopHoming => {
+                self.arrived_s = None;
                 if let Some(ex) = self.executor.take() {
                     let flown = ex.flown_m;
                     let plans = ex.plans;
@@ -721,9 +748,19 @@ impl Daemon {
                     let dist_home = from.norm();
                     let heading_deg =
                         direction.map(|d| d.x.atan2(d.y).to_degrees().rem_euclid(360.0));
+                    // What the executor flies now: follow waypoints, or a shortcut's line.
+                    let (waypoints, max_m) = match self.executor.as_ref().map(Executor::leg) {
+                        Some(ActiveLeg::Follow { waypoints, .. }) => (
+                            waypoints.iter().map(|w| [w.x, w.y]).collect::<Vec<_>>(),
+                            None,
+                        ),
+                        Some(ActiveLeg::Shortcut { max_m, .. }) => (Vec::new(), Some(*max_m)),
+                        _ => (Vec::new(), None),
+                    };
                     self.emit(json!({
                         "event": "leg", "kind": kind, "case": case, "from": [from.x, from.y],
                         "heading_deg": heading_deg, "home_m": dist_home,
+                        "waypoints": waypoints, "max_m": max_m,
                     }));
                     let text = match heading_deg {
                         Some(h) => format!("Homeward: {kind} {h:.0} deg, home {dist_home:.0} m"),
@@ -732,18 +769,13 @@ impl Daemon {
                     self.say(MavSeverity::MAV_SEVERITY_INFO, &text).await;
                 }
                 Progress::Arrived => {
-                    let flown = self.executor.as_ref().map_or(0.0, |e| e.flown_m);
-                    let est = self.estimate.map(|e| [e.position.x, e.position.y]);
-                    let stats = self.stats;
-                    let source = self.source.as_ref().and_then(|s| s.stats());
-                    self.emit(json!({
-                        "event": "arrived", "flown_m": flown, "estimate": est,
-                        "legs": stats.legs, "fixes": stats.fixes, "source": source,
-                        "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
-                    }));
-                    self.post(Event::ArrivedHome);
+                    // Over home by the estimate; the hand-over waits until the vehicle has
+                    // stopped there (see `settle_at_home`).
+                    self.arrived_s = Some(self.now());
+                    self.emit(json!({"event": "over_home", "estimate": self.estimate.map(|e| [e.position.x, e.position.y])}));
                 }
                 Progress::Fault(why) => {
+                    self.arrived_s = None;
                     self.emit(json!({"event": "homing_failed", "reason": why}));
                     if self.outage.is_some() {
                         self.feed.stopped = Some(why.clone());
@@ -791,6 +823,42 @@ impl Daemon {
         (self.started.elapsed().as_millis() % u128::from(u32::MAX)) as u32
     }
 
+    /// Over home: the autopilot gets the vehicle (LAND, or the hand-back mode) only once it
+    /// has stopped there, by its own velocity (aided by the daemon's estimate): measured on
+    /// ArduCopter SITL, a LAND switched at 5 m/s over home (a copter brakes seconds after its
+    /// setpoint does) touched down 16 m away. At most [`SETTLE_MAX_S`] of waiting.
+    async fn settle_at_home(&mut self) {
+        let Some(since) = self.arrived_s else {
+            return;
+        };
+        let t = self.now();
+        let speed = self
+            .vehicle
+            .global
+            .map(|g| g.vel_ned_m_s[0].hypot(g.vel_ned_m_s[1]));
+        let near = self
+            .estimate
+            .map(|e| e.position)
+            .or_else(|| self.position())
+            .is_some_and(|p| p.norm() <= SETTLE_RADIUS_M);
+        let still = near && speed.is_some_and(|v| v <= SETTLE_SPEED_M_S);
+        if !(still || t - since >= SETTLE_MAX_S) {
+            return;
+        }
+        self.arrived_s = None;
+        let flown = self.executor.as_ref().map_or(0.0, |e| e.flown_m);
+        let est = self.estimate.map(|e| [e.position.x, e.position.y]);
+        let stats = self.stats;
+        let source = self.source.as_ref().and_then(|s| s.stats());
+        self.emit(json!({
+            "event": "arrived", "flown_m": flown, "estimate": est,
+            "legs": stats.legs, "fixes": stats.fixes, "source": source,
+            "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
+            "settled": still, "settle_s": t - since, "speed_m_s": speed,
+        }));
+        self.post(Event::ArrivedHome);
+    }
+
     async fn on_control_tick(&mut self) {
         let t = self.now();
         // GPS_RAW_INT missing counts against the GPS only while the rest of the link talks:
@@ -820,9 +888,15 @@ impl Daemon {
             match o {
                 Output::Estimate(e) => self.estimate = Some(e),
                 Output::Fix(e) => {
+                    // A jump is a reset for the autopilot's estimator (it re-initialises its
+                    // position on it); the usual fix moves the estimate by well under a metre
+                    // and is fused as any other measurement.
+                    let jump_m = self.estimate.map_or(0.0, |p| p.position.dist(e.position));
+                    if jump_m > RESET_JUMP_M {
+                        self.feed.resets = self.feed.resets.wrapping_add(1);
+                    }
                     self.estimate = Some(e);
                     self.stats.fixes += 1;
-                    self.feed.resets = self.feed.resets.wrapping_add(1);
                     let p = match &mut self.executor {
                         Some(ex) => ex.on_fix(e.position),
                         None => Vec::new(),
@@ -848,13 +922,46 @@ impl Daemon {
         }
         // Setpoints.
         let alt = self.height_up_m().unwrap_or(self.cfg.homing.altitude_m);
+        let ms = self.time_boot_ms();
         if let (Some(pos), Some(ex)) = (self.position(), &mut self.executor) {
             let (sp, progress) = ex.step(pos, alt);
-            let ms = self.time_boot_ms();
-            self.link
-                .send(&mav::velocity_setpoint(self.target, ms, sp))
-                .await;
+            let target = match ex.leg() {
+                ActiveLeg::Follow {
+                    waypoints, next, ..
+                } => waypoints.get(*next).map(|w| [w.x, w.y]),
+                _ => None,
+            };
+            // Over home: a position setpoint there, at the height flown now, in the
+            // autopilot's local frame (home frame + the measured EKF-origin offset).
+            let hold_at = match (ex.leg(), self.vehicle.local, self.ned_offset) {
+                (ActiveLeg::Home, Some(l), Some((dn, de))) => {
+                    Some(*self.hold_at.get_or_insert(NedM {
+                        north_m: ex.map().goal().y + dn,
+                        east_m: ex.map().goal().x + de,
+                        down_m: l.position.down_m,
+                    }))
+                }
+                _ => {
+                    self.hold_at = None;
+                    None
+                }
+            };
+            let msg = match hold_at {
+                Some(ned) => mav::position_setpoint(self.target, ms, ned),
+                None => mav::velocity_setpoint(self.target, ms, sp),
+            };
+            self.link.send(&msg).await;
             self.timing.setpoint_sent(t);
+            if t - self.last_setpoint_log_s >= SETPOINT_LOG_S {
+                // The flight record's trace of the homing: where the daemon believed the
+                // vehicle was, what it asked for, and towards what.
+                self.last_setpoint_log_s = t;
+                self.emit(json!({
+                    "event": "setpoint", "position": [pos.x, pos.y],
+                    "vel_m_s": [sp.vel_m_s.x, sp.vel_m_s.y], "up_m_s": sp.up_m_s,
+                    "target": target, "hold_ned": hold_at.map(|n| [n.north_m, n.east_m, n.down_m]),
+                }));
+            }
             self.on_progress(progress).await;
             if t - self.last_progress_s >= 10.0 {
                 self.last_progress_s = t;
@@ -874,6 +981,7 @@ impl Daemon {
         } else {
             self.timing.setpoints_paused();
         }
+        self.settle_at_home().await;
         self.feed_vision().await;
         self.update_source_set().await;
         self.fsm_event(Event::Tick).await;
@@ -1293,7 +1401,17 @@ impl Daemon {
         }
         let ch = self.vehicle.on_message(&m, t);
         if let Some(why) = self.vehicle.rejected.pop() {
-            self.emit(json!({"event": "rejected", "reason": why}));
+            // At a falling rate per message (ArduPilot sends lat/lon 0 at 50 Hz for its
+            // first seconds): the 1st, 2nd, 4th, 8th, ... of each kind.
+            let kind = why.split(':').next().unwrap_or_default().to_string();
+            let n = {
+                let n = self.rejected_kinds.entry(kind).or_insert(0);
+                *n += 1;
+                *n
+            };
+            if n.is_power_of_two() {
+                self.emit(json!({"event": "rejected", "reason": why, "count": n}));
+            }
         }
         if ch.flavour
             && let Some(f) = self.vehicle.flavour
