@@ -36,7 +36,7 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
   # Four at a time (pytest-xdist): the SITL runs are real time and mostly wait; the
   # systemd unit is checked with systemd-analyze where it is installed.
-  python3 -m pytest -q -n 4 tests/sitl
+  python3 -m pytest -q -n 4 --dist loadgroup tests/sitl
 else
   echo "no Python tests"
 fi

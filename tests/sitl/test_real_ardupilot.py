@@ -126,17 +126,18 @@ def test_daemon_takes_over_and_brings_it_home() -> None:
     takeover = r.takeover_s()
     assert takeover is not None and -0.05 <= takeover <= 1.0, takeover
     _never_worse_than_no_companion(r, s)
-    ideal = s["arrived"] and s["touchdown_distance_m"] <= 3.0
-    if not ideal:
-        feed = s["feed"] or {}
-        pytest.xfail(
-            f"not home yet (Rust side being fixed): touched down {_f(s['touchdown_distance_m'])} m from home "
-            f"(ArduPilot alone {BASELINE_TOUCHDOWN_M:.0f} m), disarmed at {s['disarmed_t_s']}, modes after the cut "
-            f"{s['modes_after_cut']}, homing {_f(s['homing_s'])} s, takeover {_f(takeover, '.2f')} s, "
-            f"arrived={s['arrived']}, {s['fixes']} fixes, max speed homing {_f(s['max_speed_homing_m_s'])} m/s "
-            f"(asked {HOMING_SPEED_M_S}), EKF texts {[t for t in r.texts(r.cut_t_s) if 'EKF' in t][:4]}, "
-            f"feed errors vs truth: position {feed.get('vpe_error_m')}, speed {feed.get('vse_error_m_s')} "
-            f"(claimed sigma {feed.get('vse_claimed_sigma_m_s')}), EKF velocity {feed.get('ekf_vel_error_m_s')}")
+    # The goal: home within 3 m, disarmed there (measured 2026-12-16: 0.30 / 0.83 m, 155 m
+    # flown for 103 m straight, about 31 s of homing).
+    feed = s["feed"] or {}
+    assert s["arrived"] and s["touchdown_distance_m"] <= 3.0, (
+        f"touched down {_f(s['touchdown_distance_m'])} m from home "
+        f"(ArduPilot alone {BASELINE_TOUCHDOWN_M:.0f} m), disarmed at {s['disarmed_t_s']}, modes after the cut "
+        f"{s['modes_after_cut']}, homing {_f(s['homing_s'])} s, takeover {_f(takeover, '.2f')} s, "
+        f"arrived={s['arrived']}, {s['fixes']} fixes, max speed homing {_f(s['max_speed_homing_m_s'])} m/s "
+        f"(asked {HOMING_SPEED_M_S}), EKF texts {[t for t in r.texts(r.cut_t_s) if 'EKF' in t][:4]}, "
+        f"feed errors vs truth: position {feed.get('vpe_error_m')}, EKF velocity {feed.get('ekf_vel_error_m_s')}")
+    # Flown no farther than twice the straight line from the takeover.
+    assert s["flown_homing_m"] <= 2.0 * s["cut_distance_m"] + 20.0, s["flown_homing_m"]
 
 
 @needs_daemon
