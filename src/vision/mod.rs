@@ -7,6 +7,7 @@
 //! * [`protocol`]: the SITL camera stream, wire format v1; bytes in, frames out, no IO.
 //! * [`source`]: camera sources behind [`source::FrameSource`]: image directory (replay),
 //!   SITL TCP stream, OpenCV `VideoCapture`.
+//! * [`heading`]: the odometry's heading and scale, calibrated against GPS while it is good.
 //! * [`geometry`]: pixel -> ground on flat ground for a camera at a known attitude and height.
 //! * [`camera`]: K and distortion as OpenCV matrices, undistortion.
 //! * [`vo`]: visual odometry (KLT on Shi-Tomasi corners, attitude-compensated, metric by
@@ -25,6 +26,7 @@ pub mod camera;
 pub mod config;
 pub mod eval;
 pub mod geometry;
+pub mod heading;
 pub mod keyframes;
 pub mod position_source;
 pub mod protocol;

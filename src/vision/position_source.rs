@@ -17,6 +17,7 @@ use super::VisionError;
 use super::camera::CameraModel;
 use super::config::VisionConfig;
 use super::geometry::AttitudeRad;
+use super::heading::{Correction, HeadingCalibration};
 use super::keyframes::{KeyframeMap, OrbExtractor};
 use super::reloc::{Outcome, Prior, Relocalizer};
 use super::source::{FrameClock, FrameSource};
@@ -181,19 +182,24 @@ struct Worker {
     map: KeyframeMap,
     map_orb: OrbExtractor,
     reloc: Relocalizer,
-    /// During an outage: estimate = offset + odometry.
+    /// During an outage: the estimate from the odometry, anchored and corrected.
     outage: Option<OutageState>,
     stats: VisionStats,
     /// Velocity of the last tracked frame (for coasting across a gap), m/s.
     last_vel_m_s: [f64; 2],
     /// Where the keyframes are persisted (after the daemon said where).
     store: Option<VisionMapStore>,
+    /// The odometry's heading and scale against GPS, learnt while GPS is good.
+    heading: HeadingCalibration,
     /// Notes for the flight record.
     notes: mpsc::Sender<Report>,
 }
 
 struct OutageState {
-    offset: [f64; 2],
+    /// Estimate = `anchor_m` + `correction` applied to (odometry - `anchor_vo_m`).
+    anchor_m: [f64; 2],
+    anchor_vo_m: [f64; 2],
+    correction: Correction,
     since_fix_m: f64,
     sigma0_m: f64,
     last_pos: [f64; 2],
@@ -227,8 +233,14 @@ impl Worker {
                     let speed = self.last_vel_m_s[0].hypot(self.last_vel_m_s[1]);
                     since_fix_m += speed * apart_s.min(10.0) + 5.0;
                 }
+                let correction = self.heading.correction().unwrap_or(Correction::IDENTITY);
+                let _ = self.notes.send(Report::Note(serde_json::json!({
+                    "odometry_correction": {"rot_deg": correction.rot_rad.to_degrees(), "scale": correction.scale},
+                })));
                 self.outage = Some(OutageState {
-                    offset: [at.x - vo_at[0], at.y - vo_at[1]],
+                    anchor_m: [at.x, at.y],
+                    anchor_vo_m: vo_at,
+                    correction,
                     since_fix_m,
                     sigma0_m: 1.0,
                     last_pos: now,
@@ -327,6 +339,10 @@ impl Worker {
             self.vo_history.pop_front();
         }
         let Some(o) = self.outage.as_mut() else {
+            match p.gps_m {
+                Some(g) if !step.lost => self.heading.add(step.position_m, [g.x, g.y]),
+                _ => self.heading.break_track(),
+            }
             if let Some(g) = p.gps_m {
                 let id = self
                     .map
@@ -352,22 +368,24 @@ impl Worker {
             // The odometry restarted without motion across the gap: coast on the last
             // tracked velocity, and count the distance as flown without a fix (the gate and
             // the sigma widen with it).
-            let v = self.last_vel_m_s;
-            o.offset = [o.offset[0] + v[0] * gap_s, o.offset[1] + v[1] * gap_s];
+            let v = o.correction.apply(self.last_vel_m_s);
+            o.anchor_m = [o.anchor_m[0] + v[0] * gap_s, o.anchor_m[1] + v[1] * gap_s];
             o.since_fix_m += v[0].hypot(v[1]) * gap_s;
             self.stats.gaps += 1;
         }
         let moved = (step.position_m[0] - o.last_pos[0]).hypot(step.position_m[1] - o.last_pos[1]);
         o.last_pos = step.position_m;
         o.since_fix_m += moved;
-        let position = [
-            o.offset[0] + step.position_m[0],
-            o.offset[1] + step.position_m[1],
-        ];
+        let d = o.correction.apply([
+            step.position_m[0] - o.anchor_vo_m[0],
+            step.position_m[1] - o.anchor_vo_m[1],
+        ]);
+        let position = [o.anchor_m[0] + d[0], o.anchor_m[1] + d[1]];
+        let vel_m_s = o.correction.apply(step.vel_m_s);
         let mut est = Estimate {
             time_s: p.daemon_s,
             position: EnuM::new(position[0], position[1]),
-            vel_m_s: EnuM::new(step.vel_m_s[0], step.vel_m_s[1]),
+            vel_m_s: EnuM::new(vel_m_s[0], vel_m_s[1]),
             sigma_m: o.sigma0_m + self.cfg.vo.sigma_per_m * o.since_fix_m,
             since_fix_m: o.since_fix_m,
             autopilot_t_s: Some(f.t_us as f64 * 1e-6),
@@ -380,10 +398,8 @@ impl Worker {
             };
             match self.reloc.query(&self.map, &f.image, &pose, &prior)? {
                 Outcome::Fix(fix) => {
-                    o.offset = [
-                        fix.position_m[0] - step.position_m[0],
-                        fix.position_m[1] - step.position_m[1],
-                    ];
+                    o.anchor_m = fix.position_m;
+                    o.anchor_vo_m = step.position_m;
                     o.since_fix_m = 0.0;
                     o.sigma0_m = fix.sigma_m;
                     est.position = EnuM::new(fix.position_m[0], fix.position_m[1]);
@@ -508,6 +524,7 @@ impl VisionSource {
         let (rep_tx, rep_rx) = mpsc::channel::<Report>();
         let mut worker = Worker {
             store: None,
+            heading: HeadingCalibration::default(),
             last_vel_m_s: [0.0; 2],
             notes: rep_tx.clone(),
             poses: PoseBuffer::default(),

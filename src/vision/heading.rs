@@ -1,0 +1,171 @@
+//! Heading and scale calibration of the visual odometry against GPS, learnt while GPS is
+//! good and applied during the outage.
+//!
+//! The odometry turns image motion into the home frame with the autopilot's own yaw
+//! (ATTITUDE) and scales it by the height. Both can be off: measured on PX4 SITL (SIH),
+//! ATTITUDE's yaw differed from the simulator's true yaw by -12 to +7 degrees from one
+//! flight to the next (a compass error, as on real vehicles), so the odometry's track is
+//! turned by that angle and a 300 m shortcut misses its aim by up to 60 m, beyond the
+//! planner's drift bound. While GPS is good, the odometry's displacements and the GPS
+//! displacements over the same frames give the rotation and scale that map one onto the
+//! other (a 2-D Procrustes fit of displacement vectors, least squares, forgetting old ones);
+//! the outage applies them.
+
+/// A displacement is taken every this much GPS travel, metres.
+const STEP_M: f64 = 5.0;
+/// Old displacements fade by this factor at each new one (memory of about 250 m).
+const FORGET: f64 = 0.98;
+/// No correction before this much GPS travel went into the fit, metres.
+const MIN_TRAVEL_M: f64 = 40.0;
+/// Corrections beyond these are refused (something else is wrong): radians, scale.
+const MAX_ROT_RAD: f64 = 0.5;
+const SCALE_RANGE: (f64, f64) = (0.8, 1.25);
+
+/// The rotation and scale that turn odometry displacements into GPS ones.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correction {
+    /// Counter-clockwise (east towards north) rotation, radians.
+    pub rot_rad: f64,
+    /// Scale factor.
+    pub scale: f64,
+}
+
+impl Correction {
+    /// No correction.
+    pub const IDENTITY: Self = Self {
+        rot_rad: 0.0,
+        scale: 1.0,
+    };
+
+    /// Applies it to an odometry displacement (east, north).
+    pub fn apply(&self, d: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.rot_rad.sin_cos();
+        [
+            self.scale * (c * d[0] - s * d[1]),
+            self.scale * (s * d[0] + c * d[1]),
+        ]
+    }
+}
+
+/// The running fit.
+#[derive(Debug, Clone, Default)]
+pub struct HeadingCalibration {
+    anchor: Option<([f64; 2], [f64; 2])>,
+    s_dot: f64,
+    s_cross: f64,
+    s_vv: f64,
+    travel_m: f64,
+}
+
+impl HeadingCalibration {
+    /// One frame with both the odometry position and the GPS position (home frame, m).
+    pub fn add(&mut self, vo: [f64; 2], gps: [f64; 2]) {
+        if !(vo.iter().chain(&gps).all(|v| v.is_finite())) {
+            self.anchor = None;
+            return;
+        }
+        let Some((vo0, gps0)) = self.anchor else {
+            self.anchor = Some((vo, gps));
+            return;
+        };
+        let dg = [gps[0] - gps0[0], gps[1] - gps0[1]];
+        let len = dg[0].hypot(dg[1]);
+        if len < STEP_M {
+            return;
+        }
+        let dv = [vo[0] - vo0[0], vo[1] - vo0[1]];
+        self.s_dot = FORGET * self.s_dot + (dv[0] * dg[0] + dv[1] * dg[1]);
+        self.s_cross = FORGET * self.s_cross + (dv[0] * dg[1] - dv[1] * dg[0]);
+        self.s_vv = FORGET * self.s_vv + (dv[0] * dv[0] + dv[1] * dv[1]);
+        self.travel_m = FORGET * self.travel_m + len;
+        self.anchor = Some((vo, gps));
+    }
+
+    /// The odometry lost track (its displacement since the anchor is not to be trusted):
+    /// the next displacement starts afresh.
+    pub fn break_track(&mut self) {
+        self.anchor = None;
+    }
+
+    /// The fitted correction, once enough travel went in and if it is plausible.
+    pub fn correction(&self) -> Option<Correction> {
+        if self.travel_m < MIN_TRAVEL_M || self.s_vv <= 0.0 {
+            return None;
+        }
+        let rot_rad = self.s_cross.atan2(self.s_dot);
+        let scale = self.s_dot.hypot(self.s_cross) / self.s_vv;
+        (rot_rad.abs() <= MAX_ROT_RAD && (SCALE_RANGE.0..=SCALE_RANGE.1).contains(&scale))
+            .then_some(Correction { rot_rad, scale })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_turned_and_scaled_odometry_is_corrected_onto_the_gps_track() {
+        // The odometry reads yaw 9 degrees off and distances 4 % short.
+        let bias = Correction {
+            rot_rad: -9f64.to_radians(),
+            scale: 0.96,
+        };
+        let mut cal = HeadingCalibration::default();
+        assert_eq!(cal.correction(), None);
+        // An L-shaped flight: 100 m north, 100 m west, a frame every 0.5 m.
+        let mut pts = Vec::new();
+        for i in 0..=200 {
+            pts.push([0.0, 0.5 * f64::from(i)]);
+        }
+        for i in 1..=200 {
+            pts.push([-0.5 * f64::from(i), 100.0]);
+        }
+        for (k, g) in pts.iter().enumerate() {
+            let noise = 0.05 * ((k as f64) * 1.7).sin();
+            let v = bias.apply(*g);
+            cal.add([v[0] + noise, v[1] - noise], *g);
+        }
+        let c = cal.correction().unwrap();
+        assert!(
+            (c.rot_rad - 9f64.to_radians()).abs() < 0.2f64.to_radians(),
+            "{c:?}"
+        );
+        assert!((c.scale - 1.0 / 0.96).abs() < 0.005, "{c:?}");
+        // Applied to the odometry it gives the GPS displacement back.
+        let d = c.apply(bias.apply([30.0, -40.0]));
+        assert!(
+            (d[0] - 30.0).abs() < 0.2 && (d[1] + 40.0).abs() < 0.2,
+            "{d:?}"
+        );
+    }
+
+    #[test]
+    fn too_little_travel_or_an_implausible_fit_gives_no_correction() {
+        let mut cal = HeadingCalibration::default();
+        for i in 0..=6 {
+            cal.add([0.0, 5.0 * f64::from(i)], [0.0, 5.0 * f64::from(i)]);
+        }
+        assert_eq!(cal.correction(), None, "30 m is too little");
+        // An odometry running backwards is no calibration, it is a fault.
+        let mut cal = HeadingCalibration::default();
+        for i in 0..=40 {
+            cal.add([0.0, -5.0 * f64::from(i)], [0.0, 5.0 * f64::from(i)]);
+        }
+        assert_eq!(cal.correction(), None);
+        // NaN breaks the track instead of poisoning the sums.
+        let mut cal = HeadingCalibration::default();
+        for i in 0..=20 {
+            let v = if i == 10 {
+                f64::NAN
+            } else {
+                5.0 * f64::from(i)
+            };
+            cal.add([0.0, v], [0.0, 5.0 * f64::from(i)]);
+        }
+        let c = cal.correction().unwrap();
+        assert!(
+            c.rot_rad.abs() < 1e-9 && (c.scale - 1.0).abs() < 1e-9,
+            "{c:?}"
+        );
+    }
+}
