@@ -66,11 +66,53 @@ fn error(msg: impl std::fmt::Display) -> Value {
     json!({ "error": msg.to_string() })
 }
 
+/// Error messages are cut to this many characters (a 100 MB value is not echoed back).
+const MAX_ERROR_CHARS: usize = 300;
+
+/// The largest `reloc_radius_m` taken, metres (a camera footprint, not a continent).
+const MAX_RELOC_RADIUS_M: f64 = 10_000.0;
+
+/// The request field a parse error at byte `at` of `line` is in: the last `"key":` before it.
+fn field_at(line: &str, at: usize) -> Option<&str> {
+    let head = line.get(..at.min(line.len()))?;
+    let colon = head.rfind("\":")?;
+    let open = head[..colon].rfind('"')?;
+    Some(&head[open + 1..colon])
+}
+
+/// A parse error, naming the field and short.
+fn parse_error(line: &str, e: &serde_json::Error) -> String {
+    // serde_json counts columns in characters from 1; byte offsets differ only for non-ASCII.
+    let at = line
+        .char_indices()
+        .nth(e.column().saturating_sub(1))
+        .map_or(line.len(), |(i, _)| i);
+    let rest = line.get(at..).unwrap_or("");
+    let what = if ["NaN", "Infinity", "-Infinity", "inf", "nan"]
+        .iter()
+        .any(|t| rest.starts_with(t))
+    {
+        "not a number: NaN and Infinity are not JSON".to_string()
+    } else {
+        e.to_string()
+    };
+    let msg = match field_at(line, at) {
+        Some(f) => format!("bad request: {f}: {what}"),
+        None => format!("bad request: {what}"),
+    };
+    if msg.chars().count() > MAX_ERROR_CHARS {
+        let cut: String = msg.chars().take(MAX_ERROR_CHARS).collect();
+        format!("{cut}... (cut)")
+    } else {
+        msg
+    }
+}
+
 /// The answer to one request line (without the newline).
 pub fn answer(line: &str) -> String {
     let value = match serde_json::from_str::<Request>(line) {
         Err(e) if line.trim().is_empty() => error(format!("empty request line ({e})")),
-        Err(e) => error(format!("bad request: {e}")),
+        Err(e) => error(parse_error(line, &e)),
         Ok(req) => match plan(req) {
             Ok(v) => v,
             Err(msg) => error(msg),
@@ -85,6 +127,12 @@ fn plan(req: Request) -> Result<Value, String> {
         None => Strategy::DEFAULT,
     };
     let drift = DriftBound::from_deg(req.alpha_deg).map_err(|e| e.to_string())?;
+    if req.reloc_radius_m > MAX_RELOC_RADIUS_M {
+        return Err(format!(
+            "reloc_radius_m: {} m, more than the {MAX_RELOC_RADIUS_M} m allowed",
+            req.reloc_radius_m
+        ));
+    }
     let footprint = Footprint::new(req.reloc_radius_m).map_err(|e| e.to_string())?;
     let keyframes: Vec<EnuM> = req.keyframes.iter().copied().map(pt).collect();
     let position = pt(req.position);
@@ -225,6 +273,14 @@ mod tests {
                 "edge",
             ),
             (
+                r#"{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": NaN}"#,
+                "alpha_deg: not a number",
+            ),
+            (
+                r#"{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": 3, "reloc_radius_m": 1e300}"#,
+                "reloc_radius_m",
+            ),
+            (
                 // `edge + 1` wrapped here in release builds (a panic in debug).
                 r#"{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": 3, "edge": 18446744073709551615}"#,
                 "edge",
@@ -274,6 +330,16 @@ mod tests {
                 .unwrap_or_else(|| panic!("{line} -> {v}"));
             assert!(e.contains(needle), "{line} -> {e}");
         }
+    }
+
+    #[test]
+    fn a_huge_bad_value_is_not_echoed_back() {
+        let big = "x".repeat(10_000_000);
+        let line =
+            format!(r#"{{"keyframes": [[0,0],[1,0]], "position": [0.5,0], "alpha_deg": "{big}"}}"#);
+        let a = answer(&line);
+        assert!(a.len() < 1000, "{} bytes", a.len());
+        assert!(a.contains("alpha_deg"), "{a}");
     }
 
     #[test]

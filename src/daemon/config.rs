@@ -132,6 +132,8 @@ pub struct MappingConfig {
     pub keyframe_spacing_m: f64,
     /// Where the map and flight records are kept.
     pub state_dir: PathBuf,
+    /// Archived maps kept (of each kind, the newest); older ones are deleted.
+    pub keep_archives: usize,
 }
 
 impl Default for MappingConfig {
@@ -139,6 +141,7 @@ impl Default for MappingConfig {
         Self {
             keyframe_spacing_m: 5.0,
             state_dir: PathBuf::from("/var/lib/homeward"),
+            keep_archives: 20,
         }
     }
 }
@@ -463,6 +466,12 @@ impl Config {
             "mapping.keyframe_spacing_m",
             m.keyframe_spacing_m.to_string(),
             "must be within 0.1-500 m",
+        );
+        check(
+            m.keep_archives <= 1000,
+            "mapping.keep_archives",
+            m.keep_archives.to_string(),
+            "must be 0-1000",
         );
         check(
             !m.state_dir.as_os_str().is_empty(),

@@ -148,6 +148,38 @@ fn archive(dir: &Path, wall_s: f64) -> io::Result<PathBuf> {
     Ok(to)
 }
 
+/// Deletes all but the newest `keep` archives of each kind in `dir` (`map-<unix s>*.jsonl`,
+/// `vision_map-<unix s>*.bin`, newest by modification time). Returns the files deleted.
+pub fn prune_archives(dir: &Path, keep: usize) -> io::Result<Vec<PathBuf>> {
+    let mut kinds: [Vec<(std::time::SystemTime, PathBuf)>; 2] = [Vec::new(), Vec::new()];
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        let kind = if name.starts_with("map-") && name.ends_with(".jsonl") {
+            0
+        } else if name.starts_with("vision_map-") && name.ends_with(".bin") {
+            1
+        } else {
+            continue;
+        };
+        let modified = entry
+            .metadata()
+            .and_then(|m| m.modified())
+            .unwrap_or(std::time::UNIX_EPOCH);
+        kinds[kind].push((modified, entry.path()));
+    }
+    let mut deleted = Vec::new();
+    for mut files in kinds {
+        files.sort_by(|a, b| b.0.cmp(&a.0).then_with(|| b.1.cmp(&a.1)));
+        for (_, path) in files.into_iter().skip(keep) {
+            std::fs::remove_file(&path)?;
+            deleted.push(path);
+        }
+    }
+    Ok(deleted)
+}
+
 fn sync_dir(dir: &Path) {
     // Makes a created or renamed file's directory entry durable; not all filesystems allow it.
     if let Ok(d) = File::open(dir) {
@@ -570,6 +602,36 @@ mod tests {
                 .as_deref()
                 .is_some_and(|w| w.contains("header")),
             "{r:?}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn archives_beyond_the_limit_are_deleted_oldest_first() {
+        let dir = tmp("prune");
+        std::fs::create_dir_all(&dir).unwrap();
+        for i in 0..5 {
+            std::fs::write(dir.join(format!("map-{}.jsonl", 1000 + i)), b"x").unwrap();
+            std::fs::write(dir.join(format!("vision_map-{}.bin", 1000 + i)), b"x").unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::fs::write(dir.join("map.jsonl"), b"live").unwrap();
+        let deleted = prune_archives(&dir, 2).unwrap();
+        assert_eq!(deleted.len(), 6, "{deleted:?}");
+        let mut left: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                "map-1003.jsonl",
+                "map-1004.jsonl",
+                "map.jsonl",
+                "vision_map-1003.bin",
+                "vision_map-1004.bin"
+            ]
         );
         let _ = std::fs::remove_dir_all(&dir);
     }

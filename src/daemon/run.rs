@@ -1561,6 +1561,7 @@ impl Daemon {
                     "archived": r.archived.map(|p| p.display().to_string()),
                     "archived_why": r.archived_why, "keyframes": n,
                 }));
+                self.prune_archives();
             }
             Err(e) => {
                 let text = format!("map in {:?}: {e}", self.cfg.mapping.state_dir);
@@ -1568,6 +1569,25 @@ impl Daemon {
             }
         }
         self.update_ready().await;
+    }
+
+    /// Keeps `mapping.keep_archives` archived maps of each kind (at a new flight: on the
+    /// ground, so the few deletes do not matter to the control loop).
+    fn prune_archives(&mut self) {
+        match super::map::prune_archives(
+            &self.cfg.mapping.state_dir,
+            self.cfg.mapping.keep_archives,
+        ) {
+            Ok(d) if d.is_empty() => {}
+            Ok(d) => {
+                let files: Vec<String> = d.iter().map(|p| p.display().to_string()).collect();
+                self.emit(json!({"event": "archives_pruned", "deleted": files}));
+            }
+            Err(e) => {
+                let text = format!("pruning archived maps: {e}");
+                self.emit(json!({"event": "error", "text": text}));
+            }
+        }
     }
 
     fn on_new_flight(&mut self) {
@@ -1583,6 +1603,7 @@ impl Daemon {
                 Ok(r) => {
                     let archived = r.archived.map(|p| p.display().to_string());
                     self.emit(json!({"event": "map", "new_flight": true, "archived": archived, "archived_why": r.archived_why, "keyframes": 0}));
+                    self.prune_archives();
                 }
                 Err(e) => {
                     let text = format!("new flight map: {e}");

@@ -245,11 +245,21 @@ def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
 
 
 def test_a_wrong_ardupilot_parameter_is_reported() -> None:
+    """VISO_TYPE 0: ArduPilot would ignore the estimates. The daemon reports the value, says
+    it will not take over (naming the parameter), and is not ready. The flight lasts past
+    the 5 s after which unanswered parameters are reported (before, it ended at 5 s, so the
+    "not readable" check below could never fail)."""
     scn = {"description": "parameters", "ardupilot": {"viso_type": 0}}
-    r = fly(Flight("ardupilot", scn, duration_s=5.0))
+    r = fly(Flight("ardupilot", scn, duration_s=10.0))
     bad = r.first(event="param", name="VISO_TYPE")
     assert bad and bad["ok"] is False and bad["value"] == 0.0, [e for e in r.events if e["event"] == "param"]
-    assert not r.first(event="warning", text="parameters not readable (check them by hand): VISO_TYPE")
+    refused = [e for e in r.all(event="no_takeover") if "VISO_TYPE" in e.get("reason", "")]
+    assert refused, r.all(event="no_takeover")
+    asked = r.first(event="param")
+    assert asked and r.events[-1]["t_s"] - asked["t_s"] > 5.5, "the flight ended before unanswered parameters are reported"
+    unread = [e["text"] for e in r.all(event="warning") if "not readable" in e.get("text", "")]
+    assert not unread, unread
+    assert not r.first(event="ready", ready=True)
 
 
 def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
