@@ -10,6 +10,10 @@ use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage,
 
 use super::fsm::Mode;
 
+/// A home that moves farther than this while airborne is refused, metres (the map's
+/// same-home limit).
+pub const HOME_JUMP_M: f64 = super::map::SAME_HOME_M;
+
 /// The autopilot family, from HEARTBEAT.autopilot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Flavour {
@@ -157,9 +161,18 @@ impl VehicleState {
                     ch.flavour = self.flavour.is_some();
                     ch.vehicle = true;
                 }
-                let armed = hb
+                let mut armed = hb
                     .base_mode
                     .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                // Plausibility: a flying vehicle does not disarm without landing. One forged
+                // disarmed HEARTBEAT would otherwise end the homing and, at the next armed
+                // one, start a new flight (archiving the map). Taken once the landed state
+                // (EXTENDED_SYS_STATE) says it is down; a vehicle really disarmed in the air
+                // falls whatever the daemon believes.
+                if !armed && self.armed && self.airborne {
+                    self.reject("HEARTBEAT: disarmed while airborne: ignored until the vehicle is seen landed");
+                    armed = true;
+                }
                 ch.vehicle |= armed != self.armed || hb.custom_mode != self.custom_mode;
                 self.armed = armed;
                 self.custom_mode = hb.custom_mode;
@@ -180,11 +193,24 @@ impl VehicleState {
                     self.reject("HOME_POSITION: latitude/longitude out of range or unset");
                     return ch;
                 }
-                let moved = self
+                let moved_m = self
                     .home
                     .as_ref()
-                    .is_none_or(|f| f.horizontal_dist_m(&f.origin(), &p) > 1.0);
-                if moved {
+                    .map(|f| f.horizontal_dist_m(&f.origin(), &p));
+                // Plausibility: home does not move while the vehicle flies. A forged or a
+                // ground station's re-set home would otherwise archive the map mid-flight
+                // and point the homing elsewhere; the map's home stays the goal.
+                if let Some(m) = moved_m
+                    && m > HOME_JUMP_M
+                    && self.armed
+                    && self.airborne
+                {
+                    self.reject(&format!(
+                        "HOME_POSITION: home moved {m:.1} m while airborne: refused, the take-off home is kept"
+                    ));
+                    return ch;
+                }
+                if moved_m.is_none_or(|m| m > 1.0) {
                     self.home = Some(LocalFrame::new(p));
                     ch.home = true;
                 }
@@ -347,6 +373,64 @@ mod tests {
         );
         assert!(v.home.is_none());
         assert!(v.rejected[1].contains("HOME_POSITION"));
+    }
+
+    #[test]
+    fn a_flying_vehicle_does_not_disarm_without_landing() {
+        use mavlink::dialects::ardupilotmega::EXTENDED_SYS_STATE_DATA;
+        let mut v = VehicleState::default();
+        v.on_message(&heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, true, 0), 0.0);
+        let state = |l: MavLandedState| {
+            MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                landed_state: l,
+                ..Default::default()
+            })
+        };
+        v.on_message(&state(MavLandedState::MAV_LANDED_STATE_IN_AIR), 0.1);
+        v.on_message(&heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, false, 0), 0.2);
+        assert!(v.armed, "a disarm in the air was believed");
+        assert!(
+            v.rejected
+                .last()
+                .is_some_and(|r| r.contains("disarmed while airborne"))
+        );
+        v.on_message(&state(MavLandedState::MAV_LANDED_STATE_ON_GROUND), 0.3);
+        v.on_message(&heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, false, 0), 0.4);
+        assert!(!v.armed, "landed, then disarmed: taken");
+    }
+
+    #[test]
+    fn home_does_not_jump_while_airborne() {
+        let home = |lat_e7: i32| {
+            MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+                latitude: lat_e7,
+                longitude: 85_455_940,
+                altitude: 488_000,
+                ..Default::default()
+            })
+        };
+        let mut v = VehicleState::default();
+        assert!(v.on_message(&home(473_977_420), 0.0).home);
+        v.armed = true;
+        v.airborne = true;
+        // 100 m north (9e-4 deg): refused in flight, by name.
+        let ch = v.on_message(&home(473_986_420), 1.0);
+        assert!(!ch.home);
+        assert!(
+            v.rejected
+                .last()
+                .is_some_and(|r| r.contains("while airborne")),
+            "{:?}",
+            v.rejected
+        );
+        let kept = v.home.as_ref().map(|f| f.origin().lat_deg);
+        assert!(
+            kept.is_some_and(|l| (l - 47.397742).abs() < 1e-9),
+            "{kept:?}"
+        );
+        // On the ground (PX4 re-sets home at arming) it is taken.
+        v.airborne = false;
+        assert!(v.on_message(&home(473_986_420), 2.0).home);
     }
 
     #[test]
