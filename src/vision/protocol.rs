@@ -219,8 +219,14 @@ pub struct RawFrame {
 pub struct StreamDecoder {
     buf: Vec<u8>,
     /// Header errors seen (each one made the decoder resynchronise).
-    pub errors: Vec<ProtocolError>,
+    pub errors: u64,
+    /// The latest of them, at most [`RECENT_ERRORS`] (a stream of garbage must not grow
+    /// the decoder's memory).
+    pub recent_errors: std::collections::VecDeque<ProtocolError>,
 }
+
+/// Header errors kept by [`StreamDecoder`] for reports.
+pub const RECENT_ERRORS: usize = 8;
 
 impl StreamDecoder {
     /// A decoder at the start of a stream.
@@ -258,7 +264,11 @@ impl StreamDecoder {
                     return Some(RawFrame { header, pixels });
                 }
                 Err(e) => {
-                    self.errors.push(e);
+                    self.errors += 1;
+                    if self.recent_errors.len() == RECENT_ERRORS {
+                        self.recent_errors.pop_front();
+                    }
+                    self.recent_errors.push_back(e);
                     // Resynchronise on the next magic after this position.
                     let next = self.buf[1..]
                         .windows(4)
@@ -398,11 +408,27 @@ mod tests {
                     (0..32u8).map(|i| i.wrapping_add(s)).collect::<Vec<_>>()
                 );
             }
-            assert!(
-                !d.errors.is_empty(),
-                "chunk {chunk}: the garbage was not noticed"
-            );
+            assert!(d.errors > 0, "chunk {chunk}: the garbage was not noticed");
             assert_eq!(d.pending(), 0);
         }
+    }
+
+    #[test]
+    fn a_stream_of_garbage_keeps_the_decoder_small() {
+        // Before, every bad header was kept: a garbage stream grew the error list forever.
+        let mut d = StreamDecoder::new();
+        let mut junk = Vec::new();
+        for i in 0..20_000u32 {
+            junk.extend_from_slice(&MAGIC);
+            junk.extend_from_slice(&i.to_le_bytes());
+            junk.extend_from_slice(&[0xff; 24]);
+        }
+        for chunk in junk.chunks(4096) {
+            d.push(chunk);
+            while d.next_frame().is_some() {}
+        }
+        assert!(d.errors >= 10_000, "{}", d.errors);
+        assert!(d.recent_errors.len() <= RECENT_ERRORS);
+        assert!(d.pending() < 4096 + HEADER_LEN, "{}", d.pending());
     }
 }

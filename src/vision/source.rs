@@ -426,8 +426,8 @@ impl SitlStreamSource {
     }
 
     /// Header errors seen so far (each made the decoder resynchronise).
-    pub fn protocol_errors(&self) -> usize {
-        self.decoder.errors.len()
+    pub fn protocol_errors(&self) -> u64 {
+        self.decoder.errors
     }
 
     /// Waits at most `timeout` for the next frame (`Ok(None)` if the server closed).
