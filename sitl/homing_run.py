@@ -132,8 +132,21 @@ class Flight:
     camera_seed: int = 1
 
 
+class EventQueries:
+    """Queries over ``self.events`` (daemon events), shared by the flight results of the fakes
+    and of the real autopilots."""
+
+    events: list[dict]
+
+    def first(self, **match: Any) -> Optional[dict]:
+        return next((e for e in self.events if all(e.get(k) == v for k, v in match.items())), None)
+
+    def all(self, **match: Any) -> list[dict]:
+        return [e for e in self.events if all(e.get(k) == v for k, v in match.items())]
+
+
 @dataclass
-class Result:
+class Result(EventQueries):
     flavour: str
     events: list[dict]
     """Daemon events of every daemon process, in order."""
@@ -146,12 +159,6 @@ class Result:
     daemon_max_private_kib: int
     daemon_exit_codes: list[int]
     workdir: Path
-
-    def first(self, **match: Any) -> Optional[dict]:
-        return next((e for e in self.events if all(e.get(k) == v for k, v in match.items())), None)
-
-    def all(self, **match: Any) -> list[dict]:
-        return [e for e in self.events if all(e.get(k) == v for k, v in match.items())]
 
     def control_truth_s(self) -> Optional[float]:
         mode = CONTROL_MODES[self.flavour]

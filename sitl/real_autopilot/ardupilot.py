@@ -54,7 +54,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from fake_autopilot.geo import LatLonAlt, LocalTangentPlane, wrap_pi  # noqa: E402
-from homing_run import RENDERER, _Daemon, _median, default_binary, free_tcp_port, free_udp_port, write_config  # noqa: E402
+from homing_run import RENDERER, EventQueries, _Daemon, _median, default_binary, free_tcp_port, free_udp_port, write_config  # noqa: E402
 
 MODE_NAMES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
               7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",
@@ -688,7 +688,7 @@ def _t(e: dict) -> float:
 
 
 @dataclass
-class Result:
+class Result(EventQueries):
     flight: Flight
     events: list[dict]
     """The daemon's events."""
@@ -707,12 +707,6 @@ class Result:
     """Why the flight script stopped early (a timeout, a refusal), if it did."""
     daemon_exit_codes: list[int]
     workdir: Path
-
-    def first(self, **match: Any) -> Optional[dict]:
-        return next((e for e in self.events if all(e.get(k) == v for k, v in match.items())), None)
-
-    def all(self, **match: Any) -> list[dict]:
-        return [e for e in self.events if all(e.get(k) == v for k, v in match.items())]
 
     def texts(self, after_t_s: float = -1.0) -> list[str]:
         return [e["text"] for e in self.log if e["kind"] == "statustext" and _t(e) >= after_t_s]
