@@ -18,7 +18,10 @@
 use super::estimator::nearest_on_map;
 use crate::planner::flight::first_crossing;
 use crate::planner::geom::project_on_segment;
-use crate::planner::{DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Strategy, UnitDir};
+use crate::planner::{
+    DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, Strategy, UnitDir,
+};
+use std::sync::Arc;
 
 /// Tunables.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -165,17 +168,86 @@ pub enum Progress {
     Fault(String),
 }
 
+/// A planner question taken off the control loop ([`Executor::offload_plans`]): run it
+/// anywhere ([`PlanJob::run`], it only reads its own copy of the map) and give the answer
+/// back with [`Executor::planned`].
+#[derive(Debug, Clone)]
+pub struct PlanJob {
+    /// Which question this is (an answer to an older one is ignored).
+    pub id: u64,
+    map: Arc<MappedPath>,
+    pos: PathPos,
+    from: EnuM,
+    strategy: Strategy,
+    drift: DriftBound,
+    arrive_m: f64,
+}
+
+/// The planner's answer to a [`PlanJob`].
+#[derive(Debug, Clone)]
+pub struct PlanAnswer {
+    /// The question's id.
+    pub id: u64,
+    pos: PathPos,
+    from: EnuM,
+    step: Result<Option<Step>, PlanError>,
+    /// Time the planner took, seconds.
+    pub took_s: f64,
+}
+
+impl PlanJob {
+    /// Asks the planner (the slow part: seconds on a huge map).
+    pub fn run(self) -> PlanAnswer {
+        let t = std::time::Instant::now();
+        let step = answer(
+            &self.map,
+            self.strategy,
+            self.drift,
+            self.arrive_m,
+            &self.pos,
+        );
+        PlanAnswer {
+            id: self.id,
+            pos: self.pos,
+            from: self.from,
+            step,
+            took_s: t.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// The planner's step from `pos`, or `None` when the map position is home.
+fn answer(
+    map: &MappedPath,
+    strategy: Strategy,
+    drift: DriftBound,
+    arrive_m: f64,
+    pos: &PathPos,
+) -> Result<Option<Step>, PlanError> {
+    if pos.pos.dist(map.goal()) <= arrive_m {
+        return Ok(None);
+    }
+    Ok(Some(strategy.step(map, pos, drift)?).filter(|s| !matches!(s.leg, Leg::Arrived)))
+}
+
 /// The executor.
 #[derive(Debug, Clone)]
 pub struct Executor {
     cfg: ExecutorConfig,
-    map: MappedPath,
+    map: Arc<MappedPath>,
     leg: ActiveLeg,
     last_pos: Option<EnuM>,
     /// Distance flown while homing (by the estimate), metres.
     pub flown_m: f64,
     /// Plans asked for.
     pub plans: usize,
+    /// Planner questions are handed out ([`Executor::take_plan_job`]) instead of answered
+    /// in the step.
+    offload: bool,
+    /// The question handed out and not answered yet.
+    pending: Option<u64>,
+    /// The question not taken yet.
+    job: Option<PlanJob>,
 }
 
 impl Executor {
@@ -189,11 +261,14 @@ impl Executor {
         let (map, pos) = MappedPath::with_gps_loss_point(points, at)?;
         let mut ex = Self {
             cfg,
-            map,
+            map: Arc::new(map),
             leg: ActiveLeg::Home,
             last_pos: Some(at),
             flown_m: 0.0,
             plans: 0,
+            offload: false,
+            pending: None,
+            job: None,
         };
         let mut out = Vec::new();
         ex.plan(&pos, at, &mut out)?;
@@ -210,19 +285,79 @@ impl Executor {
         &self.leg
     }
 
+    /// From now on, the planner is not asked in [`Executor::step`] / [`Executor::on_fix`]
+    /// (which run on the control loop): the question is handed out by
+    /// [`Executor::take_plan_job`], and the leg being flown goes on (a shortcut along its
+    /// line; a follow leg stopping at its end) until [`Executor::planned`] brings the answer.
+    pub fn offload_plans(&mut self) {
+        self.offload = true;
+    }
+
+    /// The planner question to run off the loop, if one was asked since the last call.
+    pub fn take_plan_job(&mut self) -> Option<PlanJob> {
+        self.job.take()
+    }
+
+    /// Whether a planner question is out.
+    pub fn planning(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// The answer to a [`PlanJob`]: the next leg. An answer to a question that is no longer
+    /// open (the homing moved on: GPS back, a fault) is ignored.
+    pub fn planned(&mut self, a: PlanAnswer) -> Vec<Progress> {
+        let mut out = Vec::new();
+        if self.pending != Some(a.id) {
+            return out;
+        }
+        self.pending = None;
+        if matches!(self.leg, ActiveLeg::Direct | ActiveLeg::Home) {
+            return out;
+        }
+        match a.step {
+            Ok(step) => self.apply(step, &a.pos, a.from, &mut out),
+            Err(e) => out.push(Progress::Fault(format!("planner: {e}"))),
+        }
+        out
+    }
+
     fn plan(
         &mut self,
         pos: &PathPos,
         from: EnuM,
         out: &mut Vec<Progress>,
     ) -> Result<(), PlanError> {
+        if self.offload {
+            if self.pending.is_none() {
+                self.plans += 1;
+                let id = self.plans as u64;
+                self.pending = Some(id);
+                self.job = Some(PlanJob {
+                    id,
+                    map: Arc::clone(&self.map),
+                    pos: *pos,
+                    from,
+                    strategy: self.cfg.strategy,
+                    drift: self.cfg.drift,
+                    arrive_m: self.cfg.arrive_m,
+                });
+            }
+            return Ok(());
+        }
         self.plans += 1;
+        let step = answer(
+            &self.map,
+            self.cfg.strategy,
+            self.cfg.drift,
+            self.cfg.arrive_m,
+            pos,
+        )?;
+        self.apply(step, pos, from, out);
+        Ok(())
+    }
+
+    fn apply(&mut self, step: Option<Step>, pos: &PathPos, from: EnuM, out: &mut Vec<Progress>) {
         let goal = self.map.goal();
-        let step = if pos.pos.dist(goal) <= self.cfg.arrive_m {
-            None
-        } else {
-            Some(self.cfg.strategy.step(&self.map, pos, self.cfg.drift)?)
-        };
         let Some(step) = step.filter(|s| !matches!(s.leg, Leg::Arrived)) else {
             // The map point is home; the vehicle may not be (a camera fix comes up to a
             // footprint away from the path it recognised): the last metres straight.
@@ -238,11 +373,11 @@ impl Executor {
                     from,
                 });
             }
-            return Ok(());
+            return;
         };
         let case = step.case.name();
         match step.leg {
-            Leg::Arrived => unreachable!("filtered above"),
+            Leg::Arrived => {} // filtered above
             Leg::Follow { waypoints, end } => {
                 self.leg = ActiveLeg::Follow {
                     start: from,
@@ -279,7 +414,6 @@ impl Executor {
                 self.start_shortcut(direction, pos, case, out);
             }
         }
-        Ok(())
     }
 
     fn start_shortcut(
@@ -385,6 +519,9 @@ impl Executor {
         if self.leg == ActiveLeg::Home {
             return Vec::new();
         }
+        // Whatever the planner was asked is moot now.
+        self.pending = None;
+        self.job = None;
         self.leg = ActiveLeg::Direct;
         vec![Progress::Leg {
             kind: "direct (GPS)",
@@ -594,11 +731,37 @@ mod tests {
     /// on shortcuts (the true track turned from the commanded one); a fix when the true
     /// track crosses the map. Returns the legs and the final position.
     fn fly(points: Vec<EnuM>, at: EnuM, err_rad: f64) -> (Vec<Progress>, EnuM, Executor) {
+        fly_planning(points, at, err_rad, None)
+    }
+
+    /// [`fly`], with the planner off the loop when `plan_delay` says after how many steps
+    /// its answers come back.
+    fn fly_planning(
+        points: Vec<EnuM>,
+        at: EnuM,
+        err_rad: f64,
+        plan_delay: Option<usize>,
+    ) -> (Vec<Progress>, EnuM, Executor) {
         let (mut ex, mut log) = Executor::start(cfg(), points.clone(), at).unwrap();
+        if plan_delay.is_some() {
+            ex.offload_plans();
+        }
+        let mut running: Option<(usize, PlanJob)> = None;
         let mut truth = at;
         let mut est = at;
         let dt = 0.05;
         for _ in 0..20_000 {
+            if let Some(job) = ex.take_plan_job() {
+                assert!(running.is_none(), "a second question while one is out");
+                running = Some((0, job));
+            }
+            if let (Some((waited, _)), Some(delay)) = (&mut running, plan_delay) {
+                *waited += 1;
+                if *waited > delay {
+                    let (_, job) = running.take().unwrap();
+                    log.extend(ex.planned(job.run()));
+                }
+            }
             let (sp, p) = ex.step(est, 30.0);
             log.extend(p.clone());
             if log
@@ -637,6 +800,83 @@ mod tests {
             }
         }
         (log, truth, ex)
+    }
+
+    #[test]
+    fn with_the_planner_off_the_loop_the_same_legs_come_home() {
+        // The L of the drift-extremes test, answers 0.5 s late: the leg goes on meanwhile,
+        // one question at a time, and the same kinds of legs bring it home.
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        let at = EnuM::new(-100.0, 100.0);
+        for (err_deg, delay) in [(-10.0_f64, 1), (0.0, 1), (10.0, 1), (-10.0, 10), (10.0, 10)] {
+            let e = err_deg.to_radians();
+            let (inline, truth_inline, ex_inline) = fly_planning(pts.clone(), at, e, None);
+            let (late, truth, ex) = fly_planning(pts.clone(), at, e, Some(delay));
+            assert!(late.contains(&Progress::Arrived), "{err_deg}: {late:?}");
+            if delay == 1 {
+                // The usual case: the answer by the next control tick; as good as inline.
+                assert!(
+                    truth.norm() <= 1.0,
+                    "{err_deg}: {truth:?} (inline {truth_inline:?})"
+                );
+            }
+            // (Half a second late, the model's estimate drifts on along the shortcut flown
+            // meanwhile, with no fix until the next crossing: metres off, by the model.)
+            let kinds = |log: &[Progress]| {
+                log.iter()
+                    .filter_map(|p| match p {
+                        Progress::Leg { kind, .. } => Some(*kind),
+                        _ => None,
+                    })
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(kinds(&late), kinds(&inline), "{err_deg}");
+            assert!(!ex.planning());
+            // Flying on while the planner thinks costs at most a few metres.
+            assert!(
+                ex.flown_m <= ex_inline.flown_m + 10.0,
+                "{err_deg}: {} vs {}",
+                ex.flown_m,
+                ex_inline.flown_m
+            );
+        }
+    }
+
+    #[test]
+    fn an_answer_to_a_question_no_longer_open_is_ignored() {
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(-100.0, 100.0)).unwrap();
+        ex.offload_plans();
+        // Fly the first leg to its end so that a question goes out.
+        let mut pos = EnuM::new(-100.0, 100.0);
+        let mut job = None;
+        for _ in 0..10_000 {
+            let (sp, _) = ex.step(pos, 30.0);
+            pos = pos + sp.vel_m_s * 0.05;
+            if let Some(j) = ex.take_plan_job() {
+                job = Some(j);
+                break;
+            }
+            if let ActiveLeg::Shortcut { .. } = ex.leg() {
+                // A shortcut ends at a fix: give one on the first leg of the map.
+                let _ = ex.on_fix(EnuM::new(0.0, pos.y.min(100.0)));
+            }
+        }
+        let job = job.expect("a planner question");
+        assert!(ex.planning());
+        // GPS comes back before the answer: the answer must not take over again.
+        ex.gps_back();
+        let before = ex.leg().clone();
+        assert!(ex.planned(job.run()).is_empty());
+        assert_eq!(ex.leg(), &before);
     }
 
     #[test]

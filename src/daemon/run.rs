@@ -18,7 +18,9 @@
 use super::config::{Config, EstimatorSource, OnGpsRecovery};
 use super::detector::{Detector, GpsHealth, GpsSample};
 use super::estimator::{Estimate, Output, PositionSource, SitlOdometryConfig, SitlOdometryUdp};
-use super::executor::{ActiveLeg, Executor, ExecutorConfig, Progress, Setpoint};
+use super::executor::{
+    ActiveLeg, Executor, ExecutorConfig, PlanAnswer, PlanJob, Progress, Setpoint,
+};
 use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
 use super::link::{Incoming, Link};
 use super::map::KeyframeMap;
@@ -194,6 +196,23 @@ struct Daemon {
     hold_at: Option<NedM>,
     /// Messages refused so far, by message name (bounded by the dialect's names).
     rejected_kinds: std::collections::HashMap<String, u64>,
+    /// The planner runs off the control loop (a blocking thread); its answers come back here.
+    plans_tx: tokio::sync::mpsc::Sender<Box<Planned>>,
+    plans_rx: tokio::sync::mpsc::Receiver<Box<Planned>>,
+    /// Counts homings started: an answer for an earlier one is dropped.
+    homing_seq: u64,
+}
+
+/// An answer of the planner, run off the control loop.
+enum Planned {
+    /// The first leg (the executor itself) for homing number `seq`.
+    Start {
+        seq: u64,
+        executor: Result<(Executor, Vec<Progress>), crate::planner::PlanError>,
+        took_s: f64,
+    },
+    /// A later leg.
+    Step(PlanAnswer),
 }
 
 /// Over home, the vehicle counts as stopped below this horizontal speed, m/s ...
@@ -262,11 +281,14 @@ enum Wake {
     Control,
     Slow,
     Link(Option<Incoming>),
+    Planned(Option<Box<Planned>>),
 }
 
 impl Daemon {
     fn new(cfg: Config, link: Link) -> Result<Self> {
         let started = Instant::now();
+        // One question is out at a time; a few slots so that a late answer never waits.
+        let (plans_tx, plans_rx) = tokio::sync::mpsc::channel(4);
         let mut pose_feed = None;
         let no_source = match cfg.estimator.source {
             EstimatorSource::Vision => cfg.vision.uncalibrated(),
@@ -387,6 +409,9 @@ impl Daemon {
             arrived_s: None,
             hold_at: None,
             rejected_kinds: std::collections::HashMap::new(),
+            plans_tx,
+            plans_rx,
+            homing_seq: 0,
         })
     }
 
@@ -440,6 +465,7 @@ impl Daemon {
                 _ = control.tick() => Wake::Control,
                 _ = slow.tick() => Wake::Slow,
                 m = self.link.recv() => Wake::Link(m),
+                p = self.plans_rx.recv() => Wake::Planned(p),
             };
             let woke = Instant::now();
             match wake {
@@ -466,6 +492,9 @@ impl Daemon {
                     self.emit(json!({"event": "link_closed", "reason": "reader stopped"}));
                     self.link.close().await;
                 }
+                Wake::Planned(Some(p)) => self.on_planned(*p).await,
+                // The daemon holds a sender: never closed.
+                Wake::Planned(None) => {}
             }
             self.drain_fsm().await;
             self.timing.iteration.add(woke.elapsed().as_secs_f64());
@@ -621,6 +650,7 @@ impl Daemon {
             }
             Command::StopHoming => {
                 self.arrived_s = None;
+                self.homing_seq += 1; // a first plan still being made is not used
                 if let Some(ex) = self.executor.take() {
                     let flown = ex.flown_m;
                     let plans = ex.plans;
@@ -723,14 +753,77 @@ impl Daemon {
             "event": "homing_started", "from": [at.x, at.y], "keyframes": points.len(),
             "control_after_loss_s": takeover_s, "strategy": self.cfg.homing.strategy,
         }));
-        match Executor::start(cfg, points, at) {
-            Ok((ex, progress)) => {
-                self.executor = Some(ex);
-                self.on_progress(progress).await;
+        // The map and the first plan are built off the loop (a huge map takes long); the
+        // hold stream goes on meanwhile.
+        self.homing_seq += 1;
+        let seq = self.homing_seq;
+        let tx = self.plans_tx.clone();
+        tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
+            let executor = Executor::start(cfg, points, at).map(|(mut ex, p)| {
+                ex.offload_plans();
+                (ex, p)
+            });
+            let took_s = t.elapsed().as_secs_f64();
+            let _ = tx.blocking_send(Box::new(Planned::Start {
+                seq,
+                executor,
+                took_s,
+            }));
+        });
+    }
+
+    /// Hands the executor's planner question, if it asked one, to a blocking thread.
+    fn dispatch_plan(&mut self) {
+        let Some(job): Option<PlanJob> = self.executor.as_mut().and_then(Executor::take_plan_job)
+        else {
+            return;
+        };
+        let tx = self.plans_tx.clone();
+        tokio::task::spawn_blocking(move || {
+            let _ = tx.blocking_send(Box::new(Planned::Step(job.run())));
+        });
+    }
+
+    async fn on_planned(&mut self, p: Planned) {
+        match p {
+            Planned::Start {
+                seq,
+                executor,
+                took_s,
+            } => {
+                if seq != self.homing_seq || !matches!(self.phase, Phase::Homing { .. }) {
+                    // Stopped or started again meanwhile.
+                    self.emit(
+                        json!({"event": "plan", "first": true, "took_s": took_s, "used": false}),
+                    );
+                    return;
+                }
+                match executor {
+                    Ok((ex, progress)) => {
+                        self.emit(
+                            json!({"event": "plan", "first": true, "took_s": took_s, "used": true}),
+                        );
+                        self.executor = Some(ex);
+                        self.on_progress(progress).await;
+                    }
+                    Err(e) => {
+                        self.emit(
+                            json!({"event": "homing_failed", "reason": format!("planner: {e}")}),
+                        );
+                        self.post(Event::HomingFailed);
+                    }
+                }
             }
-            Err(e) => {
-                self.emit(json!({"event": "homing_failed", "reason": format!("planner: {e}")}));
-                self.post(Event::HomingFailed);
+            Planned::Step(answer) => {
+                let took_s = answer.took_s;
+                let Some(ex) = self.executor.as_mut() else {
+                    return;
+                };
+                let progress = ex.planned(answer);
+                self.emit(json!({"event": "plan", "first": false, "took_s": took_s, "used": !progress.is_empty()}));
+                self.on_progress(progress).await;
+                self.dispatch_plan();
             }
         }
     }
@@ -897,11 +990,15 @@ impl Daemon {
                     }
                     self.estimate = Some(e);
                     self.stats.fixes += 1;
-                    let p = match &mut self.executor {
-                        Some(ex) => ex.on_fix(e.position),
-                        None => Vec::new(),
+                    let (p, asked) = match &mut self.executor {
+                        Some(ex) => {
+                            let was = ex.plans;
+                            (ex.on_fix(e.position), ex.plans > was)
+                        }
+                        None => (Vec::new(), false),
                     };
-                    self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "sigma_m": e.sigma_m, "autopilot_t_s": e.autopilot_t_s, "replanned": !p.is_empty()}));
+                    self.dispatch_plan();
+                    self.emit(json!({"event": "fix", "position": [e.position.x, e.position.y], "sigma_m": e.sigma_m, "autopilot_t_s": e.autopilot_t_s, "replanned": asked || !p.is_empty()}));
                     self.on_progress(p).await;
                 }
             }
@@ -963,6 +1060,7 @@ impl Daemon {
                 }));
             }
             self.on_progress(progress).await;
+            self.dispatch_plan();
             if t - self.last_progress_s >= 10.0 {
                 self.last_progress_s = t;
                 let text = format!("Homeward: homing, {:.0} m to home", pos.norm());

@@ -45,8 +45,13 @@ pub struct PoseSample {
     pub gps_m: Option<EnuM>,
 }
 
+/// Samples a [`PoseBuffer`] holds at most, whatever their times say (5 s at 200 Hz): a stream
+/// that repeats one timestamp cannot grow it.
+pub const POSE_BUFFER_MAX: usize = 1000;
+
 /// Recent poses, interpolated to a frame's time (no extrapolation beyond 100 ms).
 #[derive(Debug, Default)]
+
 pub struct PoseBuffer {
     q: VecDeque<PoseSample>,
 }
@@ -58,9 +63,28 @@ impl PoseBuffer {
             self.q.clear();
         }
         self.q.push_back(s);
-        while self.q.front().is_some_and(|f| s.t_us - f.t_us > 5_000_000) {
+        while self.q.front().is_some_and(|f| s.t_us - f.t_us > 5_000_000)
+            || self.q.len() > POSE_BUFFER_MAX
+        {
             self.q.pop_front();
         }
+    }
+
+    /// Adds samples in order.
+    pub fn extend(&mut self, samples: impl IntoIterator<Item = PoseSample>) {
+        for s in samples {
+            self.push(s);
+        }
+    }
+
+    /// Samples held.
+    pub fn len(&self) -> usize {
+        self.q.len()
+    }
+
+    /// Whether no sample is held.
+    pub fn is_empty(&self) -> bool {
+        self.q.is_empty()
     }
 
     /// The autopilot time of a host instant (`daemon_us`, the daemon clock in
@@ -111,8 +135,13 @@ impl PoseBuffer {
     }
 }
 
+/// Poses waiting for the vision thread at most (10 s at 50 Hz): while the thread is held up
+/// (a slow frame, a camera re-open) newer poses beyond this are dropped and counted, so the
+/// daemon's memory does not grow with a stuck camera.
+pub const POSE_QUEUE: usize = 512;
+
+/// Control from the daemon (rare: outage start and end, map opening), in order.
 enum Cmd {
-    Pose(PoseSample),
     Begin {
         at: EnuM,
         at_time_s: f64,
@@ -128,9 +157,13 @@ enum Cmd {
     },
 }
 
-/// Feeds poses to a [`VisionSource`]'s thread; cheap to clone.
+/// Feeds poses to a [`VisionSource`]'s thread over a bounded queue ([`POSE_QUEUE`]); cheap
+/// to clone; never blocks.
 #[derive(Debug, Clone)]
-pub struct PoseFeed(mpsc::Sender<Cmd>);
+pub struct PoseFeed {
+    tx: mpsc::SyncSender<PoseSample>,
+    dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
 
 impl std::fmt::Debug for Cmd {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -139,9 +172,13 @@ impl std::fmt::Debug for Cmd {
 }
 
 impl PoseFeed {
-    /// Sends one pose (dropped silently if the vision thread has stopped).
+    /// Sends one pose; dropped (and counted in [`VisionStats::poses_dropped`]) when the
+    /// queue is full, silently once the vision thread has stopped.
     pub fn send(&self, s: PoseSample) {
-        let _ = self.0.send(Cmd::Pose(s));
+        if let Err(mpsc::TrySendError::Full(_)) = self.tx.try_send(s) {
+            self.dropped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
     }
 }
 
@@ -168,6 +205,8 @@ pub struct VisionStats {
     pub gate_rejections: u64,
     /// Frames a live camera delivered while the pipeline was busy, dropped for a newer one.
     pub backlog_dropped: u64,
+    /// Poses dropped because the queue to the thread was full ([`POSE_QUEUE`]).
+    pub poses_dropped: u64,
 }
 
 /// Relocalization frequency: every n-th frame during an outage.
@@ -214,7 +253,6 @@ const MAX_PAIRING_S: f64 = 0.3;
 impl Worker {
     fn command(&mut self, c: Cmd) {
         match c {
-            Cmd::Pose(p) => self.poses.push(p),
             Cmd::Begin { at, at_time_s } => {
                 let nearest = self
                     .vo_history
@@ -538,6 +576,9 @@ impl VisionSource {
             cfg,
         };
         let (cmd_tx, cmd_rx) = mpsc::channel::<Cmd>();
+        let (pose_tx, pose_rx) = mpsc::sync_channel::<PoseSample>(POSE_QUEUE);
+        let poses_dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let dropped = poses_dropped.clone();
         let (out_tx, out_rx) = mpsc::channel::<Output>();
         let thread = std::thread::Builder::new()
             .name("vision".into())
@@ -557,6 +598,7 @@ impl VisionSource {
                     error: String::new(),
                 });
                 loop {
+                    worker.poses.extend(pose_rx.try_iter());
                     loop {
                         match cmd_rx.try_recv() {
                             Ok(c) => worker.command(c),
@@ -625,7 +667,9 @@ impl VisionSource {
                         }
                     };
                     worker.stats.backlog_dropped = src.skipped();
+                    worker.stats.poses_dropped = dropped.load(std::sync::atomic::Ordering::Relaxed);
                     // Poses for this frame may still be in the channel.
+                    worker.poses.extend(pose_rx.try_iter());
                     while let Ok(c) = cmd_rx.try_recv() {
                         worker.command(c);
                     }
@@ -655,7 +699,7 @@ impl VisionSource {
             })?;
         Ok((
             Self {
-                cmd: cmd_tx.clone(),
+                cmd: cmd_tx,
                 out: out_rx,
                 reports: rep_rx,
                 last_stats: VisionStats::default(),
@@ -667,7 +711,10 @@ impl VisionSource {
                 frame_error: None,
                 thread: Some(thread),
             },
-            PoseFeed(cmd_tx),
+            PoseFeed {
+                tx: pose_tx,
+                dropped: poses_dropped,
+            },
         ))
     }
 
@@ -786,6 +833,7 @@ impl PositionSource for VisionSource {
             "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
             "frame_errors": s.frame_errors, "no_pose": s.no_pose, "keyframes": s.keyframes,
             "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections, "backlog_dropped": s.backlog_dropped,
+            "poses_dropped": s.poses_dropped,
         }))
     }
 }
@@ -842,5 +890,31 @@ mod tests {
         assert!(b.at(1_250_000).is_none());
         b.push(s(1200, 0.0, None));
         assert!(b.at(1_150_000).unwrap().gps_m.is_none());
+    }
+
+    #[test]
+    fn a_stream_that_repeats_one_timestamp_cannot_grow_the_pose_buffer() {
+        let mut b = PoseBuffer::default();
+        b.extend((0..10 * POSE_BUFFER_MAX).map(|_| s(1000, 0.0, None)));
+        assert_eq!(b.len(), POSE_BUFFER_MAX);
+    }
+
+    #[test]
+    fn poses_for_a_stuck_vision_thread_are_dropped_and_counted_not_queued() {
+        // Nobody reads the queue (the thread is stuck in a frame): the feed must neither
+        // block nor grow past its bound.
+        let (tx, rx) = mpsc::sync_channel(POSE_QUEUE);
+        let feed = PoseFeed {
+            tx,
+            dropped: Default::default(),
+        };
+        for i in 0..3 * POSE_QUEUE as u64 {
+            feed.send(s(i, 0.0, None));
+        }
+        assert_eq!(rx.try_iter().count(), POSE_QUEUE);
+        assert_eq!(
+            feed.dropped.load(std::sync::atomic::Ordering::Relaxed),
+            2 * POSE_QUEUE as u64
+        );
     }
 }
