@@ -116,6 +116,8 @@ class Flight:
     linger_s: float = 3.0
     restart_daemon_at_s: Optional[float] = None
     """Kill the daemon with SIGKILL at this fake time and start it again (same state dir)."""
+    before_restart: Optional[Callable[[Path], None]] = None
+    """Called with the state directory between the kill and the restart."""
     start_daemon: bool = True
     fake_args: list[str] = field(default_factory=list)
     transport: str = "udp"
@@ -394,6 +396,8 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                 codes.append(daemons[-1].stop(kill=True))
                 with lock:
                     events.append({"event": "test_daemon_killed"})
+                if flight.before_restart is not None:
+                    flight.before_restart(workdir / "state")
                 daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
             if (renderer is not None and flight.kill_camera_at_s is not None and renderer.poll() is None
                     and time.monotonic() - spawn >= flight.kill_camera_at_s):
