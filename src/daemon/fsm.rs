@@ -201,6 +201,15 @@ impl Fsm {
         }
     }
 
+    /// After a restart mid-flight: the flight record says the daemon was in control when it
+    /// stopped, and the autopilot is still in the control mode (nobody flies it): the daemon
+    /// hands back (LAND) and does not take control again until the vehicle disarms.
+    pub fn resume_handed_back(&mut self) {
+        if self.phase == Phase::Monitoring {
+            self.phase = Phase::HandedBack;
+        }
+    }
+
     fn may_take_over(&self) -> bool {
         self.cfg.enabled && self.ready && self.armed && self.airborne
     }

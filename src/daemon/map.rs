@@ -399,13 +399,19 @@ impl KeyframeMap {
         &self.frame
     }
 
+    /// Whether [`Self::planner_points`] has a path (without building it).
+    pub fn has_way_home(&self) -> bool {
+        self.keyframes
+            .first()
+            .is_some_and(|k| k.enu.horizontal().norm() <= (2.0 * self.spacing_m).max(10.0))
+    }
+
     /// The mapped path for the planner: home first, then the keyframes (horizontal, repeated
     /// points dropped). `None` if the map cannot be trusted as a way home: no keyframe, or the
     /// first keyframe farther than `max(2 x spacing, 10 m)` from home (the daemon started
     /// mid-flight without the earlier map, so the piece from home is not mapped).
     pub fn planner_points(&self) -> Option<Vec<EnuM>> {
-        let first = self.keyframes.first()?;
-        if first.enu.horizontal().norm() > (2.0 * self.spacing_m).max(10.0) {
+        if !self.has_way_home() {
             return None;
         }
         let mut pts = vec![EnuM::new(0.0, 0.0)];

@@ -682,21 +682,26 @@ impl Daemon {
         self.cfg.mapping.state_dir.join("flight.json")
     }
 
-    /// Keeps `STATE_DIR/flight.json` saying whether the pilot took over in this flight, so a
-    /// restarted daemon does not take control again (written atomically: tmp + rename).
+    /// Keeps `STATE_DIR/flight.json` saying whether the pilot took over in this flight (a
+    /// restarted daemon does not take control again) and whether the daemon is in control
+    /// (a restarted one hands back at once: see [`Self::resume_flight`]). Written atomically
+    /// (tmp + rename) at phase changes.
     fn record_flight(&mut self) {
         let path = self.flight_file();
+        let write = |body: Value| {
+            let tmp = path.with_extension("json.tmp");
+            std::fs::write(&tmp, body.to_string()).and_then(|()| std::fs::rename(&tmp, &path))
+        };
         let result = match self.phase {
-            Phase::Yielded => {
-                let tmp = path.with_extension("json.tmp");
-                let body = json!({"yielded": true, "wall_s": wall_s()}).to_string();
-                std::fs::write(&tmp, body).and_then(|()| std::fs::rename(&tmp, &path))
+            Phase::Yielded => write(json!({"yielded": true, "wall_s": wall_s()})),
+            Phase::Requesting { .. } | Phase::Homing { .. } => {
+                write(json!({"in_control": true, "wall_s": wall_s()}))
             }
             Phase::Monitoring if !self.vehicle.armed => match std::fs::remove_file(&path) {
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
                 other => other,
             },
-            _ => Ok(()),
+            _ => write(json!({"in_control": false, "wall_s": wall_s()})),
         };
         if let Err(e) = result {
             let text = format!("flight record {path:?}: {e}");
@@ -705,18 +710,46 @@ impl Daemon {
     }
 
     /// At the first HEARTBEAT: armed means the daemon restarted mid-flight; a yield recorded
-    /// for that flight still holds.
-    fn resume_flight(&mut self) {
-        let yielded = std::fs::read_to_string(self.flight_file())
+    /// for that flight still holds. If the daemon was in control when it stopped (a crash,
+    /// `kill -9`, an OOM kill) and the autopilot is still in the control mode, nobody flies
+    /// the vehicle: it is handed back at once as on a failed homing, LAND on the autopilot's
+    /// own estimate (ArduPilot first back on source set 1: set 2 without vision data
+    /// dead-reckons and, measured on ArduCopter SITL, runs off). Resuming the homing itself
+    /// after a restart is not done yet (docs/daemon.md).
+    async fn resume_flight(&mut self) {
+        let record = std::fs::read_to_string(self.flight_file())
             .ok()
-            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-            .and_then(|v| v.get("yielded").and_then(Value::as_bool))
-            .unwrap_or(false);
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok());
+        let flag = |k: &str| {
+            record
+                .as_ref()
+                .and_then(|v| v.get(k).and_then(Value::as_bool))
+                .unwrap_or(false)
+        };
+        let (yielded, in_control) = (flag("yielded"), flag("in_control"));
         if !self.vehicle.armed {
             let _ = std::fs::remove_file(self.flight_file()); // a finished flight's record
         } else if yielded {
             self.fsm.resume_yielded();
             self.phase = self.fsm.phase();
+            self.emit(json!({"event": "phase", "phase": self.phase.to_string(), "resumed": true}));
+        } else if in_control
+            && self.vehicle.mode() == Some(super::fsm::Mode::Control)
+            && let Some(f) = self.vehicle.flavour
+        {
+            self.emit(json!({"event": "restarted_in_control", "action": "LAND", "custom_mode": self.vehicle.custom_mode}));
+            if f == Flavour::ArduPilot {
+                self.want_source_set(1).await;
+            }
+            self.hand_back_land(f).await;
+            self.say(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Homeward: restarted while in control, LAND",
+            )
+            .await;
+            self.fsm.resume_handed_back();
+            self.phase = self.fsm.phase();
+            self.record_flight();
             self.emit(json!({"event": "phase", "phase": self.phase.to_string(), "resumed": true}));
         }
     }
@@ -1459,10 +1492,7 @@ impl Daemon {
 
     async fn update_ready(&mut self) {
         let t = self.now();
-        let map_ok = self
-            .map
-            .as_ref()
-            .is_some_and(|m| m.planner_points().is_some());
+        let map_ok = self.map.as_ref().is_some_and(KeyframeMap::has_way_home);
         let unavailable = self.source.as_mut().and_then(|s| s.unavailable(t));
         if unavailable != self.source_unavailable {
             self.emit(json!({"event": "position_source", "ready": unavailable.is_none(), "why_not": unavailable}));
@@ -1526,7 +1556,7 @@ impl Daemon {
                     self.on_new_flight();
                 }
                 if self.was_armed.is_none() {
-                    self.resume_flight();
+                    self.resume_flight().await;
                 }
                 self.was_armed = Some(armed);
                 if let Some(mode) = self.vehicle.mode() {

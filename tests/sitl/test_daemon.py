@@ -148,17 +148,33 @@ def test_restart_after_a_pilot_override_does_not_take_control_again() -> None:
     assert "OFFBOARD" not in modes_after(r, override_s + 0.01)
 
 
-def test_restart_during_homing_does_not_fly_from_off_the_map() -> None:
-    """Killed 6 s into homing: the vehicle is 40 m from the map by then. The restarted daemon
-    cannot plan from there (the planner would join it to the map as if it were mapped), so
-    it does not take control again and says why."""
-    r = fly(Flight("px4", short_scenario(CUT_S), duration_s=CUT_S + 14.0, restart_daemon_at_s=CUT_S + 7.0))
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_daemon_killed_while_in_control_hands_back_when_it_restarts(flavour: str) -> None:
+    """`kill -9` 6 s into homing: the vehicle is 40 m from the map by then. The restarted
+    daemon cannot plan from there (the planner would join it to the map as if it were
+    mapped), so it does not take control again and says why; and since the autopilot is
+    still in the daemon's control mode with nobody flying it, it hands back at once: LAND,
+    ArduPilot back on source set 1 before (set 2 with no vision data runs off)."""
+    r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=CUT_S + 14.0, restart_daemon_at_s=CUT_S + 7.0))
     killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
     before, after = r.events[:killed], r.events[killed:]
     assert any(e["event"] == "homing_started" for e in before)
+    restarted = [e for e in after if e["event"] == "restarted_in_control"]
+    if flavour == "ardupilot":
+        # GUIDED has no setpoint timeout that lands: the restarted daemon must act.
+        assert restarted, [e["event"] for e in after]
+    # (PX4 leaves OFFBOARD by itself 0.5 s after the setpoints stop: its own failsafe lands;
+    # a restart faster than that finds OFFBOARD and hands back as ArduPilot.)
     refused = [e for e in after if e["event"] == "no_takeover"]
     assert refused and "not on the map" in refused[0]["reason"], [e["event"] for e in after]
     assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
+    kill_t = max(t["t_s"] for t in r.truth if t["t_s"] <= CUT_S + 7.5)
+    assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, kill_t)), modes_after(r, kill_t)
+    if flavour == "ardupilot":
+        sets = [e["set"] for e in after if e["event"] == "ekf_source_set"]
+        assert sets[:1] == [1], sets
+        land = [t for t in r.truth if t["mode"] == "LAND"]
+        assert land and land[0]["ekf_source_set"] == 1, land[:1]
 
 
 def test_tcp_link_retries_until_the_autopilot_listens() -> None:
