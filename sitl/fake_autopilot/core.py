@@ -252,6 +252,13 @@ class FakeAutopilot:
         elif kind == "PARAM_REQUEST_READ":
             if self._for_me(msg.target_system, msg.target_component):
                 self._param_read(msg)
+        elif kind == "TIMESYNC":
+            # Both autopilots answer a request (tc1 = 0) with their own time in tc1 (ns since
+            # boot) and the request's ts1 mirrored, addressed to the requester (MAVLink
+            # timesync v2; ArduPilot GCS_MAVLINK::handle_timesync, PX4 MavlinkTimesync).
+            # (This pymavlink's TIMESYNC has no target fields: the answer is broadcast.)
+            if msg.tc1 == 0 and getattr(msg, "target_system", 0) in (0, self.sysid):
+                self._outbox.append(mavlink.MAVLink_timesync_message(int(self.t_s * 1e9), msg.ts1))
         elif kind == "SET_GPS_GLOBAL_ORIGIN":
             if msg.target_system in (0, self.sysid) and not self.home_set:
                 self.home_set = True

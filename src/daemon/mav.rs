@@ -9,8 +9,8 @@ use super::vehicle::{Flavour, NedM};
 use mavlink::dialects::ardupilotmega::{
     COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag,
     MavSeverity, MavState, MavType, PARAM_REQUEST_READ_DATA, PositionTargetTypemask,
-    SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, VISION_POSITION_ESTIMATE_DATA,
-    VISION_SPEED_ESTIMATE_DATA,
+    SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
+    VISION_POSITION_ESTIMATE_DATA, VISION_SPEED_ESTIMATE_DATA,
 };
 
 /// Who we talk to.
@@ -217,6 +217,16 @@ pub fn heartbeat(active: bool) -> MavMessage {
             MavState::MAV_STATE_STANDBY
         },
         mavlink_version: 3,
+    })
+}
+
+/// TIMESYNC (v2): a request (`tc1` 0) or the answer to one, addressed to `to`.
+pub fn timesync(tc1: i64, ts1: i64, to: Target) -> MavMessage {
+    MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1,
+        ts1,
+        target_system: to.system,
+        target_component: to.component,
     })
 }
 

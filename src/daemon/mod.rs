@@ -11,6 +11,7 @@
 //! * [`executor`]: planner legs to velocity setpoints (pure).
 //! * [`mav`]: the messages sent, per flavour (pure builders).
 //! * [`link`]: the MAVLink connection, its reader task, reconnecting.
+//! * [`timesync`]: MAVLink TIMESYNC, both ways (pure).
 //! * [`run`]: the event loop that ties them together.
 
 pub mod config;
@@ -22,6 +23,7 @@ pub mod link;
 pub mod map;
 pub mod mav;
 pub mod run;
+pub mod timesync;
 pub mod timing;
 pub mod vehicle;
 pub mod writer;

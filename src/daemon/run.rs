@@ -201,6 +201,8 @@ struct Daemon {
     plans_rx: tokio::sync::mpsc::Receiver<Box<Planned>>,
     /// Counts homings started: an answer for an earlier one is dropped.
     homing_seq: u64,
+    /// TIMESYNC with the autopilot.
+    timesync: super::timesync::TimeSync,
 }
 
 /// An answer of the planner, run off the control loop.
@@ -412,6 +414,7 @@ impl Daemon {
             plans_tx,
             plans_rx,
             homing_seq: 0,
+            timesync: Default::default(),
         })
     }
 
@@ -539,7 +542,8 @@ impl Daemon {
             .as_mut()
             .is_none_or(|m| m.flush(Duration::from_secs(2)));
         let timing = self.timing.report();
-        self.emit(json!({"event": "stopped", "map_saved": map_saved, "timing": timing}));
+        let timesync = self.timesync.report();
+        self.emit(json!({"event": "stopped", "map_saved": map_saved, "timing": timing, "timesync": timesync}));
         for w in [&mut self.console, &mut self.records].into_iter().flatten() {
             w.close(Duration::from_secs(1));
         }
@@ -943,6 +947,12 @@ impl Daemon {
             Some(Flavour::ArduPilot) => !matches!(self.phase, Phase::Monitoring),
             None => false,
         }
+    }
+
+    /// The daemon's clock (since start) in nanoseconds: the time base of every `usec` and
+    /// `time_boot_ms` it sends, and of its TIMESYNC.
+    fn clock_ns(&self) -> i64 {
+        i64::try_from(self.started.elapsed().as_nanos()).unwrap_or(i64::MAX)
     }
 
     fn time_boot_ms(&self) -> u32 {
@@ -1388,7 +1398,12 @@ impl Daemon {
         if t - self.last_timing_s >= 10.0 {
             self.last_timing_s = t;
             let timing = self.timing.report();
-            self.emit(json!({"event": "loop_timing", "timing": timing}));
+            let timesync = self.timesync.report();
+            self.emit(json!({"event": "loop_timing", "timing": timing, "timesync": timesync}));
+        }
+        if self.link_up {
+            let ts1 = self.timesync.request(self.clock_ns());
+            self.link.send(&mav::timesync(0, ts1, self.target)).await;
         }
         self.update_ready().await;
         let notes = self.source.as_mut().map(|s| s.notes()).unwrap_or_default();
@@ -1643,6 +1658,17 @@ impl Daemon {
                         self.say(MavSeverity::MAV_SEVERITY_WARNING, &text).await;
                     }
                     self.params.answered.push(name);
+                }
+            }
+            MavMessage::TIMESYNC(ts) => {
+                let now_ns = self.clock_ns();
+                if ts.tc1 == 0 {
+                    // A request: our time, on the clock our `usec` stamps are on.
+                    self.link
+                        .send(&mav::timesync(now_ns, ts.ts1, self.target))
+                        .await;
+                } else {
+                    self.timesync.on_answer(ts.tc1, ts.ts1, now_ns);
                 }
             }
             MavMessage::STATUSTEXT(s) => {

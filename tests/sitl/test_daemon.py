@@ -50,6 +50,9 @@ def test_takeover_and_homing_to_within_3_m(flavour: str) -> None:
     assert flown is not None
     # The L is 60 + 60 m: retracing would fly about 120 m; the straight line is about 85 m.
     assert flown[0] < 1.35 * flown[1], flown
+    # TIMESYNC both ways: the fake answers the daemon's requests (a round trip on localhost).
+    sync = [e["timesync"] for e in r.events if e["event"] == "loop_timing"]
+    assert sync and sync[-1]["answered"] > 0 and sync[-1]["rtt_ms"] < 200, sync[-1:]
     if flavour == "ardupilot":
         ack = r.first(event="ack", command="SET_EKF_SOURCE_SET")
         assert ack and ack["result"] == "MAV_RESULT_ACCEPTED"
