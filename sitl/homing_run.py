@@ -132,6 +132,10 @@ class Flight:
     kill_camera_at_s: Optional[float] = None
     """Kill the camera renderer at this time (a camera failure in flight)."""
     camera_seed: int = 1
+    forge_heartbeat_at_s: Optional[float] = None
+    """From this time on, for 1 s, a third party sends unsigned HEARTBEATs with the
+    autopilot's ids showing a pilot's mode (PX4 POSCTL, ArduPilot LOITER) at 10 Hz to the
+    daemon's port: a forged mode change."""
 
 
 class EventQueries:
@@ -316,6 +320,20 @@ class _Daemon:
         return rc
 
 
+def _forge_heartbeats(flavour: str, port: int) -> None:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
+                                      dialect="ardupilotmega")
+    px4 = flavour == "px4"
+    autopilot = 12 if px4 else 3  # MAV_AUTOPILOT_PX4 / ARDUPILOTMEGA
+    custom = (3 << 16) if px4 else 5  # PX4 POSCTL / ArduCopter LOITER
+    for _ in range(10):
+        conn.mav.heartbeat_send(2, autopilot, 128 | 1 | 16, custom, 4)  # quadrotor, armed + custom
+        time.sleep(0.1)
+    conn.close()
+
+
 def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
     """Flies `flight` in real time and returns the daemon's events and the truth."""
     own = workdir is None
@@ -385,6 +403,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         stderr=open(workdir / "fake.log", "w"),
     )
     restarted = flight.restart_daemon_at_s is None
+    forged = flight.forge_heartbeat_at_s is None
     codes: list[int] = []
     try:
         while fake.poll() is None:
@@ -404,6 +423,11 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                 renderer.kill()
                 with lock:
                     events.append({"event": "test_camera_killed"})
+            if not forged and time.monotonic() - spawn >= flight.forge_heartbeat_at_s:
+                forged = True
+                threading.Thread(target=_forge_heartbeats, args=(flight.flavour, mav_port), daemon=True).start()
+                with lock:
+                    events.append({"event": "test_forgery_started"})
             if stop_at and time.monotonic() >= stop_at[0]:
                 break
     finally:

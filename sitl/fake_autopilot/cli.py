@@ -9,11 +9,13 @@ exits 2.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 import select
 import signal
 import sys
 import time
+from pathlib import Path
 from dataclasses import replace
 from typing import Optional, Sequence
 
@@ -48,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, help="exit after this many seconds (default: run until SIGTERM)")
     p.add_argument("--announce-modes", action="store_true",
                    help="send an INFO STATUSTEXT on every mode change (real autopilots do not)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: 64 hex digits, or a passphrase (key = its SHA-256), as the daemon reads it")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -97,7 +101,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
 
     try:
-        link = MavlinkLink(args.mavlink, args.sysid, args.compid)
+        key = None
+        if args.signing_key:
+            text = Path(args.signing_key).read_text().strip()
+            key = bytes.fromhex(text) if len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text) \
+                else hashlib.sha256(text.encode()).digest()
+        link = MavlinkLink(args.mavlink, args.sysid, args.compid, signing_key=key)
     except OSError as exc:
         print(f"fake_autopilot: --mavlink {args.mavlink}: {exc}", file=sys.stderr)
         return 1

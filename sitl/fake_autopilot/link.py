@@ -33,12 +33,16 @@ def check_mavlink_url(url: str) -> None:
 class MavlinkLink:
     """One pymavlink connection (MAVLink 2, ardupilotmega dialect)."""
 
-    def __init__(self, url: str, sysid: int, compid: int) -> None:
+    def __init__(self, url: str, sysid: int, compid: int, signing_key: Optional[bytes] = None) -> None:
         check_mavlink_url(url)
         self.url = url
         self.conn = mavutil.mavlink_connection(
             url, source_system=sysid, source_component=compid, dialect="ardupilotmega", autoreconnect=True
         )
+        if signing_key is not None:
+            # As ArduPilot with a key set: everything sent is signed; unsigned or badly signed
+            # messages are dropped.
+            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
         self._bad_frames = 0
         self._last_bad_warn_s = 0.0
 

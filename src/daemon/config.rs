@@ -48,6 +48,57 @@ pub struct LinkConfig {
     pub link_timeout_s: f64,
     /// Rate requested for GLOBAL_POSITION_INT, LOCAL_POSITION_NED and ATTITUDE, Hz.
     pub telemetry_hz: f64,
+    /// MAVLink 2 message signing: a file holding the 32-byte secret key as 64 hex digits, or
+    /// a passphrase whose SHA-256 is the key (as MAVProxy's `signing setup` and
+    /// QGroundControl make it). Readable by its owner only. Unset: no signing.
+    pub signing_key_file: Option<std::path::PathBuf>,
+    /// With signing: the link id in our signatures (0-255).
+    pub signing_link_id: u8,
+    /// With signing: accept unsigned messages too (for a migration only: a forged unsigned
+    /// message then counts as the autopilot's).
+    pub accept_unsigned: bool,
+}
+
+/// Reads a signing key file (see [`LinkConfig::signing_key_file`]).
+pub fn read_signing_key(path: &std::path::Path) -> Result<[u8; 32], String> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(path)
+            .map_err(|e| format!("{}: {e}", path.display()))?
+            .permissions()
+            .mode();
+        if mode & 0o077 != 0 {
+            return Err(format!(
+                "{}: readable by others (mode {:o}): chmod 600 it",
+                path.display(),
+                mode & 0o777
+            ));
+        }
+    }
+    let text = read_file(path)?;
+    let text = text.trim();
+    if text.is_empty() {
+        return Err(format!("{}: empty", path.display()));
+    }
+    let hex: Option<Vec<u8>> = (text.len() == 64)
+        .then(|| {
+            (0..32)
+                .map(|i| u8::from_str_radix(text.get(2 * i..2 * i + 2)?, 16).ok())
+                .collect()
+        })
+        .flatten();
+    Ok(match hex {
+        Some(bytes) => {
+            let mut key = [0u8; 32];
+            key.copy_from_slice(&bytes);
+            key
+        }
+        None => {
+            use sha2::Digest;
+            sha2::Sha256::digest(text.as_bytes()).into()
+        }
+    })
 }
 
 impl Default for LinkConfig {
@@ -61,6 +112,9 @@ impl Default for LinkConfig {
             heartbeat_hz: 1.0,
             link_timeout_s: 3.0,
             telemetry_hz: 20.0,
+            signing_key_file: None,
+            signing_link_id: 1,
+            accept_unsigned: false,
         }
     }
 }
@@ -559,6 +613,15 @@ impl Config {
                 problem: format!("cannot create and write files there: {e}"),
             });
         }
+        if let Some(key) = &self.link.signing_key_file
+            && let Err(problem) = read_signing_key(key)
+        {
+            errors.push(ConfigError {
+                key: "link.signing_key_file".into(),
+                value: format!("{key:?}"),
+                problem,
+            });
+        }
         let c = &self.link.connection;
         let parts: Vec<&str> = c.split(':').collect();
         let problem = match parts.as_slice() {
@@ -613,6 +676,40 @@ mod tests {
 
     fn keys(errors: &[ConfigError]) -> Vec<String> {
         errors.iter().map(|e| e.key.clone()).collect()
+    }
+
+    #[test]
+    fn a_signing_key_is_64_hex_digits_or_a_passphrase_and_private_to_its_owner() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("homeward-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, text: &str, mode: u32| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+            p
+        };
+        let hex = "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF";
+        let k = read_signing_key(&write("hex", &format!("{hex}\n"), 0o600)).unwrap();
+        assert_eq!(k[..4], [0x00, 0x11, 0x22, 0x33]);
+        assert_eq!(k[31], 0xff);
+        // MAVProxy's `signing setup abc`: the key is SHA-256("abc").
+        let k = read_signing_key(&write("pass", "abc\n", 0o600)).unwrap();
+        assert_eq!(k[..4], [0xba, 0x78, 0x16, 0xbf]);
+        let e = read_signing_key(&write("open", "abc", 0o644)).unwrap_err();
+        assert!(e.contains("readable by others"), "{e}");
+        let e = read_signing_key(&write("empty", " \n", 0o600)).unwrap_err();
+        assert!(e.contains("empty"), "{e}");
+        let e = read_signing_key(&dir.join("missing")).unwrap_err();
+        assert!(e.contains("missing"), "{e}");
+        // And check-config names the key.
+        let mut cfg = Config::default();
+        cfg.mapping.state_dir = dir.join("state");
+        cfg.link.connection = "udpin:127.0.0.1:14540".into();
+        cfg.link.signing_key_file = Some(dir.join("open"));
+        let errors = cfg.check_machine();
+        assert_eq!(keys(&errors), ["link.signing_key_file"], "{errors:?}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -8,7 +8,7 @@
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
-use mavlink::{AsyncConnection, AsyncMavConnection, MavHeader, MavlinkVersion};
+use mavlink::{AsyncConnection, AsyncMavConnection, MavHeader, MavlinkVersion, SigningConfig};
 use std::sync::Arc;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -30,6 +30,7 @@ pub struct Link {
     reader: JoinHandle<()>,
     rx: mpsc::Receiver<Incoming>,
     header: MavHeader,
+    signing: Option<SigningConfig>,
     /// Corrupt frames seen (transient read errors).
     pub corrupt_frames: u64,
 }
@@ -77,9 +78,12 @@ type Opened = (
     mpsc::Receiver<Incoming>,
 );
 
-async fn open(address: &str) -> std::io::Result<Opened> {
+async fn open(address: &str, signing: Option<&SigningConfig>) -> std::io::Result<Opened> {
     let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
     conn.set_protocol_version(MavlinkVersion::V2);
+    // Signed: every frame sent is signed; a frame received without a valid signature (or
+    // unsigned, unless allowed) is dropped by the reader as if it had not arrived.
+    conn.setup_signing(signing.cloned());
     let conn = Arc::new(conn);
     let (tx, rx) = mpsc::channel(1024);
     let reader = spawn_reader(conn.clone(), tx);
@@ -87,15 +91,21 @@ async fn open(address: &str) -> std::io::Result<Opened> {
 }
 
 impl Link {
-    /// Opens `address` (`udpin:`, `udpout:`, `tcpout:`, `serial:DEV:BAUD`) and starts reading.
-    pub async fn connect(address: &str, header: MavHeader) -> std::io::Result<Self> {
-        let (conn, reader, rx) = open(address).await?;
+    /// Opens `address` (`udpin:`, `udpout:`, `tcpout:`, `serial:DEV:BAUD`) and starts reading;
+    /// with `signing`, MAVLink 2 signed both ways.
+    pub async fn connect(
+        address: &str,
+        header: MavHeader,
+        signing: Option<SigningConfig>,
+    ) -> std::io::Result<Self> {
+        let (conn, reader, rx) = open(address, signing.as_ref()).await?;
         Ok(Self {
             address: address.to_string(),
             conn: Some(conn),
             reader,
             rx,
             header,
+            signing,
             corrupt_frames: 0,
         })
     }
@@ -120,7 +130,7 @@ impl Link {
     /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
         self.close().await;
-        let (conn, reader, rx) = open(&self.address).await?;
+        let (conn, reader, rx) = open(&self.address, self.signing.as_ref()).await?;
         self.conn = Some(conn);
         self.reader = reader; // the placeholder left by close() is finished
         self.rx = rx;

@@ -261,8 +261,22 @@ pub async fn run(cfg: Config) -> Result<()> {
         component_id: cfg.link.source_component,
         sequence: 0,
     };
+    let signing = match &cfg.link.signing_key_file {
+        Some(path) => {
+            let key = super::config::read_signing_key(path)
+                .map_err(|e| anyhow::anyhow!("link.signing_key_file: {e}"))?;
+            tracing::info!(key_file = %path.display(), accept_unsigned = cfg.link.accept_unsigned, "MAVLink 2 signing on");
+            Some(mavlink::SigningConfig::new(
+                key,
+                cfg.link.signing_link_id,
+                true,
+                cfg.link.accept_unsigned,
+            ))
+        }
+        None => None,
+    };
     let link = loop {
-        match Link::connect(&cfg.link.connection, header).await {
+        match Link::connect(&cfg.link.connection, header, signing.clone()).await {
             Ok(l) => break l,
             Err(e) => {
                 tracing::warn!(error = %e, connection = %cfg.link.connection, "cannot open the link; retrying in 1 s");
@@ -453,6 +467,7 @@ impl Daemon {
         let source = self.source.as_ref().map(|s| s.name());
         self.emit(json!({
             "event": "started", "connection": self.cfg.link.connection,
+            "signing": self.cfg.link.signing_key_file.is_some(), "accept_unsigned": self.cfg.link.accept_unsigned,
             "estimator": source, "homing_enabled": self.cfg.homing.enabled,
         }));
         if source.is_none() && self.cfg.homing.enabled {
