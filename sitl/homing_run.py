@@ -122,7 +122,10 @@ class Flight:
     fake_args: list[str] = field(default_factory=list)
     transport: str = "udp"
     """udp: the fake sends to the daemon's udpin; tcp: the fake listens (tcpin), the daemon
-    connects (tcpout), retrying until the fake is up."""
+    connects (tcpout), retrying until the fake is up; relay: the fake sends to a UDP relay
+    (as mavlink-router or MAVProxy forward a vehicle's link) which forwards everything it
+    receives to the daemon's udpin from one address, so a third party sending to the relay
+    reaches the daemon from the autopilot's address."""
     binary: Path = field(default_factory=default_binary)
     vision: bool = False
     """Fly on the real vision pipeline: the SITL camera renderer draws the ground under the
@@ -320,6 +323,49 @@ class _Daemon:
         return rc
 
 
+class _UdpRelay:
+    """A UDP relay between the vehicle side and the daemon, as mavlink-router forwards a
+    vehicle's link: whatever any sender sends to `port` goes to the daemon from the relay's
+    one socket; the daemon's replies go to the first sender (the autopilot)."""
+
+    def __init__(self, daemon_port: int) -> None:
+        self.vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle.bind(("127.0.0.1", 0))
+        self.port = self.vehicle.getsockname()[1]
+        self.daemon_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.daemon_side.bind(("127.0.0.1", 0))
+        self.daemon = ("127.0.0.1", daemon_port)
+        self.autopilot: Optional[tuple] = None
+        for f in (self._up, self._down):
+            threading.Thread(target=f, daemon=True).start()
+
+    def _up(self) -> None:
+        while True:
+            try:
+                data, addr = self.vehicle.recvfrom(65536)
+            except OSError:
+                return
+            if self.autopilot is None:
+                self.autopilot = addr
+            try:
+                self.daemon_side.sendto(data, self.daemon)
+            except OSError:
+                pass  # the daemon is not listening (yet, or restarting)
+
+    def _down(self) -> None:
+        while True:
+            try:
+                data, _ = self.daemon_side.recvfrom(65536)
+            except OSError:
+                return
+            if self.autopilot is not None:
+                self.vehicle.sendto(data, self.autopilot)
+
+    def close(self) -> None:
+        self.vehicle.close()
+        self.daemon_side.close()
+
+
 def _forge_heartbeats(flavour: str, port: int) -> None:
     from pymavlink import mavutil
 
@@ -340,8 +386,14 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
     workdir = Path(workdir or tempfile.mkdtemp(prefix="homeward-sitl-"))
     workdir.mkdir(parents=True, exist_ok=True)
     mav_port, truth_port = free_udp_port(), free_udp_port()
-    daemon_link = f"udpin:127.0.0.1:{mav_port}" if flight.transport == "udp" else f"tcpout:127.0.0.1:{mav_port}"
-    fake_link = f"udpout:127.0.0.1:{mav_port}" if flight.transport == "udp" else f"tcpin:127.0.0.1:{mav_port}"
+    daemon_link = f"tcpout:127.0.0.1:{mav_port}" if flight.transport == "tcp" else f"udpin:127.0.0.1:{mav_port}"
+    fake_link = f"tcpin:127.0.0.1:{mav_port}" if flight.transport == "tcp" else f"udpout:127.0.0.1:{mav_port}"
+    relay = None
+    forge_port = mav_port
+    if flight.transport == "relay":
+        relay = _UdpRelay(mav_port)
+        fake_link = f"udpout:127.0.0.1:{relay.port}"
+        forge_port = relay.port
     cfg = {
         "link": {"connection": daemon_link},
         "homing": {"altitude_m": float(flight.scenario.get("takeoff_alt_m", 30)), "speed_m_s": 8.0},
@@ -425,7 +477,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                     events.append({"event": "test_camera_killed"})
             if not forged and time.monotonic() - spawn >= flight.forge_heartbeat_at_s:
                 forged = True
-                threading.Thread(target=_forge_heartbeats, args=(flight.flavour, mav_port), daemon=True).start()
+                threading.Thread(target=_forge_heartbeats, args=(flight.flavour, forge_port), daemon=True).start()
                 with lock:
                     events.append({"event": "test_forgery_started"})
             if stop_at and time.monotonic() >= stop_at[0]:
@@ -440,6 +492,8 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         for d in daemons[-1:]:
             d.sample()
         codes += [d.stop() for d in daemons[len(codes):]]
+        if relay is not None:
+            relay.close()
         if renderer is not None:
             renderer.terminate()
             try:

@@ -6,6 +6,7 @@
 //! limited rate, reading goes on); an end of stream or a dead device ends the reader, and the
 //! daemon reconnects.
 
+use super::udp_pinned::PinnedUdp;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
 use mavlink::{AsyncConnection, AsyncMavConnection, MavHeader, MavlinkVersion, SigningConfig};
@@ -22,17 +23,46 @@ pub enum Incoming {
     Closed(String),
 }
 
+/// The transport: the mavlink crate's, or for `udpin` our own with the peer pinned.
+#[derive(Clone)]
+enum Conn {
+    Crate(Arc<AsyncConnection<MavMessage>>),
+    Pinned(Arc<PinnedUdp>),
+}
+
 /// An open connection and its reader task.
 pub struct Link {
     address: String,
+    /// The autopilot's (system, component): the peer a `udpin` link pins to.
+    target: (u8, u8),
     /// `None` while closed (after a failure, until the next reconnect).
-    conn: Option<Arc<AsyncConnection<MavMessage>>>,
+    conn: Option<Conn>,
     reader: JoinHandle<()>,
     rx: mpsc::Receiver<Incoming>,
     header: MavHeader,
     signing: Option<SigningConfig>,
     /// Corrupt frames seen (transient read errors).
     pub corrupt_frames: u64,
+}
+
+fn spawn_pinned_reader(conn: Arc<PinnedUdp>, tx: mpsc::Sender<Incoming>) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        loop {
+            match conn.recv().await {
+                Ok(messages) => {
+                    for (h, m) in messages {
+                        if tx.send(Incoming::Message(h, Box::new(m))).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.send(Incoming::Closed(e.to_string())).await;
+                    return;
+                }
+            }
+        }
+    })
 }
 
 fn spawn_reader(
@@ -72,13 +102,19 @@ fn spawn_reader(
     })
 }
 
-type Opened = (
-    Arc<AsyncConnection<MavMessage>>,
-    JoinHandle<()>,
-    mpsc::Receiver<Incoming>,
-);
+type Opened = (Conn, JoinHandle<()>, mpsc::Receiver<Incoming>);
 
-async fn open(address: &str, signing: Option<&SigningConfig>) -> std::io::Result<Opened> {
+async fn open(
+    address: &str,
+    target: (u8, u8),
+    signing: Option<&SigningConfig>,
+) -> std::io::Result<Opened> {
+    if let Some(listen) = address.strip_prefix("udpin:") {
+        let conn = Arc::new(PinnedUdp::bind(listen, target, signing.cloned()).await?);
+        let (tx, rx) = mpsc::channel(1024);
+        let reader = spawn_pinned_reader(conn.clone(), tx);
+        return Ok((Conn::Pinned(conn), reader, rx));
+    }
     let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
     conn.set_protocol_version(MavlinkVersion::V2);
     // Signed: every frame sent is signed; a frame received without a valid signature (or
@@ -87,7 +123,7 @@ async fn open(address: &str, signing: Option<&SigningConfig>) -> std::io::Result
     let conn = Arc::new(conn);
     let (tx, rx) = mpsc::channel(1024);
     let reader = spawn_reader(conn.clone(), tx);
-    Ok((conn, reader, rx))
+    Ok((Conn::Crate(conn), reader, rx))
 }
 
 impl Link {
@@ -96,11 +132,13 @@ impl Link {
     pub async fn connect(
         address: &str,
         header: MavHeader,
+        target: (u8, u8),
         signing: Option<SigningConfig>,
     ) -> std::io::Result<Self> {
-        let (conn, reader, rx) = open(address, signing.as_ref()).await?;
+        let (conn, reader, rx) = open(address, target, signing.as_ref()).await?;
         Ok(Self {
             address: address.to_string(),
+            target,
             conn: Some(conn),
             reader,
             rx,
@@ -130,7 +168,7 @@ impl Link {
     /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
         self.close().await;
-        let (conn, reader, rx) = open(&self.address, self.signing.as_ref()).await?;
+        let (conn, reader, rx) = open(&self.address, self.target, self.signing.as_ref()).await?;
         self.conn = Some(conn);
         self.reader = reader; // the placeholder left by close() is finished
         self.rx = rx;
@@ -152,12 +190,24 @@ impl Link {
         let Some(conn) = &self.conn else {
             return false;
         };
-        match conn.send(&self.header, msg).await {
+        let sent = match conn {
+            Conn::Crate(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
+            Conn::Pinned(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
+        };
+        match sent {
             Ok(_) => true,
             Err(e) => {
                 tracing::debug!(error = %e, "send failed");
                 false
             }
+        }
+    }
+
+    /// Datagrams dropped on a pinned `udpin` link for coming from elsewhere.
+    pub fn foreign_datagrams(&self) -> u64 {
+        match &self.conn {
+            Some(Conn::Pinned(c)) => c.foreign.load(std::sync::atomic::Ordering::Relaxed),
+            _ => 0,
         }
     }
 }

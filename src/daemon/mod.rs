@@ -11,6 +11,7 @@
 //! * [`executor`]: planner legs to velocity setpoints (pure).
 //! * [`mav`]: the messages sent, per flavour (pure builders).
 //! * [`link`]: the MAVLink connection, its reader task, reconnecting.
+//! * [`udp_pinned`]: `udpin` talking to the autopilot's address only, once it is heard.
 //! * [`timesync`]: MAVLink TIMESYNC, both ways (pure).
 //! * [`run`]: the event loop that ties them together.
 
@@ -25,5 +26,6 @@ pub mod mav;
 pub mod run;
 pub mod timesync;
 pub mod timing;
+pub mod udp_pinned;
 pub mod vehicle;
 pub mod writer;

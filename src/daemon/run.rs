@@ -166,6 +166,9 @@ struct Daemon {
     events_dropped: u64,
     /// Events dropped as last reported.
     events_dropped_reported: u64,
+    /// Foreign datagrams (another sender than the pinned autopilot) already warned about.
+    foreign_reported: u64,
+    foreign_warned_s: f64,
     /// The map file's write error as last reported.
     map_disk_error: Option<String>,
     /// Loop-timing counters (iterations, setpoint gaps).
@@ -276,7 +279,8 @@ pub async fn run(cfg: Config) -> Result<()> {
         None => None,
     };
     let link = loop {
-        match Link::connect(&cfg.link.connection, header, signing.clone()).await {
+        let target = (cfg.link.target_system, cfg.link.target_component);
+        match Link::connect(&cfg.link.connection, header, target, signing.clone()).await {
             Ok(l) => break l,
             Err(e) => {
                 tracing::warn!(error = %e, connection = %cfg.link.connection, "cannot open the link; retrying in 1 s");
@@ -410,6 +414,8 @@ impl Daemon {
             console,
             events_dropped: 0,
             events_dropped_reported: 0,
+            foreign_reported: 0,
+            foreign_warned_s: f64::NEG_INFINITY,
             map_disk_error: None,
             timing: LoopTiming::default(),
             last_timing_s: 0.0,
@@ -1410,6 +1416,14 @@ impl Daemon {
     async fn on_slow_tick(&mut self) {
         let t = self.now();
         self.check_writers();
+        let foreign = self.link.foreign_datagrams();
+        // At most one warning per 10 s while a flood lasts.
+        if foreign > self.foreign_reported && t - self.foreign_warned_s >= 10.0 {
+            self.foreign_warned_s = t;
+            let new = foreign - self.foreign_reported;
+            self.foreign_reported = foreign;
+            self.emit(json!({"event": "warning", "text": "udpin: datagrams from another address than the autopilot's dropped (the link is pinned to the autopilot)", "dropped": new, "dropped_total": foreign}));
+        }
         if t - self.last_timing_s >= 10.0 {
             self.last_timing_s = t;
             let timing = self.timing.report();

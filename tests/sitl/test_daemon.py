@@ -373,26 +373,34 @@ def test_a_camera_that_does_not_match_its_configuration_is_refused_by_name() -> 
     assert not r.first(event="command", command="RequestControl")
 
 
-@pytest.mark.parametrize("signed", [True, False], ids=["signed", "unsigned"])
-def test_a_forged_heartbeat_ends_the_homing_only_on_an_unsigned_link(signed: bool, tmp_path: Path) -> None:
+@pytest.mark.parametrize("signed,transport", [(False, "udp"), (False, "relay"), (True, "relay")],
+                         ids=["direct-unsigned", "relay-unsigned", "relay-signed"])
+def test_a_forged_heartbeat_ends_the_homing_only_on_an_unsigned_relayed_link(
+        signed: bool, transport: str, tmp_path: Path) -> None:
     """A third party sends HEARTBEATs with the autopilot's ids showing a pilot's mode during
-    the homing. Unsigned (the default), the daemon cannot tell them from the autopilot's and
-    yields: the threat MAVLink 2 signing is for. Signed both ways (the fake signs as ArduPilot
-    and PX4 do with a key set), the forgeries are dropped and the homing arrives."""
+    the homing. On a direct udpin link the daemon is pinned to the autopilot's address: the
+    forgeries from elsewhere are dropped (and warned about) and the homing arrives. Through a
+    relay (mavlink-router, MAVProxy) every sender comes from the relay's address: unsigned,
+    the daemon cannot tell the forgeries from the autopilot and yields, the threat MAVLink 2
+    signing is for; signed both ways (the fake signs as ArduPilot and PX4 do with a key set),
+    the forgeries are dropped and the homing arrives."""
     key = tmp_path / "mavlink.key"
     key.write_text("correct horse battery staple\n")
     key.chmod(0o600)
     config = {"link": {"signing_key_file": str(key)}} if signed else {}
     fake_args = ["--signing-key", str(key)] if signed else []
     r = fly(Flight("px4", short_scenario(CUT_S), duration_s=75.0, stop_when=arrived, linger_s=2.0,
-                   config=config, fake_args=fake_args, forge_heartbeat_at_s=CUT_S + 3.0))
+                   config=config, fake_args=fake_args, forge_heartbeat_at_s=CUT_S + 3.0, transport=transport))
     assert r.first(event="started")["signing"] is signed
     assert r.first(event="homing_started"), [e["event"] for e in r.events]
     assert r.first(event="test_forgery_started")
-    if signed:
+    foreign = [e for e in r.all(event="warning") if "another address" in e["text"]]
+    if signed or transport == "udp":
         assert not r.first(event="phase", phase="yielded"), [e.get("phase") for e in r.all(event="phase")]
         assert r.first(event="arrived"), [e["event"] for e in r.events]
         err = r.home_error_m()
         assert err is not None and err <= 3.0, err
+        # Direct: dropped as foreign before parsing; relayed and signed: dropped unverified.
+        assert bool(foreign) == (transport == "udp"), foreign
     else:
         assert r.first(event="phase", phase="yielded"), [e.get("phase") for e in r.all(event="phase")]
