@@ -15,11 +15,12 @@
 //! a shortcut with `"origin": [x,y]`, to fly from there; any other answer is flown from
 //! `position` (a follow leg may go straight from `relocalized_at` to its first waypoint).
 //!
-//! Answer: `{"leg":"arrived"}`, `{"leg":"follow","waypoints":[[x,y],...]}` or
+//! Answer: `{"leg":"arrived"}`, `{"leg":"follow","waypoints":[[x,y],...],"end_edge":k}`
+//! (`end_edge`: the segment the last waypoint lies on, the `edge` to ask again with) or
 //! `{"leg":"shortcut","direction":[dx,dy]}`, with diagnostics `strategy`, `case`,
 //! `rotation_deg`, `cones_tried`.
 
-use crate::planner::{DriftBound, EnuM, Footprint, Leg, MappedPath, Strategy};
+use crate::planner::{DriftBound, EnuM, Footprint, Leg, MappedPath, PlanError, Strategy};
 use serde::Deserialize;
 use serde_json::{Value, json};
 use std::io::{self, BufRead, Write};
@@ -68,6 +69,13 @@ fn error(msg: impl std::fmt::Display) -> Value {
 
 /// Error messages are cut to this many characters (a 100 MB value is not echoed back).
 const MAX_ERROR_CHARS: usize = 300;
+
+/// The longest request line read, bytes: a million keyframes written with full precision
+/// (~40 bytes each) fit; the rest of a longer line is skipped unread and refused.
+pub const MAX_REQUEST_BYTES: usize = 64 << 20;
+
+/// The most keyframes a request may hold.
+pub const MAX_KEYFRAMES: usize = 2_000_000;
 
 /// The largest `reloc_radius_m` taken, metres (a camera footprint, not a continent).
 const MAX_RELOC_RADIUS_M: f64 = 10_000.0;
@@ -134,16 +142,53 @@ fn plan(req: Request) -> Result<Value, String> {
         ));
     }
     let footprint = Footprint::new(req.reloc_radius_m).map_err(|e| e.to_string())?;
-    let keyframes: Vec<EnuM> = req.keyframes.iter().copied().map(pt).collect();
-    let position = pt(req.position);
-    let (map, at) = match req.edge {
-        None => MappedPath::with_gps_loss_point(keyframes, position),
-        Some(edge) => MappedPath::new(keyframes).and_then(|m| {
-            let at = m.locate_on_edge(edge, position)?;
-            Ok((m, at))
-        }),
+    if req.keyframes.len() > MAX_KEYFRAMES {
+        return Err(format!(
+            "keyframes: {} given, more than the {MAX_KEYFRAMES} allowed",
+            req.keyframes.len()
+        ));
     }
-    .map_err(|e| e.to_string())?;
+    let mut keyframes: Vec<EnuM> = req.keyframes.iter().copied().map(pt).collect();
+    drop(req.keyframes);
+    let position = pt(req.position);
+    // Repeated and collinear keyframes are thinned out (the geometry stays the same); edges
+    // in requests and answers are numbered as in the request.
+    let (map, thinning, at) = match req.edge {
+        None => {
+            if !position.is_finite() || position.max_abs() > crate::planner::path::MAX_COORD_M {
+                return Err(PlanError::BadCoordinate {
+                    field: "position".into(),
+                    value: position,
+                }
+                .to_string());
+            }
+            if keyframes.last() != Some(&position) && !keyframes.is_empty() {
+                keyframes.push(position);
+            }
+            let (map, thinning) =
+                MappedPath::thinned(keyframes.clone()).map_err(|e| e.to_string())?;
+            let at = map.end();
+            (map, thinning, at)
+        }
+        Some(edge) => {
+            let (map, thinning) =
+                MappedPath::thinned(keyframes.clone()).map_err(|e| e.to_string())?;
+            let seg = thinning.segment_of(edge).ok_or_else(|| {
+                PlanError::EdgeOutOfRange {
+                    edge,
+                    segments: keyframes.len().saturating_sub(1),
+                }
+                .to_string()
+            })?;
+            let at = map.locate_on_edge(seg, position).map_err(|e| match e {
+                PlanError::NotOnEdge { off_m, tol_m, .. } => {
+                    PlanError::NotOnEdge { edge, off_m, tol_m }.to_string()
+                }
+                e => e.to_string(),
+            })?;
+            (map, thinning, at)
+        }
+    };
     let step = match req.relocalized_at.map(pt) {
         None => strategy.step_in(&map, &at, drift, footprint),
         Some(r) => {
@@ -168,9 +213,11 @@ fn plan(req: Request) -> Result<Value, String> {
     .map_err(|e| e.to_string())?;
     let mut v = match &step.leg {
         Leg::Arrived => json!({ "leg": "arrived" }),
-        Leg::Follow { waypoints, .. } => json!({
+        Leg::Follow { waypoints, end } => json!({
             "leg": "follow",
             "waypoints": waypoints.iter().map(|w| [w.x, w.y]).collect::<Vec<_>>(),
+            // The segment the last waypoint lies on: the `edge` of the next request there.
+            "end_edge": thinning.input_segment(&keyframes, end.seg, end.pos),
         }),
         Leg::Shortcut { direction } => json!({
             "leg": "shortcut",
@@ -200,8 +247,23 @@ pub fn serve(mut input: impl BufRead, mut output: impl Write) -> io::Result<()> 
     let mut buf = Vec::new();
     loop {
         buf.clear();
-        if input.read_until(b'\n', &mut buf)? == 0 {
+        let limit = MAX_REQUEST_BYTES as u64 + 1;
+        if io::Read::take(&mut input, limit).read_until(b'\n', &mut buf)? == 0 {
             return Ok(());
+        }
+        if buf.len() > MAX_REQUEST_BYTES && buf.last() != Some(&b'\n') {
+            // Too long: skip to the end of the line without keeping it, and refuse it.
+            let skipped = skip_line(&mut input)?;
+            let msg = format!(
+                "request: {} bytes or more, more than the {MAX_REQUEST_BYTES} allowed (at most {MAX_KEYFRAMES} keyframes)",
+                buf.len() + skipped
+            );
+            buf.clear();
+            buf.shrink_to(1 << 16);
+            output.write_all(error(msg).to_string().as_bytes())?;
+            output.write_all(b"\n")?;
+            output.flush()?;
+            continue;
         }
         let line = match std::str::from_utf8(&buf) {
             Ok(s) => answer(s.trim_end_matches(['\n', '\r'])),
@@ -210,6 +272,29 @@ pub fn serve(mut input: impl BufRead, mut output: impl Write) -> io::Result<()> 
         output.write_all(line.as_bytes())?;
         output.write_all(b"\n")?;
         output.flush()?;
+    }
+}
+
+/// Reads up to and including the next newline (or to the end of input) without keeping
+/// it; returns the bytes skipped.
+fn skip_line(input: &mut impl BufRead) -> io::Result<usize> {
+    let mut skipped = 0;
+    loop {
+        let chunk = input.fill_buf()?;
+        if chunk.is_empty() {
+            return Ok(skipped);
+        }
+        match chunk.iter().position(|&b| b == b'\n') {
+            Some(i) => {
+                input.consume(i + 1);
+                return Ok(skipped + i + 1);
+            }
+            None => {
+                let n = chunk.len();
+                input.consume(n);
+                skipped += n;
+            }
+        }
     }
 }
 
@@ -330,6 +415,62 @@ mod tests {
                 .unwrap_or_else(|| panic!("{line} -> {v}"));
             assert!(e.contains(needle), "{line} -> {e}");
         }
+    }
+
+    #[test]
+    fn repeated_and_collinear_keyframes_do_not_change_the_answer_and_edges_keep_their_numbers() {
+        let plain = parse(
+            r#"{"keyframes": [[0,0],[-50,0],[-50,10],[50,10],[50,100]], "position": [0,100], "alpha_deg": 2.86}"#,
+        );
+        let padded = parse(
+            r#"{"keyframes": [[0,0],[0,0],[-25,0],[-50,0],[-50,0],[-50,5],[-50,10],[0,10],[25,10],[50,10],[50,40],[50,100]], "position": [0,100], "alpha_deg": 2.86}"#,
+        );
+        assert_eq!(plain["direction"], padded["direction"], "{plain} {padded}");
+        assert_eq!(plain["case"], padded["case"]);
+        // Edge 10 of the padded map is [50,40]..[50,100]: a follow leg from there ends on an
+        // edge numbered as in the request.
+        let v = parse(
+            r#"{"keyframes": [[0,0],[0,0],[-25,0],[-50,0],[-50,0],[-50,5],[-50,10],[0,10],[25,10],[50,10],[50,40],[50,100]], "position": [50,50], "edge": 10, "alpha_deg": 2.86, "strategy": "retrace"}"#,
+        );
+        assert_eq!(v["leg"], "follow", "{v}");
+        assert_eq!(v["end_edge"], 0, "{v}");
+        let v = parse(
+            r#"{"keyframes": [[0,0],[0,0],[-25,0],[-50,0]], "position": [-30,1], "edge": 2, "alpha_deg": 2.86}"#,
+        );
+        assert!(
+            v["error"].as_str().is_some_and(|e| e.contains("edge 2")),
+            "{v}"
+        );
+        let v = parse(
+            r#"{"keyframes": [[0,0],[0,0],[-25,0],[-50,0]], "position": [-30,0], "edge": 3, "alpha_deg": 2.86}"#,
+        );
+        assert!(
+            v["error"].as_str().is_some_and(|e| e.contains("edge: 3")),
+            "{v}"
+        );
+    }
+
+    #[test]
+    fn a_request_longer_than_the_cap_is_refused_and_the_next_one_answered() {
+        let mut input = Vec::with_capacity(MAX_REQUEST_BYTES + 200);
+        input.extend_from_slice(br#"{"keyframes": [[0,0]"#);
+        while input.len() <= MAX_REQUEST_BYTES {
+            input.extend_from_slice(b",[1,1]");
+        }
+        input.extend_from_slice(b"], \"position\": [0,0], \"alpha_deg\": 3}\n");
+        input.extend_from_slice(br#"{"keyframes": [[0,0]], "position": [0,0], "alpha_deg": 3}"#);
+        input.push(b'\n');
+        let mut out = Vec::new();
+        serve(&input[..], &mut out).unwrap();
+        let lines: Vec<Value> = String::from_utf8(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        let e = lines[0]["error"].as_str().unwrap_or_default();
+        assert!(e.starts_with("request:") && e.contains("allowed"), "{e}");
+        assert_eq!(lines[1]["leg"], "arrived");
     }
 
     #[test]

@@ -31,6 +31,16 @@
 //! one decision: the step answers the follow leg with the shortcut in [`Step::then`], and the
 //! vehicle flies it from the launch point without planning again. So every decision either
 //! follows the shortest route home, or ends strictly closer to the goal, or is the paper's.
+//!
+//! **Stateless clients** (issue 13): a client that drops [`Step::then`] flies the follow
+//! leg and asks again at the launch point. Launches are therefore restricted so that such a
+//! re-plan is an ordinary decision that makes progress too: the follow leg has positive
+//! length (a zero-length leg would be answered again, forever), the launch point is no
+//! farther from the goal than the decision point, and the committed shortcut's landings are
+//! closer to the goal than the launch point by [`PROGRESS_FRACTION`], so it is a candidate
+//! of the re-plan as well. Along any sequence of answers, asked at wherever the previous one
+//! left the vehicle, the straight distance to the goal never grows, every shortcut shrinks it
+//! by that share, and every follow leg shortens the route home.
 
 use super::cone::{Cone, ConeVerdict, scan};
 use super::flight::first_reloc;
@@ -351,6 +361,9 @@ fn plan(
     // paper's rule alone does between two crossing edges).
     let direct_m = s.dist(goal);
     let progress_m = progress_override.unwrap_or(direct_m * (1.0 - PROGRESS_FRACTION));
+    // The distance to the goal the decision is taken at (after a corridor relocalization,
+    // the nearer of the map point and the relocalization point).
+    let decide_m = progress_m / (1.0 - PROGRESS_FRACTION);
 
     // The paper's leg.
     let paper_step = paper::step(map, at, drift)?;
@@ -433,8 +446,28 @@ fn plan(
                 (launch, waypoints)
             }
         };
+        // Stateless safety: a client that ignores `then` asks again at the launch point.
+        // A launch must move the vehicle (no zero-length follow leg, which a re-plan there
+        // would answer again, forever), must not take it farther from the goal than it is
+        // when it decides, and its shortcut must make progress from the launch point itself
+        // (below): then the committed shortcut is a candidate of that re-plan too, and the
+        // straight distance never grows from one answer to the next.
+        let launch_m = launch.pos.dist(goal);
+        if spec != LaunchPoint::Here
+            && (launch.pos.dist(s) <= map.snap_eps_m() || follow_m <= map.snap_eps_m())
+        {
+            continue;
+        }
+        if spec != LaunchPoint::Here && launch_m > decide_m {
+            continue;
+        }
+        let progress_m = if spec == LaunchPoint::Here {
+            progress_m
+        } else {
+            progress_m.min(launch_m * (1.0 - PROGRESS_FRACTION))
+        };
         if matches!(spec, LaunchPoint::Node(_)) {
-            if launch.pos.dist(goal) <= map.snap_eps_m() {
+            if launch_m <= map.snap_eps_m() {
                 group_done[group] = true;
                 continue;
             }

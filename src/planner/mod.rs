@@ -252,9 +252,8 @@ pub struct Step {
     /// For a ray-to-ray shortcut: the piece of mapped path that closes the drift area.
     pub barrier: Option<BarrierInfo>,
     /// For a follow leg to a launch point ([`Case::Launch`]): the shortcut to fly from its
-    /// end, without planning again. The choice of the launch point rests on it: a client that
-    /// re-plans at the launch point instead may get a different answer, and loses the
-    /// strategy's progress guarantee (see [`costed`]).
+    /// end, without planning again. A client that re-plans at the launch point instead may get
+    /// a different answer, but one that still makes progress from there (see [`costed`]).
     pub then: Option<UnitDir>,
     /// For a shortcut planned after a corridor relocalization ([`Strategy::step_fix`]): the
     /// point to fly it from, the relocalization point itself (off the map, within w of it),

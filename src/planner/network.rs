@@ -186,18 +186,31 @@ impl Network {
 
     /// The nodes of [`Network::route_home`], without repeated positions.
     pub fn route_nodes(&self, map: &MappedPath, at: &PathPos) -> Vec<usize> {
+        self.route_pieces(map, at)
+            .into_iter()
+            .map(|(u, _)| u)
+            .collect()
+    }
+
+    /// [`Network::route_nodes`], each with the segment of the piece of route that reaches it.
+    fn route_pieces(&self, map: &MappedPath, at: &PathPos) -> Vec<(usize, usize)> {
         let ((_, a), (_, b)) = self.around(at, map);
         let via_a = self.dist_m[a] + at.pos.dist(self.node_pos[a]);
         let via_b = self.dist_m[b] + at.pos.dist(self.node_pos[b]);
         let mut u = if via_a <= via_b { a } else { b };
         let mut out = Vec::new();
         let mut last = at.pos;
+        // The first piece runs along the start's own segment; every later one along the
+        // segment of the step into its node (also when the node before it was skipped as a
+        // repeat of the start, e.g. a junction at a keyframe).
+        let mut seg = at.seg;
         while u != usize::MAX {
             let p = self.node_pos[u];
             if p != last {
-                out.push(u);
+                out.push((u, seg));
                 last = p;
             }
+            seg = self.next_seg[u];
             u = self.next[u];
         }
         out
@@ -211,22 +224,16 @@ impl Network {
         at: &PathPos,
         along_m: f64,
     ) -> Option<(PathPos, Vec<usize>)> {
-        let nodes = self.route_nodes(map, at);
+        let pieces = self.route_pieces(map, at);
         let mut from = *at;
         let mut left_m = along_m;
-        for (k, &u) in nodes.iter().enumerate() {
+        for (k, &(u, seg)) in pieces.iter().enumerate() {
             let to = self.node_pos[u];
             let len = from.pos.dist(to);
             if left_m < len && len > 0.0 {
                 let pos = from.pos + (to - from.pos) * (left_m / len);
-                // The piece towards `u` lies on the segment of the previous node's step, or on
-                // the start's own segment for the first piece.
-                let seg = if k == 0 {
-                    at.seg
-                } else {
-                    self.next_seg[nodes[k - 1]]
-                };
-                return Some((PathPos { pos, seg }, nodes[..k].to_vec()));
+                let passed = pieces[..k].iter().map(|&(u, _)| u).collect();
+                return Some((PathPos { pos, seg }, passed));
             }
             left_m -= len;
             from = self.node_at(u);
@@ -313,6 +320,26 @@ mod tests {
 
     fn p(x: f64, y: f64) -> EnuM {
         EnuM::new(x, y)
+    }
+
+    #[test]
+    fn a_point_along_the_route_names_the_segment_it_lies_on_when_the_start_is_a_junction() {
+        // The last segment folds back onto keyframe 2: from there the route home leaves along
+        // segment 1, not along the start's own segment 3 (found by the stateless-client
+        // property test of issue 13: the launch point was said to lie on segment 3).
+        let map =
+            MappedPath::new(vec![p(2., 1.), p(2., 2.), p(1., 0.), p(0., 0.), p(1., 0.)]).unwrap();
+        let at = PathPos {
+            pos: p(1., 0.),
+            seg: 3,
+        };
+        let (on, _) = map.network().point_along(&map, &at, 0.7).unwrap();
+        let pts = map.points();
+        let off_m = project_on_segment(on.pos, pts[on.seg], pts[on.seg + 1])
+            .0
+            .dist(on.pos);
+        assert!(off_m < 1e-12, "{on:?} is {off_m} m off its segment");
+        assert_eq!(on.seg, 1);
     }
 
     #[test]

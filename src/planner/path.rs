@@ -2,7 +2,7 @@
 //! positions on it.
 
 use super::PlanError;
-use super::geom::{EnuM, project_on_segment};
+use super::geom::{EnuM, orient, project_on_segment};
 use super::network::Network;
 use std::sync::OnceLock;
 
@@ -71,6 +71,47 @@ impl MappedPath {
             bbox: (lo, hi),
             network: OnceLock::new(),
         })
+    }
+
+    /// Validates keyframe positions (goal first) and indexes them without the ones that do not
+    /// shape the path: repeats of the previous keyframe, and keyframes exactly (by the exact
+    /// orientation predicate) on the straight line between their kept neighbours and strictly
+    /// between them. The mapped geometry is unchanged: the same points in the same order, the
+    /// same length along the path. The goal and the last keyframe are always kept.
+    ///
+    /// Returns the map and, for each of its keyframes, the index of the input keyframe it is
+    /// (increasing). Input segment `k` lies on map segment [`Thinning::segment_of`]`(k)`.
+    pub fn thinned(pts: Vec<EnuM>) -> Result<(Self, Thinning), PlanError> {
+        validate(&pts)?;
+        let n = pts.len();
+        let mut kept: Vec<EnuM> = Vec::with_capacity(n.min(1 << 16));
+        let mut orig: Vec<usize> = Vec::with_capacity(n.min(1 << 16));
+        for (i, &p) in pts.iter().enumerate() {
+            if let Some(&last) = kept.last() {
+                if p == last && i + 1 < n {
+                    continue; // a repeat (the last keyframe replaces its repeats below)
+                }
+                if p == last && kept.len() > 1 {
+                    // The last keyframe repeats the one kept before: keep the later index.
+                    if let Some(o) = orig.last_mut() {
+                        *o = i;
+                    }
+                    continue;
+                }
+            }
+            // Drop the previous kept keyframe if it lies strictly inside kept[-2] .. p.
+            if kept.len() >= 2 && orig.last().is_some_and(|&o| o != 0) {
+                let (a, b) = (kept[kept.len() - 2], kept[kept.len() - 1]);
+                if orient(a, b, p) == 0.0 && (b - a).dot(p - b) > 0.0 {
+                    kept.pop();
+                    orig.pop();
+                }
+            }
+            kept.push(p);
+            orig.push(i);
+        }
+        let map = Self::new(kept)?;
+        Ok((map, Thinning { orig, input_len: n }))
     }
 
     /// The map of a GPS-loss request: the keyframes, plus the GPS-loss position joined to the
@@ -203,6 +244,75 @@ impl MappedPath {
             }
         }
         out
+    }
+}
+
+/// Every keyframe finite and within [`MAX_COORD_M`], at least one.
+fn validate(pts: &[EnuM]) -> Result<(), PlanError> {
+    if pts.is_empty() {
+        return Err(PlanError::EmptyMap);
+    }
+    for (i, p) in pts.iter().enumerate() {
+        if !p.is_finite() || p.max_abs() > MAX_COORD_M {
+            return Err(PlanError::BadCoordinate {
+                field: format!("keyframes[{i}]"),
+                value: *p,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Which input keyframes a thinned map kept ([`MappedPath::thinned`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Thinning {
+    /// For each keyframe of the map, the index of the input keyframe it is (increasing; the
+    /// first is 0, the last is the input's last).
+    orig: Vec<usize>,
+    /// Keyframes in the input.
+    input_len: usize,
+}
+
+impl Thinning {
+    /// Keyframes in the input.
+    pub fn input_len(&self) -> usize {
+        self.input_len
+    }
+
+    /// Keyframes kept.
+    pub fn kept_len(&self) -> usize {
+        self.orig.len()
+    }
+
+    /// The map segment input segment `k` (from input keyframe `k` to `k + 1`) lies on, or
+    /// `None` if the input has no segment `k`.
+    pub fn segment_of(&self, k: usize) -> Option<usize> {
+        if k >= self.input_len.saturating_sub(1) {
+            return None;
+        }
+        // The last kept keyframe at or before input keyframe k starts the map segment.
+        let j = self.orig.partition_point(|&o| o <= k).saturating_sub(1);
+        Some(j.min(self.orig.len().saturating_sub(2)))
+    }
+
+    /// The input segment that holds `pos`, a point of map segment `seg`: the first of the
+    /// input segments thinned into `seg` whose closest point to `pos` is nearest.
+    /// `input` is the input keyframes the map was thinned from.
+    pub fn input_segment(&self, input: &[EnuM], seg: usize, pos: EnuM) -> usize {
+        let (Some(&from), Some(&to)) = (self.orig.get(seg), self.orig.get(seg + 1)) else {
+            return 0;
+        };
+        let mut best = (f64::INFINITY, from);
+        for k in from..to.min(input.len().saturating_sub(1)) {
+            let d = project_on_segment(pos, input[k], input[k + 1]).0.dist(pos);
+            if d < best.0 {
+                best = (d, k);
+                if d == 0.0 {
+                    break;
+                }
+            }
+        }
+        best.1
     }
 }
 
