@@ -181,7 +181,7 @@ proptest! {
             pos: EnuM::new(keyframes[n - 1][0], keyframes[n - 1][1]),
             seg: n - 2,
         };
-        let r = fly_stateless(&keyframes, start, alpha_deg, &errors, false);
+        let r = fly_stateless(&keyframes, start, alpha_deg, &errors, true);
         prop_assert!(r.is_ok(), "{}", r.unwrap_err());
     }
 }

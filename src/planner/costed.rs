@@ -34,13 +34,14 @@
 //!
 //! **Stateless clients** (issue 13): a client that drops [`Step::then`] flies the follow
 //! leg and asks again at the launch point. Launches are therefore restricted so that such a
-//! re-plan is an ordinary decision that makes progress too: the follow leg has positive
-//! length (a zero-length leg would be answered again, forever), the launch point is no
-//! farther from the goal than the decision point, and the committed shortcut's landings are
-//! closer to the goal than the launch point by [`PROGRESS_FRACTION`], so it is a candidate
-//! of the re-plan as well. Along any sequence of answers, asked at wherever the previous one
-//! left the vehicle, the straight distance to the goal never grows, every shortcut shrinks it
-//! by that share, and every follow leg shortens the route home.
+//! re-plan is an ordinary decision that keeps the progress: the follow leg has positive
+//! length (a zero-length leg would be answered again, forever), and the launch point is no
+//! farther from the goal than the decision point. Along any sequence of answers, each asked
+//! wherever the previous one left the vehicle, the straight distance to the goal never grows,
+//! every shortcut shrinks it by [`PROGRESS_FRACTION`], and every follow leg shortens the
+//! route home. (Launch points farther from the goal let a stateless client cycle: shortcut
+//! to an edge, launch back out to the same farther point, the same shortcut again; the
+//! property test in `tests/planner_stateless.rs` finds such a 2-cycle when they are allowed.)
 
 use super::cone::{Cone, ConeVerdict, scan};
 use super::flight::first_reloc;
@@ -448,10 +449,8 @@ fn plan(
         };
         // Stateless safety: a client that ignores `then` asks again at the launch point.
         // A launch must move the vehicle (no zero-length follow leg, which a re-plan there
-        // would answer again, forever), must not take it farther from the goal than it is
-        // when it decides, and its shortcut must make progress from the launch point itself
-        // (below): then the committed shortcut is a candidate of that re-plan too, and the
-        // straight distance never grows from one answer to the next.
+        // would answer again, forever), and must not take it farther from the goal than it
+        // is when it decides: the straight distance never grows from one answer to the next.
         let launch_m = launch.pos.dist(goal);
         if spec != LaunchPoint::Here
             && (launch.pos.dist(s) <= map.snap_eps_m() || follow_m <= map.snap_eps_m())
@@ -461,11 +460,6 @@ fn plan(
         if spec != LaunchPoint::Here && launch_m > decide_m {
             continue;
         }
-        let progress_m = if spec == LaunchPoint::Here {
-            progress_m
-        } else {
-            progress_m.min(launch_m * (1.0 - PROGRESS_FRACTION))
-        };
         if matches!(spec, LaunchPoint::Node(_)) {
             if launch_m <= map.snap_eps_m() {
                 group_done[group] = true;
