@@ -27,7 +27,8 @@ enum Command {
     Table1(Table1Args),
     /// JSON-lines planning service on stdin/stdout: one answer line per request line.
     Plan,
-    /// Planning-step latency over many random-walk flight paths: median, p90 and max.
+    /// Planning latency over random-walk, lattice, lawnmower and straight-line maps: one
+    /// planning step, and one whole `homeward plan` answer (median and max).
     BenchStep(BenchStepArgs),
     /// Every strategy on the three Table 1 data sets, as a Markdown table.
     Compare(Table1Args),
@@ -59,9 +60,17 @@ struct BenchStepArgs {
         default_value = "10,100,1000,10000,100000"
     )]
     vertices: Vec<usize>,
-    /// Random-walk maps per keyframe count (seeds 1..=maps).
+    /// Maps per kind and keyframe count (seeds 1..=maps).
     #[arg(long, default_value_t = 50)]
     maps: usize,
+    /// Kinds of maps: walk (random walk with turns), grid (random walk on a lattice),
+    /// lawnmower, line.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "walk,grid,lawnmower,line"
+    )]
+    kinds: Vec<String>,
     /// Strategy (default: the project's default strategy).
     #[arg(long)]
     strategy: Option<String>,
@@ -424,61 +433,96 @@ fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
         Some(name) => name.parse::<Strategy>()?,
         None => Strategy::DEFAULT,
     };
+    let kinds = args
+        .kinds
+        .iter()
+        .map(|k| {
+            study::BenchMap::parse(k).with_context(|| {
+                format!(
+                    "--kinds: unknown {k:?}; known: {}",
+                    study::BenchMap::NAMES.join(", ")
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let drift = DriftBound::from_ratio(0.05)?;
     let mut out = io::stdout().lock();
     writeln!(
         out,
-        "planning step from the GPS-loss point of random-walk paths (5 m keyframe spacing, turns up to 0.3 rad), alpha {:.4} deg, strategy {}, {} maps each",
+        "planning from the GPS-loss point (the last keyframe), alpha {:.4} deg, strategy {}, {} maps each; step: one planning step on a built map (network cached), fastest of repeats; answer: one `homeward plan` request line answered (parse, thinning, map, network, step), fastest of repeats over 20 ms",
         drift.alpha_deg(),
         strategy,
         args.maps
     )?;
     writeln!(
         out,
-        "{:>8} {:>12} {:>12} {:>12} {:>10}",
-        "vertices", "median_us", "p90_us", "max_us", "cones_p50"
+        "{:>9} {:>8} {:>8} {:>10} {:>10} {:>12} {:>12} {:>8}",
+        "map", "vertices", "kept", "step_p50", "step_max", "answer_p50", "answer_max", "cones"
     )?;
-    for &n in &args.vertices {
-        let mut times_us = Vec::with_capacity(args.maps);
-        let mut cones = Vec::with_capacity(args.maps);
-        for seed in 1..=args.maps as u64 {
-            let map =
-                homeward::planner::MappedPath::new(study::random_walk_path(seed, n, 5.0, 0.3))?;
-            let start = map.end();
-            // Repeat until 20 ms have passed (at least 3 times); keep the fastest, the figure
-            // least disturbed by the rest of the machine.
-            let mut best = Duration::MAX;
-            let mut reps = 0;
-            let begun = Instant::now();
-            while reps < 3 || begun.elapsed() < Duration::from_millis(20) {
-                let t = Instant::now();
-                let step = strategy.step(&map, &start, drift)?;
-                best = best.min(t.elapsed());
-                if reps == 0 {
-                    cones.push(step.cones_tried as f64);
-                }
-                reps += 1;
-            }
-            times_us.push(best.as_secs_f64() * 1e6);
+    // Fastest of repeats until `budget` has passed (at least once): the figure least
+    // disturbed by the rest of the machine.
+    let fastest = |budget: Duration, f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        let mut best = Duration::MAX;
+        let begun = Instant::now();
+        let mut reps = 0;
+        while reps < 1 || begun.elapsed() < budget {
+            let t = Instant::now();
+            f()?;
+            best = best.min(t.elapsed());
+            reps += 1;
         }
-        times_us.sort_by(f64::total_cmp);
-        cones.sort_by(f64::total_cmp);
-        let (p50, p90, max) = (
-            study::quantile(&times_us, 0.5),
-            study::quantile(&times_us, 0.9),
-            times_us.last().copied().unwrap_or(f64::NAN),
-        );
-        let c50 = study::quantile(&cones, 0.5);
-        writeln!(
-            out,
-            "{n:>8} {p50:>12.1} {p90:>12.1} {max:>12.1} {c50:>10.0}"
-        )?;
-        if args.json {
+        Ok(best.as_secs_f64() * 1e6)
+    };
+    for &kind in &kinds {
+        for &n in &args.vertices {
+            let (mut step_us, mut answer_us, mut cones, mut kept) =
+                (Vec::new(), Vec::new(), Vec::new(), 0);
+            for seed in 1..=args.maps as u64 {
+                let pts = kind.path(seed, n);
+                let (last, kf) = pts.split_last().context("empty map")?;
+                let line = serde_json::json!({
+                    "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+                    "position": [last.x, last.y],
+                    "alpha_deg": drift.alpha_deg(),
+                    "strategy": strategy.name(),
+                })
+                .to_string();
+                let (map, _) = homeward::planner::MappedPath::thinned(pts.clone())?;
+                kept = map.points().len();
+                let start = map.end();
+                let mut c = 0.0;
+                step_us.push(fastest(Duration::from_millis(20), &mut || {
+                    c = strategy.step(&map, &start, drift)?.cones_tried as f64;
+                    Ok(())
+                })?);
+                cones.push(c);
+                answer_us.push(fastest(Duration::from_millis(20), &mut || {
+                    let a = homeward::plan_service::answer(&line);
+                    if a.contains("\"error\"") {
+                        bail!("{} map of {n} keyframes, seed {seed}: {a}", kind.name());
+                    }
+                    Ok(())
+                })?);
+            }
+            for v in [&mut step_us, &mut answer_us, &mut cones] {
+                v.sort_by(f64::total_cmp);
+            }
+            let max = |v: &[f64]| v.last().copied().unwrap_or(f64::NAN);
+            let (s50, smax) = (study::quantile(&step_us, 0.5), max(&step_us));
+            let (a50, amax) = (study::quantile(&answer_us, 0.5), max(&answer_us));
+            let c50 = study::quantile(&cones, 0.5);
             writeln!(
                 out,
-                "{}",
-                serde_json::json!({"vertices": n, "maps": args.maps, "median_us": p50, "p90_us": p90, "max_us": max, "cones_p50": c50, "strategy": strategy.name()})
+                "{:>9} {n:>8} {kept:>8} {s50:>10.1} {smax:>10.1} {a50:>12.1} {amax:>12.1} {c50:>8.0}",
+                kind.name()
             )?;
+            if args.json {
+                writeln!(
+                    out,
+                    "{}",
+                    serde_json::json!({"map": kind.name(), "vertices": n, "kept": kept, "maps": args.maps, "step_median_us": s50, "step_max_us": smax, "answer_median_us": a50, "answer_max_us": amax, "cones_p50": c50, "strategy": strategy.name()})
+                )?;
+            }
         }
     }
     Ok(())

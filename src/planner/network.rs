@@ -10,7 +10,7 @@ use super::geom::{EnuM, orient, project_on_segment};
 use super::path::{MappedPath, PathPos};
 use rstar::{AABB, RTree, RTreeObject};
 use std::cmp::Ordering;
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
 
 /// A segment's bounding box in the R-tree.
 struct SegBox {
@@ -70,42 +70,54 @@ impl Network {
         let mut node_seg: Vec<usize> = (0..n).map(|i| i.saturating_sub(1)).collect();
         let mut seg_nodes: Vec<Vec<(f64, usize)>> =
             (0..segs).map(|j| vec![(0.0, j), (1.0, j + 1)]).collect();
+        let eps = map.snap_eps_m();
+        // Boxes widened by the rounding length: two segments within it of each other are a
+        // candidate pair (the exact test in `contacts` decides).
         let boxes: Vec<SegBox> = (0..segs)
             .map(|j| {
                 let (p, q) = (pts[j], pts[j + 1]);
                 SegBox {
                     seg: j,
                     aabb: AABB::from_corners(
-                        [p.x.min(q.x), p.y.min(q.y)],
-                        [p.x.max(q.x), p.y.max(q.y)],
+                        [p.x.min(q.x) - eps, p.y.min(q.y) - eps],
+                        [p.x.max(q.x) + eps, p.y.max(q.y) + eps],
                     ),
                 }
             })
             .collect();
         let tree = RTree::bulk_load(boxes);
-        let eps = map.snap_eps_m();
-        for j in 0..segs {
+        // Candidate pairs from one simultaneous walk of the tree against itself (much faster
+        // than a query per segment), each pair once, in a fixed order (node numbers, and so
+        // ties between equal routes, do not depend on the tree's layout).
+        let mut pairs: Vec<(usize, usize)> = tree
+            .intersection_candidates_with_other_tree(&tree)
+            .filter_map(|(a, b)| (b.seg > a.seg + 1).then_some((a.seg, b.seg)))
+            .collect();
+        pairs.sort_unstable();
+        drop(tree);
+        // One node per point: a junction at a point already a node (a keyframe, or where
+        // other segments met) is that node, so a point where k segments meet makes one node,
+        // not k (k - 1) / 2 (lattice-like maps meet at the same points again and again).
+        let key = |x: EnuM| ((x.x + 0.0).to_bits(), (x.y + 0.0).to_bits());
+        let mut node_at_point: HashMap<(u64, u64), usize> = HashMap::with_capacity(n);
+        for (i, &p) in pts.iter().enumerate() {
+            node_at_point.entry(key(p)).or_insert(i);
+        }
+        for (j, k) in pairs {
             let (p, q) = (pts[j], pts[j + 1]);
-            let env = AABB::from_corners(
-                [p.x.min(q.x) - eps, p.y.min(q.y) - eps],
-                [p.x.max(q.x) + eps, p.y.max(q.y) + eps],
-            );
-            for other in tree.locate_in_envelope_intersecting(&env) {
-                let k = other.seg;
-                if k <= j + 1 {
-                    continue; // each pair once; neighbours share a keyframe already
-                }
-                for x in contacts(p, q, pts[k], pts[k + 1]) {
-                    let id = node_pos.len();
+            for x in contacts(p, q, pts[k], pts[k + 1]) {
+                let id = *node_at_point.entry(key(x)).or_insert_with(|| {
                     node_pos.push(x);
                     node_seg.push(j);
-                    seg_nodes[j].push((param(p, q, x), id));
-                    seg_nodes[k].push((param(pts[k], pts[k + 1], x), id));
-                }
+                    node_pos.len() - 1
+                });
+                seg_nodes[j].push((param(p, q, x), id));
+                seg_nodes[k].push((param(pts[k], pts[k + 1], x), id));
             }
         }
         for list in &mut seg_nodes {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0));
+            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            list.dedup_by_key(|e| e.1);
         }
         // Adjacency from the pieces between consecutive nodes of each segment.
         let mut adj: Vec<Vec<(usize, f64, usize)>> = vec![Vec::new(); node_pos.len()];

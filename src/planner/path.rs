@@ -366,6 +366,42 @@ mod tests {
     }
 
     #[test]
+    fn thinning_drops_repeats_and_straight_through_keyframes_only() {
+        let input = vec![
+            p(0., 0.),
+            p(0., 0.),
+            p(1., 0.),
+            p(2., 0.),
+            p(2., 0.),
+            p(1., 0.), // folds back: kept
+            p(1., 1.),
+            p(1., 2.),
+            p(1., 3.),
+        ];
+        let (m, t) = MappedPath::thinned(input.clone()).unwrap();
+        assert_eq!(m.points(), &[p(0., 0.), p(2., 0.), p(1., 0.), p(1., 3.)]);
+        let full = MappedPath::new(input.clone()).unwrap();
+        assert_eq!(
+            m.way_home_length_m(&m.end()),
+            full.way_home_length_m(&full.end())
+        );
+        // Input segments 0..=2 lie on map segment 0, 3 (zero length, at the fold) and 4 on
+        // 1, 5..=7 on 2.
+        let segs: Vec<_> = (0..9).map(|k| t.segment_of(k)).collect();
+        assert_eq!(
+            segs,
+            [0, 0, 0, 1, 1, 2, 2, 2]
+                .map(Some)
+                .into_iter()
+                .chain([None])
+                .collect::<Vec<_>>()
+        );
+        assert_eq!(t.input_segment(&input, 2, p(1., 2.5)), 7);
+        assert_eq!(t.kept_len(), 4);
+        assert_eq!(t.input_len(), 9);
+    }
+
+    #[test]
     fn bad_input_is_named() {
         assert!(matches!(MappedPath::new(vec![]), Err(PlanError::EmptyMap)));
         let e = MappedPath::new(vec![p(0., 0.), p(f64::NAN, 0.)]).unwrap_err();

@@ -466,6 +466,97 @@ pub fn random_walk_path(seed: u64, vertices: usize, step_m: f64, turn_rad: f64) 
     out
 }
 
+/// Kinds of keyframe maps `homeward bench-step` times (goal first, GPS-loss point last).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BenchMap {
+    /// [`random_walk_path`]: 5 m keyframe spacing, turns up to 0.3 rad.
+    Walk,
+    /// A random walk on a 5 m lattice (north, south, east or west at each keyframe): many
+    /// repeated and collinear keyframes, edges flown again and again, junctions everywhere.
+    Grid,
+    /// A survey: back-and-forth passes 1 km long, 20 m apart, a keyframe every 5 m.
+    Lawnmower,
+    /// A straight line away from home, a keyframe every 5 m.
+    Line,
+}
+
+impl BenchMap {
+    /// Names accepted by [`BenchMap::parse`].
+    pub const NAMES: [&'static str; 4] = ["walk", "grid", "lawnmower", "line"];
+
+    /// From a name.
+    pub fn parse(name: &str) -> Option<Self> {
+        Some(match name {
+            "walk" => Self::Walk,
+            "grid" => Self::Grid,
+            "lawnmower" => Self::Lawnmower,
+            "line" => Self::Line,
+            _ => return None,
+        })
+    }
+
+    /// The kind's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Walk => "walk",
+            Self::Grid => "grid",
+            Self::Lawnmower => "lawnmower",
+            Self::Line => "line",
+        }
+    }
+
+    /// Map `seed` of this kind with `vertices` keyframes (>= 2).
+    pub fn path(self, seed: u64, vertices: usize) -> Vec<EnuM> {
+        const STEP_M: f64 = 5.0;
+        let vertices = vertices.max(2);
+        match self {
+            Self::Walk => random_walk_path(seed, vertices, STEP_M, 0.3),
+            Self::Grid => {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut p = EnuM::new(0.0, 0.0);
+                let mut out = Vec::with_capacity(vertices);
+                out.push(p);
+                for _ in 1..vertices {
+                    let d = match rng.gen_range(0..4) {
+                        0 => EnuM::new(STEP_M, 0.0),
+                        1 => EnuM::new(-STEP_M, 0.0),
+                        2 => EnuM::new(0.0, STEP_M),
+                        _ => EnuM::new(0.0, -STEP_M),
+                    };
+                    p = p + d;
+                    out.push(p);
+                }
+                out
+            }
+            Self::Lawnmower => {
+                const ROW_M: f64 = 1000.0;
+                const GAP_M: f64 = 20.0;
+                let per_row = (ROW_M / STEP_M) as usize; // keyframes per pass
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let home = EnuM::new(rng.gen_range(-200.0..0.0), rng.gen_range(-200.0..0.0));
+                let mut out = Vec::with_capacity(vertices);
+                out.push(home);
+                let mut k = 0usize;
+                while out.len() < vertices {
+                    let row = k / (per_row + 1);
+                    let i = k % (per_row + 1);
+                    let x = if row % 2 == 0 {
+                        i as f64
+                    } else {
+                        (per_row - i) as f64
+                    } * STEP_M;
+                    out.push(EnuM::new(x, row as f64 * GAP_M));
+                    k += 1;
+                }
+                out
+            }
+            Self::Line => (0..vertices)
+                .map(|i| EnuM::new(i as f64 * STEP_M, 0.0))
+                .collect(),
+        }
+    }
+}
+
 fn graph_rng(seed: u64, index: usize) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(index as u64);
