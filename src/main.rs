@@ -77,6 +77,10 @@ struct BenchStepArgs {
     /// Print one JSON object per keyframe count.
     #[arg(long)]
     json: bool,
+    /// Print the `homeward plan` request of the first kind and keyframe count (seed 1) and
+    /// exit (for `/usr/bin/time -v homeward plan < request`).
+    #[arg(long)]
+    dump_request: bool,
 }
 
 #[derive(Args, Clone)]
@@ -475,6 +479,18 @@ fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
     };
     for &kind in &kinds {
         for &n in &args.vertices {
+            if args.dump_request {
+                let pts = kind.path(1, n);
+                let (last, kf) = pts.split_last().context("empty map")?;
+                let req = serde_json::json!({
+                    "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+                    "position": [last.x, last.y],
+                    "alpha_deg": drift.alpha_deg(),
+                    "strategy": strategy.name(),
+                });
+                writeln!(out, "{req}")?;
+                return Ok(());
+            }
             let (mut step_us, mut answer_us, mut cones, mut kept) =
                 (Vec::new(), Vec::new(), Vec::new(), 0);
             for seed in 1..=args.maps as u64 {
