@@ -31,6 +31,17 @@
 //! one decision: the step answers the follow leg with the shortcut in [`Step::then`], and the
 //! vehicle flies it from the launch point without planning again. So every decision either
 //! follows the shortest route home, or ends strictly closer to the goal, or is the paper's.
+//!
+//! **Stateless clients** (issue 13): a client that drops [`Step::then`] flies the follow
+//! leg and asks again at the launch point. Launches are therefore restricted so that such a
+//! re-plan is an ordinary decision that keeps the progress: the follow leg has positive
+//! length (a zero-length leg would be answered again, forever), and the launch point is no
+//! farther from the goal than the decision point. Along any sequence of answers, each asked
+//! wherever the previous one left the vehicle, the straight distance to the goal never grows,
+//! every shortcut shrinks it by [`PROGRESS_FRACTION`], and every follow leg shortens the
+//! route home. (Launch points farther from the goal let a stateless client cycle: shortcut
+//! to an edge, launch back out to the same farther point, the same shortcut again; the
+//! property test in `tests/planner_stateless.rs` finds such a 2-cycle when they are allowed.)
 
 use super::cone::{Cone, ConeVerdict, scan};
 use super::flight::first_reloc;
@@ -351,6 +362,9 @@ fn plan(
     // paper's rule alone does between two crossing edges).
     let direct_m = s.dist(goal);
     let progress_m = progress_override.unwrap_or(direct_m * (1.0 - PROGRESS_FRACTION));
+    // The distance to the goal the decision is taken at (after a corridor relocalization,
+    // the nearer of the map point and the relocalization point).
+    let decide_m = progress_m / (1.0 - PROGRESS_FRACTION);
 
     // The paper's leg.
     let paper_step = paper::step(map, at, drift)?;
@@ -433,8 +447,21 @@ fn plan(
                 (launch, waypoints)
             }
         };
+        // Stateless safety: a client that ignores `then` asks again at the launch point.
+        // A launch must move the vehicle (no zero-length follow leg, which a re-plan there
+        // would answer again, forever), and must not take it farther from the goal than it
+        // is when it decides: the straight distance never grows from one answer to the next.
+        let launch_m = launch.pos.dist(goal);
+        if spec != LaunchPoint::Here
+            && (launch.pos.dist(s) <= map.snap_eps_m() || follow_m <= map.snap_eps_m())
+        {
+            continue;
+        }
+        if spec != LaunchPoint::Here && launch_m > decide_m {
+            continue;
+        }
         if matches!(spec, LaunchPoint::Node(_)) {
-            if launch.pos.dist(goal) <= map.snap_eps_m() {
+            if launch_m <= map.snap_eps_m() {
                 group_done[group] = true;
                 continue;
             }

@@ -10,7 +10,7 @@ use super::geom::{EnuM, orient, project_on_segment};
 use super::path::{MappedPath, PathPos};
 use rstar::{AABB, RTree, RTreeObject};
 use std::cmp::Ordering;
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
 
 /// A segment's bounding box in the R-tree.
 struct SegBox {
@@ -70,42 +70,54 @@ impl Network {
         let mut node_seg: Vec<usize> = (0..n).map(|i| i.saturating_sub(1)).collect();
         let mut seg_nodes: Vec<Vec<(f64, usize)>> =
             (0..segs).map(|j| vec![(0.0, j), (1.0, j + 1)]).collect();
+        let eps = map.snap_eps_m();
+        // Boxes widened by the rounding length: two segments within it of each other are a
+        // candidate pair (the exact test in `contacts` decides).
         let boxes: Vec<SegBox> = (0..segs)
             .map(|j| {
                 let (p, q) = (pts[j], pts[j + 1]);
                 SegBox {
                     seg: j,
                     aabb: AABB::from_corners(
-                        [p.x.min(q.x), p.y.min(q.y)],
-                        [p.x.max(q.x), p.y.max(q.y)],
+                        [p.x.min(q.x) - eps, p.y.min(q.y) - eps],
+                        [p.x.max(q.x) + eps, p.y.max(q.y) + eps],
                     ),
                 }
             })
             .collect();
         let tree = RTree::bulk_load(boxes);
-        let eps = map.snap_eps_m();
-        for j in 0..segs {
+        // Candidate pairs from one simultaneous walk of the tree against itself (much faster
+        // than a query per segment), each pair once, in a fixed order (node numbers, and so
+        // ties between equal routes, do not depend on the tree's layout).
+        let mut pairs: Vec<(usize, usize)> = tree
+            .intersection_candidates_with_other_tree(&tree)
+            .filter_map(|(a, b)| (b.seg > a.seg + 1).then_some((a.seg, b.seg)))
+            .collect();
+        pairs.sort_unstable();
+        drop(tree);
+        // One node per point: a junction at a point already a node (a keyframe, or where
+        // other segments met) is that node, so a point where k segments meet makes one node,
+        // not k (k - 1) / 2 (lattice-like maps meet at the same points again and again).
+        let key = |x: EnuM| ((x.x + 0.0).to_bits(), (x.y + 0.0).to_bits());
+        let mut node_at_point: HashMap<(u64, u64), usize> = HashMap::with_capacity(n);
+        for (i, &p) in pts.iter().enumerate() {
+            node_at_point.entry(key(p)).or_insert(i);
+        }
+        for (j, k) in pairs {
             let (p, q) = (pts[j], pts[j + 1]);
-            let env = AABB::from_corners(
-                [p.x.min(q.x) - eps, p.y.min(q.y) - eps],
-                [p.x.max(q.x) + eps, p.y.max(q.y) + eps],
-            );
-            for other in tree.locate_in_envelope_intersecting(&env) {
-                let k = other.seg;
-                if k <= j + 1 {
-                    continue; // each pair once; neighbours share a keyframe already
-                }
-                for x in contacts(p, q, pts[k], pts[k + 1]) {
-                    let id = node_pos.len();
+            for x in contacts(p, q, pts[k], pts[k + 1]) {
+                let id = *node_at_point.entry(key(x)).or_insert_with(|| {
                     node_pos.push(x);
                     node_seg.push(j);
-                    seg_nodes[j].push((param(p, q, x), id));
-                    seg_nodes[k].push((param(pts[k], pts[k + 1], x), id));
-                }
+                    node_pos.len() - 1
+                });
+                seg_nodes[j].push((param(p, q, x), id));
+                seg_nodes[k].push((param(pts[k], pts[k + 1], x), id));
             }
         }
         for list in &mut seg_nodes {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0));
+            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            list.dedup_by_key(|e| e.1);
         }
         // Adjacency from the pieces between consecutive nodes of each segment.
         let mut adj: Vec<Vec<(usize, f64, usize)>> = vec![Vec::new(); node_pos.len()];
@@ -186,18 +198,31 @@ impl Network {
 
     /// The nodes of [`Network::route_home`], without repeated positions.
     pub fn route_nodes(&self, map: &MappedPath, at: &PathPos) -> Vec<usize> {
+        self.route_pieces(map, at)
+            .into_iter()
+            .map(|(u, _)| u)
+            .collect()
+    }
+
+    /// [`Network::route_nodes`], each with the segment of the piece of route that reaches it.
+    fn route_pieces(&self, map: &MappedPath, at: &PathPos) -> Vec<(usize, usize)> {
         let ((_, a), (_, b)) = self.around(at, map);
         let via_a = self.dist_m[a] + at.pos.dist(self.node_pos[a]);
         let via_b = self.dist_m[b] + at.pos.dist(self.node_pos[b]);
         let mut u = if via_a <= via_b { a } else { b };
         let mut out = Vec::new();
         let mut last = at.pos;
+        // The first piece runs along the start's own segment; every later one along the
+        // segment of the step into its node (also when the node before it was skipped as a
+        // repeat of the start, e.g. a junction at a keyframe).
+        let mut seg = at.seg;
         while u != usize::MAX {
             let p = self.node_pos[u];
             if p != last {
-                out.push(u);
+                out.push((u, seg));
                 last = p;
             }
+            seg = self.next_seg[u];
             u = self.next[u];
         }
         out
@@ -211,22 +236,16 @@ impl Network {
         at: &PathPos,
         along_m: f64,
     ) -> Option<(PathPos, Vec<usize>)> {
-        let nodes = self.route_nodes(map, at);
+        let pieces = self.route_pieces(map, at);
         let mut from = *at;
         let mut left_m = along_m;
-        for (k, &u) in nodes.iter().enumerate() {
+        for (k, &(u, seg)) in pieces.iter().enumerate() {
             let to = self.node_pos[u];
             let len = from.pos.dist(to);
             if left_m < len && len > 0.0 {
                 let pos = from.pos + (to - from.pos) * (left_m / len);
-                // The piece towards `u` lies on the segment of the previous node's step, or on
-                // the start's own segment for the first piece.
-                let seg = if k == 0 {
-                    at.seg
-                } else {
-                    self.next_seg[nodes[k - 1]]
-                };
-                return Some((PathPos { pos, seg }, nodes[..k].to_vec()));
+                let passed = pieces[..k].iter().map(|&(u, _)| u).collect();
+                return Some((PathPos { pos, seg }, passed));
             }
             left_m -= len;
             from = self.node_at(u);
@@ -313,6 +332,26 @@ mod tests {
 
     fn p(x: f64, y: f64) -> EnuM {
         EnuM::new(x, y)
+    }
+
+    #[test]
+    fn a_point_along_the_route_names_the_segment_it_lies_on_when_the_start_is_a_junction() {
+        // The last segment folds back onto keyframe 2: from there the route home leaves along
+        // segment 1, not along the start's own segment 3 (found by the stateless-client
+        // property test of issue 13: the launch point was said to lie on segment 3).
+        let map =
+            MappedPath::new(vec![p(2., 1.), p(2., 2.), p(1., 0.), p(0., 0.), p(1., 0.)]).unwrap();
+        let at = PathPos {
+            pos: p(1., 0.),
+            seg: 3,
+        };
+        let (on, _) = map.network().point_along(&map, &at, 0.7).unwrap();
+        let pts = map.points();
+        let off_m = project_on_segment(on.pos, pts[on.seg], pts[on.seg + 1])
+            .0
+            .dist(on.pos);
+        assert!(off_m < 1e-12, "{on:?} is {off_m} m off its segment");
+        assert_eq!(on.seg, 1);
     }
 
     #[test]
