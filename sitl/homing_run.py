@@ -418,13 +418,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                 renderer.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 renderer.kill()
-    truth = []
-    if truth_path.exists():
-        for line in truth_path.read_text().splitlines():
-            try:
-                truth.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass  # the last line may be cut when the fake is stopped
+    truth = read_jsonl(truth_path)
     result = Result(
         flavour=flight.flavour,
         events=events,
@@ -441,6 +435,19 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
     if own and os.environ.get("HOMEWARD_KEEP_SITL") is None:
         shutil.rmtree(workdir, ignore_errors=True)
     return result
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The JSON lines of `path` (none if it is missing); a line that does not parse is skipped
+    (the last one may be cut when its writer is stopped)."""
+    out = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return out
 
 
 def arrived(events: list[dict]) -> bool:
