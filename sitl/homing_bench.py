@@ -382,7 +382,9 @@ def analyse(events: list[dict], truth: list[dict], points: list[Pt], control_s: 
     ``shortcut_past_map_m`` (flown on shortcuts past the first true crossing of the mapped path
     before the fix that ended them), ``follow_xtrack_m_max`` (true cross-track error from the
     followed waypoints), ``settle_m`` and ``settle_s`` (over home until the hand-back),
-    ``no_fix_s_max`` (longest time without a fix while homing), ``estimate_err_m_p50/max``
+    ``detour_*_m`` (per leg the distance flown less the progress made towards home, summed
+    for the first leg, later shortcuts, join legs, follow legs and the wait over home: they add
+    up to flown less straight), ``no_fix_s_max`` (longest time without a fix while homing), ``estimate_err_m_p50/max``
     (the daemon's estimate at its logged setpoints against the truth)."""
     if control_s is None or land_s is None:
         return {}
@@ -460,6 +462,10 @@ def analyse(events: list[dict], truth: list[dict], points: list[Pt], control_s: 
                 past = [r for r in rec if r["t_s"] >= crossed]
                 leg["past_map_m"] = _path_m(past)
                 leg["past_map_s"] = t1 - crossed
+        # Its detour: the distance flown less the progress made towards home (true distances
+        # to home at its start and end). The detours of all legs and of the wait over home add
+        # up to the flown distance less the straight line.
+        leg["detour_m"] = flown - (math.hypot(*_xy(rec[0])) - math.hypot(*_xy(rec[-1])))
         legs.append(leg)
     # The route the daemon commanded, by its estimate: follow legs' polylines, shortcuts from
     # where they started to where the next leg started.
@@ -481,8 +487,19 @@ def analyse(events: list[dict], truth: list[dict], points: list[Pt], control_s: 
             r = next((r for r in seg if r["t_s"] >= t), None)
             if r is not None:
                 est_err.append(math.dist(p, _xy(r)))
+    settle_detour = (_path_m(settle) - (math.hypot(*_xy(settle[0])) - math.hypot(*_xy(settle[-1])))
+                     if len(settle) > 1 else 0.0)
+
+    def detour(pred: Any) -> float:
+        return sum(l.get("detour_m", 0.0) for i, l in enumerate(legs) if pred(i, l))
+
     return {
         "legs": legs,
+        "detour_first_m": detour(lambda i, l: i == 0),
+        "detour_shortcut_m": detour(lambda i, l: i > 0 and l["kind"] == "shortcut"),
+        "detour_join_m": detour(lambda i, l: i > 0 and l["kind"] == "join"),
+        "detour_follow_m": detour(lambda i, l: i > 0 and l["kind"] not in ("shortcut", "join")),
+        "detour_settle_m": settle_detour,
         "commanded_m": commanded,
         "turn_loss_m": turn_total,
         "first_turn_loss_m": legs[0].get("turn_loss_m") if legs else None,
