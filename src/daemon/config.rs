@@ -132,8 +132,11 @@ pub struct MappingConfig {
     pub keyframe_spacing_m: f64,
     /// Where the map and flight records are kept.
     pub state_dir: PathBuf,
-    /// Archived maps kept (of each kind, the newest); older ones are deleted.
+    /// Archived maps kept (of each kind, the newest), and finished flight records
+    /// (`STATE_DIR/flights/`); older ones are deleted.
     pub keep_archives: usize,
+    /// Write a flight record folder per flight (`docs/flight-record.md`).
+    pub record_flights: bool,
 }
 
 impl Default for MappingConfig {
@@ -142,6 +145,7 @@ impl Default for MappingConfig {
             keyframe_spacing_m: 5.0,
             state_dir: PathBuf::from("/var/lib/homeward"),
             keep_archives: 20,
+            record_flights: true,
         }
     }
 }

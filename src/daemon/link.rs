@@ -6,6 +6,7 @@
 //! limited rate, reading goes on); an end of stream or a dead device ends the reader, and the
 //! daemon reconnects.
 
+use super::record::TlogTap;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
 use mavlink::{AsyncConnection, AsyncMavConnection, MavHeader, MavlinkVersion};
@@ -32,17 +33,21 @@ pub struct Link {
     header: MavHeader,
     /// Corrupt frames seen (transient read errors).
     pub corrupt_frames: u64,
+    /// The flight record's telemetry log: every frame read and sent.
+    tap: TlogTap,
 }
 
 fn spawn_reader(
     conn: Arc<AsyncConnection<MavMessage>>,
     tx: mpsc::Sender<Incoming>,
+    tap: TlogTap,
 ) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut corrupt: u64 = 0;
         loop {
             match conn.recv().await {
                 Ok((h, m)) => {
+                    tap.received(h, &m);
                     if tx.send(Incoming::Message(h, Box::new(m))).await.is_err() {
                         return; // the daemon is gone
                     }
@@ -77,19 +82,20 @@ type Opened = (
     mpsc::Receiver<Incoming>,
 );
 
-async fn open(address: &str) -> std::io::Result<Opened> {
+async fn open(address: &str, tap: TlogTap) -> std::io::Result<Opened> {
     let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
     conn.set_protocol_version(MavlinkVersion::V2);
     let conn = Arc::new(conn);
     let (tx, rx) = mpsc::channel(1024);
-    let reader = spawn_reader(conn.clone(), tx);
+    let reader = spawn_reader(conn.clone(), tx, tap);
     Ok((conn, reader, rx))
 }
 
 impl Link {
     /// Opens `address` (`udpin:`, `udpout:`, `tcpout:`, `serial:DEV:BAUD`) and starts reading.
     pub async fn connect(address: &str, header: MavHeader) -> std::io::Result<Self> {
-        let (conn, reader, rx) = open(address).await?;
+        let tap = TlogTap::default();
+        let (conn, reader, rx) = open(address, tap.clone()).await?;
         Ok(Self {
             address: address.to_string(),
             conn: Some(conn),
@@ -97,7 +103,13 @@ impl Link {
             rx,
             header,
             corrupt_frames: 0,
+            tap,
         })
+    }
+
+    /// The telemetry log tap of this link (shared: attach a file to it to record).
+    pub fn tap(&self) -> TlogTap {
+        self.tap.clone()
     }
 
     /// Whether a connection is open (false after [`Self::close`] or a failed reconnect).
@@ -120,7 +132,7 @@ impl Link {
     /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
         self.close().await;
-        let (conn, reader, rx) = open(&self.address).await?;
+        let (conn, reader, rx) = open(&self.address, self.tap.clone()).await?;
         self.conn = Some(conn);
         self.reader = reader; // the placeholder left by close() is finished
         self.rx = rx;
@@ -143,7 +155,10 @@ impl Link {
             return false;
         };
         match conn.send(&self.header, msg).await {
-            Ok(_) => true,
+            Ok(_) => {
+                self.tap.sent(self.header, msg);
+                true
+            }
             Err(e) => {
                 tracing::debug!(error = %e, "send failed");
                 false

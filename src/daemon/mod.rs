@@ -10,6 +10,7 @@
 //! * [`estimator`]: the position-source interface for outages, and the SITL-only source.
 //! * [`executor`]: planner legs to velocity setpoints (pure).
 //! * [`mav`]: the messages sent, per flavour (pure builders).
+//! * [`record`]: the flight record folder (tlog and logs), written off the loop.
 //! * [`link`]: the MAVLink connection, its reader task, reconnecting.
 //! * [`run`]: the event loop that ties them together.
 
@@ -21,6 +22,7 @@ pub mod fsm;
 pub mod link;
 pub mod map;
 pub mod mav;
+pub mod record;
 pub mod run;
 pub mod timing;
 pub mod vehicle;

@@ -23,6 +23,7 @@ use super::fsm::{Command, Event, Fsm, FsmConfig, Phase};
 use super::link::{Incoming, Link};
 use super::map::KeyframeMap;
 use super::mav::{self, Target, VisionFeed, Wanted};
+use super::record::{self, RecordSettings, Recorder};
 use super::timing::LoopTiming;
 use super::vehicle::{Flavour, NedM, VehicleState};
 use super::writer::{AppendWriter, Push, Sink};
@@ -158,6 +159,9 @@ struct Daemon {
     last_watchdog_s: f64,
     /// `STATE_DIR/events.jsonl`, written off the loop.
     records: Option<AppendWriter>,
+    /// The flight record folder (`STATE_DIR/flights/`; inert when `mapping.record_flights`
+    /// is off).
+    recorder: Recorder,
     /// Standard output, written off the loop (a slow or closed journal never stalls it).
     console: Option<AppendWriter>,
     /// Event lines dropped because a writer's queue was full (policy: drop and count).
@@ -328,6 +332,22 @@ impl Daemon {
         let console = AppendWriter::spawn("stdout", Sink::Stdout, EVENT_QUEUE)
             .map_err(|e| tracing::warn!(error = %e, "no event output on stdout"))
             .ok();
+        let mut recorder = Recorder::new(
+            &cfg.mapping.state_dir,
+            cfg.mapping.keep_archives,
+            RecordSettings {
+                alpha_deg: cfg.homing.alpha_deg,
+                strategy: cfg.homing.strategy.clone(),
+                keyframe_spacing_m: cfg.mapping.keyframe_spacing_m,
+                setpoint_hz: cfg.homing.setpoint_hz,
+                speed_m_s: cfg.homing.speed_m_s,
+                estimator: source.as_ref().map_or("none", |s| s.name()).to_string(),
+            },
+            link.tap(),
+        );
+        if cfg.mapping.record_flights {
+            recorder.start_flight(wall_s());
+        }
         let fsm = Fsm::new(FsmConfig {
             enabled: cfg.homing.enabled,
             at_home: cfg.homing.at_home,
@@ -369,6 +389,7 @@ impl Daemon {
             last_progress_s: f64::NEG_INFINITY,
             last_watchdog_s: f64::NEG_INFINITY,
             records,
+            recorder,
             console,
             events_dropped: 0,
             events_dropped_reported: 0,
@@ -402,6 +423,7 @@ impl Daemon {
         // on the loop that streams the setpoints. Queue full: dropped and counted.
         let mut line = v.to_string().into_bytes();
         line.push(b'\n');
+        self.recorder.event_line(&line);
         for w in [&self.console, &self.records].into_iter().flatten() {
             if !matches!(w.push(line.clone()), Push::Queued) {
                 self.events_dropped += 1;
@@ -431,6 +453,7 @@ impl Daemon {
             let why = self.no_source.clone().unwrap_or_default();
             self.emit(json!({"event": "warning", "text": "no position source for GPS outages: mapping and monitoring only, control will not be taken", "why": why}));
         }
+        self.emit_record(Vec::new());
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
         loop {
             let wake = tokio::select! {
@@ -511,6 +534,11 @@ impl Daemon {
             .is_none_or(|m| m.flush(Duration::from_secs(2)));
         let timing = self.timing.report();
         self.emit(json!({"event": "stopped", "map_saved": map_saved, "timing": timing}));
+        if self.recorder.dir().is_some() {
+            let summary = self.recorder.summary();
+            self.emit(json!({"event": "record", "closing": true, "summary": summary}));
+            self.recorder.close(Duration::from_secs(1));
+        }
         for w in [&mut self.console, &mut self.records].into_iter().flatten() {
             w.close(Duration::from_secs(1));
         }
@@ -757,11 +785,19 @@ impl Daemon {
                         Some(ActiveLeg::Shortcut { max_m, .. }) => (Vec::new(), Some(*max_m)),
                         _ => (Vec::new(), None),
                     };
-                    self.emit(json!({
+                    let leg = json!({
                         "event": "leg", "kind": kind, "case": case, "from": [from.x, from.y],
                         "heading_deg": heading_deg, "home_m": dist_home,
                         "waypoints": waypoints, "max_m": max_m,
-                    }));
+                        "direction": direction.map(|d| [d.x, d.y]),
+                    });
+                    if let Some(ex) = &self.executor {
+                        let h = &self.cfg.homing;
+                        let req = record::plan_request(ex.map(), from, h.alpha_deg, &h.strategy);
+                        self.recorder
+                            .plan(self.started.elapsed().as_secs_f64(), req, leg.clone());
+                    }
+                    self.emit(leg);
                     let text = match heading_deg {
                         Some(h) => format!("Homeward: {kind} {h:.0} deg, home {dist_home:.0} m"),
                         None => format!("Homeward: {kind}, home {dist_home:.0} m"),
@@ -886,8 +922,14 @@ impl Daemon {
                 continue;
             }
             match o {
-                Output::Estimate(e) => self.estimate = Some(e),
+                Output::Estimate(e) => {
+                    let ap = self.vehicle.enu().map(|p| p.horizontal());
+                    self.recorder.estimate(t, &e, ap);
+                    self.estimate = Some(e);
+                }
                 Output::Fix(e) => {
+                    let kfs = self.map.as_ref().map_or(&[][..], |m| m.keyframes());
+                    self.recorder.fix(t, &e, self.estimate.as_ref(), kfs);
                     // A jump is a reset for the autopilot's estimator (it re-initialises its
                     // position on it); the usual fix moves the estimate by well under a metre
                     // and is fused as any other measurement.
@@ -952,6 +994,13 @@ impl Daemon {
             };
             self.link.send(&msg).await;
             self.timing.setpoint_sent(t);
+            let kind = if hold_at.is_some() {
+                "position"
+            } else {
+                "velocity"
+            };
+            let ned = hold_at.map(|n| [n.north_m, n.east_m, n.down_m]);
+            self.recorder.setpoint(t, kind, Some(pos), &sp, ned);
             if t - self.last_setpoint_log_s >= SETPOINT_LOG_S {
                 // The flight record's trace of the homing: where the daemon believed the
                 // vehicle was, what it asked for, and towards what.
@@ -978,6 +1027,7 @@ impl Daemon {
                 .send(&mav::velocity_setpoint(self.target, ms, hold))
                 .await;
             self.timing.setpoint_sent(t);
+            self.recorder.setpoint(t, "hold", None, &hold, None);
         } else {
             self.timing.setpoints_paused();
         }
@@ -1424,6 +1474,9 @@ impl Daemon {
         match &m {
             MavMessage::HEARTBEAT(_) => {
                 let armed = self.vehicle.armed;
+                if let Some(deleted) = self.recorder.vehicle_armed(armed, wall_s()) {
+                    self.emit_record(deleted);
+                }
                 if self.was_armed == Some(false) && armed {
                     self.on_new_flight();
                 }
@@ -1590,6 +1643,22 @@ impl Daemon {
         }
     }
 
+    /// Says where the flight record goes (and what the retention limit deleted), or why it
+    /// cannot be written.
+    fn emit_record(&mut self, deleted: Vec<std::path::PathBuf>) {
+        if let Some(e) = self.recorder.error.take() {
+            self.emit(json!({"event": "error", "text": e}));
+        }
+        if let Some(dir) = self.recorder.dir() {
+            let dir = dir.display().to_string();
+            let deleted: Vec<String> = deleted.iter().map(|p| p.display().to_string()).collect();
+            let v = record::RECORD_VERSION;
+            self.emit(
+                json!({"event": "record", "dir": dir, "homeward_record": v, "deleted": deleted}),
+            );
+        }
+    }
+
     fn on_new_flight(&mut self) {
         let _ = std::fs::remove_file(self.flight_file());
         if let (Some(s), Some(home)) = (&mut self.source, &self.vehicle.home) {
@@ -1696,6 +1765,7 @@ impl Daemon {
         match map.offer(g.position, att, wall_s()) {
             Ok(Some(k)) => {
                 let n = map.keyframes().len();
+                self.recorder.keyframe(t, n, &k);
                 if n == 1 || n % 20 == 0 {
                     self.emit(json!({"event": "keyframe", "n": n, "enu": [k.enu.east_m, k.enu.north_m, k.enu.up_m]}));
                 }
