@@ -8,10 +8,13 @@
 //!   deterministic for a seed.
 //! * [`plan_service`]: `homeward plan`, the JSON-lines planning service.
 //! * [`geo`]: WGS84 positions and the local ENU frame anchored at home.
+//! * [`inspect`]: flight records read back: `homeward inspect` (summary, JSON, HTML,
+//!   GeoJSON, KML).
 //! * [`daemon`]: the daemon's pure parts: configuration, GPS-loss detection.
 
 pub mod daemon;
 pub mod geo;
+pub mod inspect;
 pub mod plan_service;
 pub mod planner;
 pub mod study;

@@ -42,6 +42,25 @@ enum Command {
         #[arg(long)]
         connection: Option<String>,
     },
+    /// Inspect flight records (a flight folder, or a state directory = its latest flight):
+    /// summary, JSON, HTML report, GeoJSON, KML (docs/inspect.md).
+    Inspect {
+        /// Flight folders or state directories; several: a comparison table too.
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+        /// One JSON object per flight (keys in docs/inspect.md).
+        #[arg(long)]
+        json: bool,
+        /// Write a self-contained offline HTML report of the first flight.
+        #[arg(long, value_name = "FILE")]
+        html: Option<PathBuf>,
+        /// Write the first flight as GeoJSON (WGS84).
+        #[arg(long, value_name = "FILE")]
+        geojson: Option<PathBuf>,
+        /// Write the first flight as KML (WGS84).
+        #[arg(long, value_name = "FILE")]
+        kml: Option<PathBuf>,
+    },
     /// Check a configuration file: every problem is listed with its key and value.
     CheckConfig {
         /// The file (TOML).
@@ -164,6 +183,22 @@ fn main() -> Result<()> {
         Command::BenchStep(args) => cmd_bench_step(args),
         Command::Compare(args) => cmd_compare(args),
         Command::CheckConfig { path } => cmd_check_config(&path),
+        Command::Inspect {
+            paths,
+            json,
+            html,
+            geojson,
+            kml,
+        } => {
+            let opts = homeward::inspect::Options {
+                paths,
+                json,
+                html,
+                geojson,
+                kml,
+            };
+            homeward::inspect::run(&opts, &mut io::stdout().lock()).map_err(anyhow::Error::msg)
+        }
         Command::Run { config, connection } => cmd_run(&config, connection),
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
