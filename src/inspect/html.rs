@@ -161,7 +161,7 @@ fn map_svg(l: &Layers) -> String {
             3.0 * sw
         );
     }
-    let bar = nice_step(vw / 2.0);
+    let bar = nice_step(vw);
     let (bx, by) = (vx + 0.05 * vw, vy + 0.95 * vh);
     let _ = write!(
         s,
@@ -279,6 +279,7 @@ fn plot(id: &str, title: &str, y_label: &str, series: &[(&str, &str, Vec<[f64; 2
 }
 
 fn fmt_tick(v: f64) -> String {
+    let v = if v.abs() < 1e-9 { 0.0 } else { v };
     if v.abs() >= 100.0 || v == v.round() {
         format!("{v:.0}")
     } else {
@@ -357,7 +358,7 @@ fn timeline(r: &Record, s: &Summary) -> String {
     }
     let _ = write!(
         out,
-        r#"<text class="tick" x="{ml}" y="80">{:.0} s</text><text class="tick" x="{:.0}" y="80" text-anchor="end">{:.0} s</text></svg>"#,
+        r#"<text class="tick" x="{ml}" y="70">{:.0} s</text><text class="tick" x="{:.0}" y="70" text-anchor="end">{:.0} s</text></svg>"#,
         t0,
         w - ml,
         t0 + t1
@@ -391,8 +392,8 @@ h1{font-size:20px} table{border-collapse:collapse} td,th{border:1px solid #ccc;p
 .drift{fill:#ff7f0e;opacity:.15} .kf{fill:#555} .fix{fill:#2ca02c} .sigma3{fill:none;stroke:#2ca02c}
 #home{fill:#000} #touchdown{fill:none;stroke:#d62728;stroke-width:.5} #scale-bar line{stroke:#000} #scale-bar text{fill:#000}
 .plot svg{background:#fff} .frame{fill:none;stroke:#999} .grid{stroke:#eee} .tick{font-size:11px;fill:#444}
-.series{fill:none;stroke-width:1.5} .legend{font-size:12px} .s1{stroke:#1f77b4;fill:#1f77b4} .s2{stroke:#d62728;fill:#d62728} .s3{stroke:#2ca02c;fill:#2ca02c}
-text.legend{stroke:none} .phase{fill:#ddd} .phase.homing{fill:#ff7f0e} .phase.requesting-control{fill:#ffbb78} .phase.yielded{fill:#9467bd} .phase.handed-back{fill:#aec7e8}
+polyline.series{fill:none;stroke-width:1.5} .legend{font-size:12px} polyline.s1{stroke:#1f77b4} polyline.s2{stroke:#d62728} polyline.s3{stroke:#2ca02c}
+text.s1{fill:#1f77b4} text.s2{fill:#d62728} text.s3{fill:#2ca02c} .phase{fill:#ddd} .phase.homing{fill:#ff7f0e} .phase.requesting-control{fill:#ffbb78} .phase.yielded{fill:#9467bd} .phase.handed-back{fill:#aec7e8}
 .ev{stroke:#333} .ev.gps{stroke:#1f77b4} .ev.leg{stroke:#ff7f0e} .ev.warning,.ev.error,.ev.homing_failed{stroke:#d62728}
 .notes{color:#a00}"#;
 
