@@ -456,7 +456,11 @@ def main() -> int:
     ap.add_argument("what", choices=["demo"], help="demo: the README's main job")
     ap.add_argument("--flavour", choices=["px4", "ardupilot"], default="px4")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON line")
-    ap.add_argument("--keep", type=Path, help="keep the run's files (config, truth, state) here")
+    ap.add_argument("--keep", type=Path, default=REPO / "target" / "demo-run",
+                    help="keep the run's files (config, truth, state with its flight record) here "
+                         "(default target/demo-run, emptied first)")
+    ap.add_argument("--no-record", action="store_true",
+                    help="mapping.record_flights = false (no flight record folder)")
     ap.add_argument("--estimator", choices=["vision", "sitl-odometry"], default="vision",
                     help="vision: the real pipeline on the SITL camera renderer (default); "
                          "sitl-odometry: the simulation-only odometry made from the truth")
@@ -468,9 +472,13 @@ def main() -> int:
     print(f"SITL demo ({args.flavour}): mission of {len(scenario['mission'])} waypoints, GPS fix lost at "
           f"t = {scenario['events'][0]['t_s']:.0f} s; the daemon maps, takes over and brings the vehicle home "
           "(real time, about 2 minutes)...", file=sys.stderr, flush=True)
+    shutil.rmtree(args.keep, ignore_errors=True)
+    config = {"mapping": {"record_flights": False}} if args.no_record else {}
     r = fly(Flight(args.flavour, scenario, duration_s=200.0, stop_when=landed, linger_s=1.0,
-                   vision=args.estimator == "vision"), args.keep)
+                   vision=args.estimator == "vision", config=config), args.keep)
     s = r.summary()
+    records = sorted((args.keep / "state" / "flights").glob("flight-*"))
+    s["record"] = str(records[-1]) if records else None
     if args.json:
         print(json.dumps(s))
     else:
@@ -483,6 +491,15 @@ def main() -> int:
         print(f"error at home (touchdown)   {f(s['home_error_m'])} m (target <= 3)")
         print(f"daemon CPU / memory         {f(s['cpu_pct'], '.1f')} % of a core / {f(s['private_mib'], '.1f')} MiB private "
               f"({f(s['rss_mib'], '.1f')} MiB RSS with shared library pages)")
+        if records:
+            state = args.keep / "state"
+            try:
+                state, binary = state.relative_to(Path.cwd()), default_binary().relative_to(Path.cwd())
+            except ValueError:
+                binary = default_binary()
+            print(f"flight record               {s['record']}")
+            print(f"inspect it                  {binary} inspect {state}   "
+                  f"(--json, --html report.html, --geojson FILE, --kml FILE; the .tlog opens in QGroundControl)")
     ok = s["home_error_m"] is not None and s["home_error_m"] <= 3.0
     return 0 if ok else 1
 
