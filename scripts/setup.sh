@@ -18,8 +18,9 @@ if [ "$(id -u)" != 0 ] && command -v sudo >/dev/null 2>&1; then SUDO=sudo; fi
 # --- Debian packages -------------------------------------------------------------------
 # Build tools for crates with C parts, Python for the SITL fakes, and for vision the OpenCV
 # 4.6 development files plus clang / libclang (the opencv crate generates its bindings with
-# libclang at build time). About 2 min and ~500 MB the first time.
-APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv libopencv-dev clang libclang-dev)
+# libclang at build time). About 2 min and ~500 MB the first time. Chromium: the headless
+# browser of the HTML report's test (tests/python/test_html_report.py).
+APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv libopencv-dev clang libclang-dev chromium)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -71,6 +72,19 @@ if [ "${#req_files[@]}" -gt 0 ]; then
       fi
     fi
     mkdir -p target && echo "$sum" >"$stamp"
+  fi
+fi
+
+# --- maturin: builds the Python package's wheel (python/, scripts/test.sh) -------------
+if ! $PY -m maturin --version >/dev/null 2>&1; then
+  log "pip install maturin numpy"
+  if ! $PY -m pip install -q --disable-pip-version-check "maturin>=1.5,<2" numpy 2>/tmp/homeward-pip.err; then
+    if grep -q externally-managed /tmp/homeward-pip.err; then
+      $PY -m pip install -q --disable-pip-version-check --break-system-packages "maturin>=1.5,<2" numpy
+    else
+      cat /tmp/homeward-pip.err >&2
+      exit 1
+    fi
   fi
 fi
 

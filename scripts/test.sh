@@ -40,4 +40,13 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
 else
   echo "no Python tests"
 fi
+echo "== Python package (one abi3 wheel by maturin) and homeward inspect"
+# Release profile, as scripts/run.sh builds it (the test profile's `cargo rustc` would make a
+# test harness, not a library). Installed into this Python, then tested against the CLI.
+rm -f target/wheels/homeward-*.whl
+python3 -m maturin build --quiet --release --strip --compatibility linux -m python/Cargo.toml -o target/wheels
+python3 -m pip install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels/homeward-*.whl 2>/tmp/homeward-pip.err \
+  || { grep -q externally-managed /tmp/homeward-pip.err && python3 -m pip install -q --disable-pip-version-check --break-system-packages --force-reinstall --no-deps target/wheels/homeward-*.whl; } \
+  || { cat /tmp/homeward-pip.err >&2; exit 1; }
+python3 -m pytest -q tests/python
 echo "== all tests passed"

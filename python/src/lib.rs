@@ -90,13 +90,13 @@ fn study_config(o: &Value) -> Result<(StudyConfig, usize), String> {
         "family",
         "reloc_radius_m",
     ];
-    if let Some(m) = o.as_object() {
-        if let Some(k) = m.keys().find(|k| !known.contains(&k.as_str())) {
-            return Err(format!(
-                "{k}: unknown argument; known: {}",
-                known.join(", ")
-            ));
-        }
+    if let Some(m) = o.as_object()
+        && let Some(k) = m.keys().find(|k| !known.contains(&k.as_str()))
+    {
+        return Err(format!(
+            "{k}: unknown argument; known: {}",
+            known.join(", ")
+        ));
     }
     let uint = |k: &str, d: u64| -> Result<u64, String> {
         match get(o, k) {

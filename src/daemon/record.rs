@@ -27,7 +27,6 @@ use super::estimator::Estimate;
 use super::executor::Setpoint;
 use super::map::Keyframe;
 use super::writer::{AppendWriter, Push, Sink};
-use crate::planner::geom::project_on_segment;
 use crate::planner::{EnuM, MappedPath};
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, Message};
@@ -443,17 +442,15 @@ impl Recorder {
 }
 
 /// The planner request of a leg planned from `from` on the executor's map (the GPS-loss
-/// point included), in `homeward plan`'s format: the segment `from` lies on (the nearest) is
-/// its `edge`.
+/// point included), in `homeward plan`'s format. As the executor does with a fix, `from` is
+/// snapped onto the nearest mapped segment: that segment is the request's `edge` and the
+/// snapped point its `position`.
 pub fn plan_request(map: &MappedPath, from: EnuM, alpha_deg: f64, strategy: &str) -> Value {
     let pts = map.points();
-    let edge = (0..pts.len().saturating_sub(1))
-        .map(|i| (i, from.dist(project_on_segment(from, pts[i], pts[i + 1]).0)))
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map(|e| e.0);
+    let (edge, position, _) = super::estimator::nearest_on_map(map, from);
     json!({
         "keyframes": pts.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
-        "position": [from.x, from.y], "edge": edge, "alpha_deg": alpha_deg,
+        "position": [position.x, position.y], "edge": edge, "alpha_deg": alpha_deg,
         "strategy": strategy,
     })
 }

@@ -344,16 +344,15 @@ fn timeline(r: &Record, s: &Summary) -> String {
                 | "warning"
                 | "error"
                 | "link_lost"
-        ) {
-            if let Some(t) = e.get("t_s").and_then(Value::as_f64) {
-                let _ = write!(
-                    out,
-                    r#"<line class="ev {name}" x1="{:.1}" x2="{:.1}" y1="36" y2="60"><title>{:.1} s {name}</title></line>"#,
-                    sx(t),
-                    sx(t),
-                    t
-                );
-            }
+        ) && let Some(t) = e.get("t_s").and_then(Value::as_f64)
+        {
+            let _ = write!(
+                out,
+                r#"<line class="ev {name}" x1="{:.1}" x2="{:.1}" y1="36" y2="60"><title>{:.1} s {name}</title></line>"#,
+                sx(t),
+                sx(t),
+                t
+            );
         }
     }
     let _ = write!(

@@ -199,11 +199,9 @@ fn plausible_us(t: u64) -> bool {
 pub fn read_tlog(bytes: &[u8], own_component: u8) -> Tlog {
     let mut t = Tlog::default();
     let mut at = 0usize;
-    let mut skipping = false;
     while at + 8 < bytes.len() {
         match frame_at(bytes, at) {
             Some((len, parsed, sys_comp)) => {
-                skipping = false;
                 let stamp = bytes.get(at..at + 8).and_then(|s| s.try_into().ok());
                 let wall_s = stamp.map_or(0.0, |s| u64::from_be_bytes(s) as f64 * 1e-6);
                 match parsed {
@@ -213,9 +211,6 @@ pub fn read_tlog(bytes: &[u8], own_component: u8) -> Tlog {
                 at += 8 + len;
             }
             None => {
-                if !skipping {
-                    skipping = true;
-                }
                 t.skipped_bytes += 1;
                 at += 1;
             }
