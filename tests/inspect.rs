@@ -9,6 +9,14 @@ fn demo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/demo-record")
 }
 
+/// The telemetry frames the daemon said it recorded (`summary.json`).
+fn frames() -> u64 {
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(demo().join("summary.json")).unwrap())
+            .unwrap();
+    s["tlog"]["frames"].as_u64().unwrap()
+}
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("homeward-inspect-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -225,7 +233,7 @@ fn every_file_cut_at_every_record_boundary_and_mid_record_is_read_as_far_as_it_g
                     let _ = s.text();
                     s
                 };
-                assert!(s.tlog_frames <= 23462);
+                assert!(s.tlog_frames <= frames());
                 if name.ends_with(".jsonl") && cut + 3 == c && cut > 0 {
                     // A line cut short is skipped and said.
                     assert!(
@@ -274,7 +282,7 @@ fn flipped_bytes_never_crash_and_are_noted() {
             let s = inspect_everything(&d);
             if name == "telemetry.tlog" {
                 // A flipped frame fails its checksum: skipped and said.
-                assert!(s.tlog_frames <= 23462);
+                assert!(s.tlog_frames <= frames());
             }
         }
     }

@@ -491,7 +491,7 @@ impl Summary {
                 format!("{:.1} s {} ({})", g.t_s, g.health, g.detail),
             );
         }
-        line("takeover after loss", opt(self.takeover_s, " s"));
+        line("takeover after debounce", opt(self.takeover_s, " s"));
         for (i, l) in self.legs.iter().enumerate() {
             let fix = l.end_fix.map_or("no fix at its end".to_string(), |x| {
                 format!(
