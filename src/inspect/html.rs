@@ -298,7 +298,7 @@ fn timeline(r: &Record, s: &Summary) -> String {
     let (w, ml) = (760.0, 10.0);
     let sx = |t: f64| ml + (t - t0) / t1 * (w - 2.0 * ml);
     let mut out = format!(
-        r#"<svg id="timeline" xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {w} 90" width="{w}" height="90">"#
+        r#"<svg id="timeline" xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {w} 100" width="{w}" height="100">"#
     );
     // Phases as bars.
     let phases: Vec<(f64, String)> = r
@@ -355,6 +355,11 @@ fn timeline(r: &Record, s: &Summary) -> String {
             );
         }
     }
+    let _ = write!(
+        out,
+        r#"<text class="tick" x="{:.0}" y="92" text-anchor="middle">phases: grey monitoring, light orange requesting control, orange homing, blue handed back, purple yielded; ticks: GPS, outage, legs, arrival, warnings</text>"#,
+        w / 2.0
+    );
     let _ = write!(
         out,
         r#"<text class="tick" x="{ml}" y="70">{:.0} s</text><text class="tick" x="{:.0}" y="70" text-anchor="end">{:.0} s</text></svg>"#,

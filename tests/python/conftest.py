@@ -29,6 +29,7 @@ def cli():
             capture_output=True,
             text=True,
             timeout=120,
+            cwd=ROOT,
         )
         assert p.returncode == 0, p.stderr
         return p.stdout

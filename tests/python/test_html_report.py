@@ -1,8 +1,11 @@
 """`homeward inspect --html` in a real headless browser (Debian's Chromium): the report
-renders offline, its console shows no error, its elements are there; the screenshot goes to
-docs/img/inspect-report.png (the README's)."""
+renders offline, its console shows no error, its elements are there. The screenshot goes to
+target/inspect-report.png, and with HOMEWARD_UPDATE_SCREENSHOT=1 to docs/img/inspect-report.png
+(the README's)."""
 
+import os
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -36,7 +39,7 @@ def test_the_console_check_catches_an_error(tmp_path):
 
 def test_the_report_renders_without_console_errors(cli, demo_record, tmp_path):
     html = tmp_path / "report.html"
-    cli("inspect", demo_record, "--html", html)
+    cli("inspect", demo_record.relative_to(ROOT), "--html", html)
     text = html.read_text()
     # Self-contained: nothing is fetched.
     assert not re.search(r'(src|href)="(https?:)?//', text)
@@ -54,7 +57,9 @@ def test_the_report_renders_without_console_errors(cli, demo_record, tmp_path):
         'id="plot-speed"', 'id="plot-estimate"', 'id="plot-corrections"', 'id="plot-planning"',
     ):
         assert element in dom, element
-    shot = ROOT / "docs" / "img" / "inspect-report.png"
+    shot = ROOT / "target" / "inspect-report.png"
     shot.parent.mkdir(parents=True, exist_ok=True)
     p = run_chromium("--hide-scrollbars", "--window-size=1100,2000", f"--screenshot={shot}", html.as_uri())
     assert p.returncode == 0 and shot.stat().st_size > 10_000
+    if os.environ.get("HOMEWARD_UPDATE_SCREENSHOT") == "1":
+        shutil.copy(shot, ROOT / "docs" / "img" / "inspect-report.png")
