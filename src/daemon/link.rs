@@ -6,6 +6,7 @@
 //! limited rate, reading goes on); an end of stream or a dead device ends the reader, and the
 //! daemon reconnects.
 
+use super::record::TlogTap;
 use super::udp_pinned::PinnedUdp;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
@@ -43,14 +44,21 @@ pub struct Link {
     signing: Option<SigningConfig>,
     /// Corrupt frames seen (transient read errors).
     pub corrupt_frames: u64,
+    /// The flight record's telemetry log: every frame read and sent.
+    tap: TlogTap,
 }
 
-fn spawn_pinned_reader(conn: Arc<PinnedUdp>, tx: mpsc::Sender<Incoming>) -> JoinHandle<()> {
+fn spawn_pinned_reader(
+    conn: Arc<PinnedUdp>,
+    tx: mpsc::Sender<Incoming>,
+    tap: TlogTap,
+) -> JoinHandle<()> {
     tokio::spawn(async move {
         loop {
             match conn.recv().await {
                 Ok(messages) => {
                     for (h, m) in messages {
+                        tap.received(h, &m);
                         if tx.send(Incoming::Message(h, Box::new(m))).await.is_err() {
                             return;
                         }
@@ -68,12 +76,14 @@ fn spawn_pinned_reader(conn: Arc<PinnedUdp>, tx: mpsc::Sender<Incoming>) -> Join
 fn spawn_reader(
     conn: Arc<AsyncConnection<MavMessage>>,
     tx: mpsc::Sender<Incoming>,
+    tap: TlogTap,
 ) -> JoinHandle<()> {
     tokio::spawn(async move {
         let mut corrupt: u64 = 0;
         loop {
             match conn.recv().await {
                 Ok((h, m)) => {
+                    tap.received(h, &m);
                     if tx.send(Incoming::Message(h, Box::new(m))).await.is_err() {
                         return; // the daemon is gone
                     }
@@ -108,11 +118,12 @@ async fn open(
     address: &str,
     target: (u8, u8),
     signing: Option<&SigningConfig>,
+    tap: TlogTap,
 ) -> std::io::Result<Opened> {
     if let Some(listen) = address.strip_prefix("udpin:") {
         let conn = Arc::new(PinnedUdp::bind(listen, target, signing.cloned()).await?);
         let (tx, rx) = mpsc::channel(1024);
-        let reader = spawn_pinned_reader(conn.clone(), tx);
+        let reader = spawn_pinned_reader(conn.clone(), tx, tap);
         return Ok((Conn::Pinned(conn), reader, rx));
     }
     let mut conn = mavlink::connect_async::<MavMessage>(address).await?;
@@ -122,7 +133,7 @@ async fn open(
     conn.setup_signing(signing.cloned());
     let conn = Arc::new(conn);
     let (tx, rx) = mpsc::channel(1024);
-    let reader = spawn_reader(conn.clone(), tx);
+    let reader = spawn_reader(conn.clone(), tx, tap);
     Ok((Conn::Crate(conn), reader, rx))
 }
 
@@ -135,7 +146,8 @@ impl Link {
         target: (u8, u8),
         signing: Option<SigningConfig>,
     ) -> std::io::Result<Self> {
-        let (conn, reader, rx) = open(address, target, signing.as_ref()).await?;
+        let tap = TlogTap::default();
+        let (conn, reader, rx) = open(address, target, signing.as_ref(), tap.clone()).await?;
         Ok(Self {
             address: address.to_string(),
             target,
@@ -145,7 +157,13 @@ impl Link {
             header,
             signing,
             corrupt_frames: 0,
+            tap,
         })
+    }
+
+    /// The telemetry log tap of this link (shared: attach a file to it to record).
+    pub fn tap(&self) -> TlogTap {
+        self.tap.clone()
     }
 
     /// Whether a connection is open (false after [`Self::close`] or a failed reconnect).
@@ -168,7 +186,13 @@ impl Link {
     /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
         self.close().await;
-        let (conn, reader, rx) = open(&self.address, self.target, self.signing.as_ref()).await?;
+        let (conn, reader, rx) = open(
+            &self.address,
+            self.target,
+            self.signing.as_ref(),
+            self.tap.clone(),
+        )
+        .await?;
         self.conn = Some(conn);
         self.reader = reader; // the placeholder left by close() is finished
         self.rx = rx;
@@ -195,7 +219,10 @@ impl Link {
             Conn::Pinned(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
         };
         match sent {
-            Ok(_) => true,
+            Ok(_) => {
+                self.tap.sent(self.header, msg);
+                true
+            }
             Err(e) => {
                 tracing::debug!(error = %e, "send failed");
                 false
