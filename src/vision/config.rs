@@ -150,7 +150,8 @@ pub struct MapConfig {
     pub min_overlap: f64,
     /// ORB features per keyframe (and per relocalization query).
     pub features: i32,
-    /// Keyframes kept at most; beyond it the oldest are culled (bounded memory).
+    /// Keyframes kept at most; beyond it the map is culled to 90 %, keeping the way home
+    /// (bounded memory).
     pub max_keyframes: usize,
 }
 

@@ -11,8 +11,10 @@
 //! 40 bytes per feature (2 x f32 ground position + 32-byte descriptor) plus ~64 bytes per
 //! keyframe: 500 features -> 20 KiB per keyframe. At 50 m height the footprint's short side
 //! is 75 m and keyframes come every 30 m: ~0.65 MiB per km of path (measured by
-//! `scripts/bench-vision`). Beyond `max_keyframes` the oldest keyframe is culled, so memory
-//! is bounded on any flight length.
+//! `scripts/bench-vision`). Beyond `max_keyframes` the map is culled to 90 % of it by a rule
+//! that keeps the way home (the ground near home, the newest tenth, and every mapped
+//! stretch, thinned evenly: [`KeyframeMap::cull`]), so memory is bounded on any flight
+//! length.
 
 use super::VisionError;
 use super::camera::CameraModel;
@@ -191,7 +193,7 @@ pub struct KeyframeMap {
     keyframes: BTreeMap<u32, MapKeyframe>,
     index: RTree<Indexed>,
     next_id: u32,
-    /// Keyframes culled so far (oldest first) to respect `max_keyframes`.
+    /// Keyframes culled so far to respect `max_keyframes` ([`Self::cull`]).
     pub culled: usize,
 }
 
@@ -303,21 +305,123 @@ impl KeyframeMap {
         Ok(Some(id))
     }
 
-    /// Inserts a keyframe (culling the oldest beyond `max_keyframes`).
+    /// Inserts a keyframe; beyond `max_keyframes` the map is culled to 90 % of it by
+    /// [`Self::cull`].
     pub fn insert(&mut self, kf: MapKeyframe) {
         self.next_id = self.next_id.max(kf.id.saturating_add(1));
         self.index
             .insert(GeomWithData::new(kf.ground_center_m, kf.id));
         self.keyframes.insert(kf.id, kf);
-        while self.keyframes.len() > self.cfg.max_keyframes {
-            let Some((_, old)) = self.keyframes.pop_first() else {
+        let max = self.cfg.max_keyframes.max(1);
+        if self.keyframes.len() > max {
+            self.cull(max - max / 10);
+        }
+    }
+
+    /// Removes keyframes until `target` are left, keeping the way home.
+    ///
+    /// Protected: the ground near home (centre within [`HOME_KEEP_M`] or two footprints of
+    /// home, the origin of the home frame), where every homing ends, and the newest tenth of
+    /// the map (the ground just flown, where a homing starts). Among the rest the most
+    /// redundant go first: a pass ranks keyframes by the gap their removal would open (the
+    /// distances to their two nearest: re-flown ground first, then the denser stretches of
+    /// the path) and removes them in that order, never two neighbours in one pass, so the
+    /// path is thinned evenly (every other keyframe of a stretch) instead of cut: what is left still covers every mapped stretch, with
+    /// wider spacing. Only when nothing unprotected is left are the protections dropped
+    /// (the oldest of the newest tenth first, then the ground near home), so the bound
+    /// always holds.
+    fn cull(&mut self, target: usize) {
+        let recent_from = {
+            let recent = self.cfg.max_keyframes / 10;
+            self.keyframes
+                .keys()
+                .rev()
+                .nth(recent.saturating_sub(1))
+                .copied()
+                .unwrap_or(0)
+        };
+        while self.keyframes.len() > target {
+            let excess = self.keyframes.len() - target;
+            let removed = self.thinning_pass(excess, recent_from);
+            if removed == 0 {
+                // Everything left is protected: the oldest of what is not near home, else
+                // the oldest.
+                let victim = self
+                    .keyframes
+                    .values()
+                    .find(|k| !near_home(k))
+                    .or_else(|| self.keyframes.values().next())
+                    .map(|k| k.id);
+                match victim {
+                    Some(id) => self.remove(id),
+                    None => break,
+                }
+            }
+        }
+    }
+
+    /// One thinning pass over the unprotected keyframes (ids below `recent_from`, not near
+    /// home): removes up to `excess`, most redundant first. Returns how many it removed.
+    fn thinning_pass(&mut self, excess: usize, recent_from: u32) -> usize {
+        let mut ranked: Vec<(f64, f64, u32, [f64; 2])> = self
+            .keyframes
+            .values()
+            .filter(|k| k.id < recent_from && !near_home(k))
+            .map(|k| {
+                // The gap its removal opens, on a path: the distances to its two nearest.
+                let mut near = self
+                    .index
+                    .nearest_neighbor_iter_with_distance_2(&k.ground_center_m)
+                    .filter(|(g, _)| g.data != k.id)
+                    .map(|(_, d2)| d2.sqrt());
+                let d1 = near.next().unwrap_or(f64::INFINITY);
+                let d2 = near.next().unwrap_or(f64::INFINITY);
+                (d1 + d2, d1, k.id, k.ground_center_m)
+            })
+            .collect();
+        ranked.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
+        // Keyframes next to one removed in this pass stay (until the next pass): the
+        // neighbours on both sides of a path, so no two in a row go.
+        let mut kept = std::collections::HashSet::new();
+        let mut removed = 0;
+        for (_, d1, id, at) in ranked {
+            if removed == excess {
                 break;
-            };
+            }
+            if kept.contains(&id) {
+                continue;
+            }
+            self.remove(id);
+            removed += 1;
+            if d1.is_finite() {
+                let r2 = 2.25 * d1 * d1 + 1e-6;
+                kept.extend(
+                    self.index
+                        .nearest_neighbor_iter_with_distance_2(&at)
+                        .take_while(|(_, e2)| *e2 <= r2)
+                        .map(|(g, _)| g.data),
+                );
+            }
+        }
+        removed
+    }
+
+    fn remove(&mut self, id: u32) {
+        if let Some(old) = self.keyframes.remove(&id) {
             self.index
                 .remove(&GeomWithData::new(old.ground_center_m, old.id));
             self.culled += 1;
         }
     }
+}
+
+/// Keyframes whose ground centre is this close to home (or two of their footprints) are
+/// kept by the culling while anything else can go.
+pub const HOME_KEEP_M: f64 = 150.0;
+
+fn near_home(k: &MapKeyframe) -> bool {
+    let r = HOME_KEEP_M.max(2.0 * f64::from(k.footprint_m));
+    k.ground_center_m[0].hypot(k.ground_center_m[1]) <= r
 }
 
 #[cfg(test)]
@@ -347,11 +451,8 @@ mod tests {
     }
 
     #[test]
-    fn selection_by_overlap_index_and_culling() {
-        let mut m = KeyframeMap::new(MapConfig {
-            max_keyframes: 10,
-            ..MapConfig::default()
-        });
+    fn selection_by_overlap_and_index() {
+        let mut m = KeyframeMap::new(MapConfig::default());
         assert!(m.wants([0.0, 0.0], 75.0));
         m.insert(kf(0, 0.0));
         // 40 % of 75 m = 30 m.
@@ -360,12 +461,96 @@ mod tests {
         for i in 1..15 {
             m.insert(kf(i, 30.0 * f64::from(i)));
         }
-        assert_eq!(m.len(), 10);
-        assert_eq!(m.culled, 5);
-        assert!(m.get(4).is_none() && m.get(5).is_some());
         let near: Vec<u32> = m.near([301.0, 1.0], 35.0).iter().map(|k| k.id).collect();
         assert_eq!(near, vec![10, 11, 9]);
-        // The culled ones are gone from the index too.
-        assert!(m.near([0.0, 0.0], 100.0).is_empty());
+    }
+
+    fn kf_at(id: u32, p: [f64; 2]) -> MapKeyframe {
+        MapKeyframe {
+            ground_center_m: p,
+            camera_m: p,
+            ..kf(id, 0.0)
+        }
+    }
+
+    /// Largest gap between consecutive kept keyframes along a straight path on x.
+    fn largest_gap_m(m: &KeyframeMap) -> f64 {
+        let mut xs: Vec<f64> = m.iter().map(|k| k.ground_center_m[0]).collect();
+        xs.sort_by(f64::total_cmp);
+        xs.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn culling_keeps_home_and_thins_the_path_evenly() {
+        // 1,000 keyframes every 30 m straight out from home (30 km), 200 kept. The oldest-first
+        // rule kept only the last 6 km: nothing near home, the way home gone.
+        let mut m = KeyframeMap::new(MapConfig {
+            max_keyframes: 200,
+            ..MapConfig::default()
+        });
+        for i in 0..1000 {
+            m.insert(kf(i, 30.0 * f64::from(i)));
+            assert!(m.len() <= 200);
+        }
+        assert_eq!(m.culled, 1000 - m.len());
+        // Home: every keyframe within 150 m kept.
+        assert_eq!(m.near([0.0, 0.0], 150.0).len(), 6);
+        // The newest 20 kept as flown.
+        assert!((980..1000).all(|id| m.get(id).is_some()));
+        // The whole path still covered, evenly: 30 km over ~180 keyframes is ~170 m; no gap
+        // wider than twice that (measured: 240 m on the oldest stretch, 30 m on the newest).
+        let first = m
+            .iter()
+            .map(|k| k.ground_center_m[0])
+            .fold(f64::MAX, f64::min);
+        assert_eq!(first, 0.0);
+        let gap = largest_gap_m(&m);
+        assert!(
+            gap <= 2.0 * 30_000.0 / m.len() as f64,
+            "gap {gap} m with {} keyframes",
+            m.len()
+        );
+        // Removed ones are gone from the index too.
+        assert_eq!(m.index.size(), m.len());
+    }
+
+    #[test]
+    fn culling_removes_re_flown_ground_first() {
+        // A 3 km line flown out (ids 0-99) and back 5 m beside it (100-199); at the 200th
+        // keyframe the map is culled to 180: the 20 removed are one of a pair each, so the
+        // line stays covered all along.
+        let mut m = KeyframeMap::new(MapConfig {
+            max_keyframes: 199,
+            ..MapConfig::default()
+        });
+        for i in 0..100 {
+            m.insert(kf_at(i, [500.0 + 30.0 * f64::from(i), 0.0]));
+        }
+        for i in 0..100 {
+            m.insert(kf_at(100 + i, [500.0 + 30.0 * f64::from(99 - i), 5.0]));
+        }
+        assert_eq!(m.len(), 180);
+        // Every 30 m stretch of the line still has a keyframe on one side or the other.
+        for i in 0..100 {
+            let x = 500.0 + 30.0 * f64::from(i);
+            assert!(
+                !m.near([x, 2.5], 3.0).is_empty(),
+                "no keyframe left at x = {x} m"
+            );
+        }
+    }
+
+    #[test]
+    fn the_bound_holds_when_everything_is_protected() {
+        // Every keyframe near home: the oldest go.
+        let mut m = KeyframeMap::new(MapConfig {
+            max_keyframes: 10,
+            ..MapConfig::default()
+        });
+        for i in 0..50 {
+            m.insert(kf_at(i, [f64::from(i % 7), 0.0]));
+            assert!(m.len() <= 10);
+        }
+        assert!(m.get(49).is_some());
     }
 }

@@ -43,7 +43,7 @@
 //! # Size
 //! A record is 60 + 40 n bytes: 500 features -> 20 KiB per keyframe, ~0.65 MiB per km of
 //! path at 50 m height (keyframes every 30 m). The file is never compacted: the in-memory
-//! map culls its oldest keyframes beyond `max_keyframes`
+//! map culls keyframes beyond `max_keyframes` (keeping the way home)
 //! ([`super::keyframes::KeyframeMap::insert`]), the file keeps every keyframe of the flight
 //! until the flight's map is archived. Opening reads the whole file and returns every
 //! keyframe in it; the caller inserts them with `KeyframeMap::insert`, which bounds what
