@@ -465,3 +465,72 @@ fn a_camera_gap_in_the_outage_is_coasted_across_not_frozen() {
     );
     assert!(gap[1].sigma_m > gap[0].sigma_m);
 }
+
+/// A camera that delivers a grey frame every `every` (or blocks for `every` once and then
+/// every time: a camera that hangs).
+struct Ticking {
+    every: Duration,
+    seq: u64,
+}
+
+impl homeward::vision::source::FrameSource for Ticking {
+    fn describe(&self) -> String {
+        "ticking test camera".into()
+    }
+    fn next_frame(
+        &mut self,
+    ) -> Result<Option<homeward::vision::source::Frame>, homeward::vision::VisionError> {
+        std::thread::sleep(self.every);
+        self.seq += 1;
+        let cam = &VisionConfig::sitl_default().camera;
+        let image = opencv::core::Mat::new_rows_cols_with_default(
+            cam.height_px as i32,
+            cam.width_px as i32,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(128.0),
+        )
+        .map_err(|e| homeward::vision::VisionError::Frame {
+            reason: e.to_string(),
+        })?;
+        Ok(Some(homeward::vision::source::Frame {
+            seq: self.seq,
+            t_us: self.seq * 66_666,
+            image,
+        }))
+    }
+}
+
+#[test]
+fn stopping_the_vision_source_ends_its_thread_within_the_limit() {
+    use homeward::daemon::estimator::PositionSource;
+    use homeward::vision::position_source::VisionSource;
+    // Streaming at 15 frames/s: the thread sees the closed command channel after the
+    // frame in hand and ends.
+    let (mut vs, _feed) = VisionSource::start(
+        VisionConfig::sitl_default(),
+        Box::new(Ticking {
+            every: Duration::from_millis(66),
+            seq: 0,
+        }),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(vs.running());
+    let t0 = Instant::now();
+    assert!(vs.shutdown(Duration::from_secs(2)));
+    assert!(!vs.running());
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    // A camera that hangs in its read for 3 s: the wait is bounded.
+    let (mut hung, _feed) = VisionSource::start(
+        VisionConfig::sitl_default(),
+        Box::new(Ticking {
+            every: Duration::from_secs(3),
+            seq: 0,
+        }),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let t0 = Instant::now();
+    assert!(!hung.shutdown(Duration::from_millis(200)));
+    assert!(t0.elapsed() < Duration::from_secs(1));
+}

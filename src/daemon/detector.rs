@@ -9,6 +9,7 @@
 //! samples without interruption means healthy again (hysteresis).
 
 use crate::geo::{LatLonDeg, LocalFrame};
+use mavlink::dialects::ardupilotmega::{GPS_RAW_INT_DATA, GpsFixType};
 use serde::{Deserialize, Serialize};
 
 /// Thresholds of the detector (`[gps_loss]` in the configuration).
@@ -62,6 +63,22 @@ pub struct GpsSample {
     pub satellites: Option<u8>,
     /// Position, if the fix gives one.
     pub position: Option<LatLonDeg>,
+}
+
+impl GpsSample {
+    /// From a GPS_RAW_INT that arrived at `time_s`: unknown values (`eph` = UINT16_MAX,
+    /// 255 satellites) are `None`; the position only with a 2D fix or better and valid.
+    pub fn from_gps_raw(g: &GPS_RAW_INT_DATA, time_s: f64) -> Self {
+        Self {
+            time_s,
+            fix_type: g.fix_type as u8,
+            eph_m: (g.eph != u16::MAX).then(|| f64::from(g.eph) / 100.0),
+            satellites: (g.satellites_visible != u8::MAX).then_some(g.satellites_visible),
+            position: (g.fix_type as u8 >= GpsFixType::GPS_FIX_TYPE_2D_FIX as u8)
+                .then(|| LatLonDeg::from_e7(g.lat, g.lon, g.alt))
+                .filter(LatLonDeg::is_valid),
+        }
+    }
 }
 
 /// Why the GPS is judged bad.

@@ -95,6 +95,13 @@ pub trait PositionSource: Send {
     fn stats(&self) -> Option<serde_json::Value> {
         None
     }
+    /// The daemon stops: end any thread of the source and wait for it at most `limit` (a
+    /// vision thread mid-append to its map file finishes the record). Returns whether it
+    /// ended in time (a source without a thread: at once).
+    fn shutdown(&mut self, limit: std::time::Duration) -> bool {
+        let _ = limit;
+        true
+    }
 }
 
 /// A ground-truth sample from the SITL fake autopilot (`--truth-udp`).

@@ -29,14 +29,13 @@ use super::record::{self, RecordSettings, Recorder};
 use super::timing::LoopTiming;
 use super::vehicle::{Flavour, NedM, VehicleState};
 use super::writer::{AppendWriter, Push, Sink};
-use crate::geo::LatLonDeg;
 use crate::planner::{DriftBound, EnuM, Strategy};
 use crate::vision::geometry::AttitudeRad;
 use crate::vision::position_source::{Opener, PoseFeed, PoseSample, VisionSource};
 use crate::vision::source::FrameAddress;
 use anyhow::{Context, Result};
 use mavlink::MavHeader;
-use mavlink::dialects::ardupilotmega::{GpsFixType, MavCmd, MavMessage, MavResult, MavSeverity};
+use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult, MavSeverity};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -585,9 +584,14 @@ impl Daemon {
             .map
             .as_mut()
             .is_none_or(|m| m.flush(Duration::from_secs(2)));
+        // The vision thread ends between frames (a keyframe being appended is finished).
+        let source_stopped = self
+            .source
+            .as_mut()
+            .is_none_or(|s| s.shutdown(Duration::from_millis(1500)));
         let timing = self.timing.report();
         let timesync = self.timesync.report();
-        self.emit(json!({"event": "stopped", "map_saved": map_saved, "timing": timing, "timesync": timesync}));
+        self.emit(json!({"event": "stopped", "map_saved": map_saved, "source_stopped": source_stopped, "timing": timing, "timesync": timesync}));
         if self.recorder.dir().is_some() {
             let summary = self.recorder.summary();
             self.emit(json!({"event": "record", "closing": true, "summary": summary}));
@@ -1677,16 +1681,7 @@ impl Daemon {
             }
             MavMessage::GPS_RAW_INT(g) => {
                 self.last_gps_s = Some(t);
-                let sample = GpsSample {
-                    time_s: t,
-                    fix_type: g.fix_type as u8,
-                    eph_m: (g.eph != u16::MAX).then(|| f64::from(g.eph) / 100.0),
-                    satellites: (g.satellites_visible != u8::MAX).then_some(g.satellites_visible),
-                    position: (g.fix_type as u8 >= GpsFixType::GPS_FIX_TYPE_2D_FIX as u8)
-                        .then(|| LatLonDeg::from_e7(g.lat, g.lon, g.alt))
-                        .filter(LatLonDeg::is_valid),
-                };
-                let h = self.detector.on_sample(&sample);
+                let h = self.detector.on_sample(&GpsSample::from_gps_raw(g, t));
                 self.on_health(h).await;
             }
             MavMessage::GLOBAL_POSITION_INT(_) if ch.global => self.on_global(t).await,

@@ -497,6 +497,8 @@ enum Report {
     Note(serde_json::Value),
     /// Frames are being refused for this reason (`None`: they are accepted again).
     FrameError(Option<String>),
+    /// The camera just opened can be interrupted with this (at shutdown).
+    Interrupter(super::source::Interrupter),
 }
 
 /// How long the thread waits between attempts to open a live camera.
@@ -521,6 +523,8 @@ pub struct VisionSource {
     /// Why the latest frames were refused, if they were.
     frame_error: Option<String>,
     thread: Option<JoinHandle<Result<(), VisionError>>>,
+    /// Ends the camera's wait for a frame (at shutdown).
+    interrupter: Option<super::source::Interrupter>,
 }
 
 impl std::fmt::Debug for VisionSource {
@@ -625,6 +629,9 @@ impl VisionSource {
                         None => match open() {
                             Ok(s) => {
                                 tracing::info!(source = %s.describe(), "vision: camera open");
+                                if let Some(i) = s.interrupter() {
+                                    let _ = rep_tx.send(Report::Interrupter(i));
+                                }
                                 camera(CameraState::Streaming {
                                     source: s.describe(),
                                 });
@@ -709,6 +716,7 @@ impl VisionSource {
                 frames_seen_s: None,
                 notes: Vec::new(),
                 frame_error: None,
+                interrupter: None,
                 thread: Some(thread),
             },
             PoseFeed {
@@ -721,6 +729,34 @@ impl VisionSource {
     /// Whether the thread is still running.
     pub fn running(&self) -> bool {
         self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+
+    /// Asks the thread to end (its command channel closes; it sees that between frames, or
+    /// while waiting to reopen the camera) and waits for it at most `limit`. Returns whether
+    /// it ended in time; if not, it is left to end on its own (the process is exiting).
+    pub fn stop(&mut self, limit: std::time::Duration) -> bool {
+        let (closed, _) = mpsc::channel::<Cmd>();
+        drop(std::mem::replace(&mut self.cmd, closed));
+        // A thread waiting for a frame that does not come (the camera died) is woken.
+        self.drain_reports(0.0);
+        if let Some(i) = &self.interrupter {
+            i.interrupt();
+        }
+        let deadline = std::time::Instant::now() + limit;
+        while self.thread.as_ref().is_some_and(|t| !t.is_finished()) {
+            if std::time::Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        if let Some(t) = self.thread.take() {
+            match t.join() {
+                Ok(Err(e)) => tracing::warn!(error = %e, "vision thread ended with an error"),
+                Err(_) => tracing::error!("vision thread panicked"),
+                Ok(Ok(())) => {}
+            }
+        }
+        true
     }
 
     /// Waits for the thread (after the source ended) and returns its result.
@@ -745,6 +781,7 @@ impl VisionSource {
                 }
                 Report::Camera(c) => self.camera = c,
                 Report::Note(n) => self.notes.push(n),
+                Report::Interrupter(i) => self.interrupter = Some(i),
                 Report::FrameError(e) => {
                     if let Some(text) = &e {
                         self.notes.push(serde_json::json!({"frames_refused": text}));
@@ -835,6 +872,10 @@ impl PositionSource for VisionSource {
             "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections, "backlog_dropped": s.backlog_dropped,
             "poses_dropped": s.poses_dropped,
         }))
+    }
+
+    fn shutdown(&mut self, limit: std::time::Duration) -> bool {
+        self.stop(limit)
     }
 }
 

@@ -52,6 +52,34 @@ pub trait FrameSource: Send {
     fn skipped(&self) -> u64 {
         0
     }
+    /// A handle that makes a blocked [`Self::next_frame`] return at once (the daemon
+    /// stops), for sources that can be interrupted ([`Newest`]).
+    fn interrupter(&self) -> Option<Interrupter> {
+        None
+    }
+}
+
+/// Interrupts the wait of a [`Newest`] source from another thread: its `next_frame` then
+/// returns the end of the stream, at once and from then on.
+#[derive(Clone)]
+pub struct Interrupter(std::sync::Arc<Shared>);
+
+impl std::fmt::Debug for Interrupter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Interrupter")
+    }
+}
+
+impl Interrupter {
+    /// Ends the source's waits.
+    pub fn interrupt(&self) {
+        self.0
+            .interrupted
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+        // Taking the lock orders the flag before a waiter's check.
+        drop(self.0.slot.lock());
+        self.0.ready.notify_all();
+    }
 }
 
 /// What the grabber thread of [`Newest`] left for the consumer.
@@ -67,6 +95,8 @@ struct Shared {
     slot: std::sync::Mutex<Slot>,
     ready: std::sync::Condvar,
     stop: std::sync::atomic::AtomicBool,
+    /// Set by an [`Interrupter`]: the consumer's waits end.
+    interrupted: std::sync::atomic::AtomicBool,
 }
 
 /// A live source read on a thread of its own, handing over only the **newest** frame: when
@@ -98,6 +128,7 @@ impl Newest {
             slot: std::sync::Mutex::new(Slot::default()),
             ready: std::sync::Condvar::new(),
             stop: std::sync::atomic::AtomicBool::new(false),
+            interrupted: std::sync::atomic::AtomicBool::new(false),
         });
         let theirs = shared.clone();
         std::thread::Builder::new()
@@ -165,6 +196,9 @@ impl FrameSource for Newest {
     fn skipped(&self) -> u64 {
         self.last_skipped
     }
+    fn interrupter(&self) -> Option<Interrupter> {
+        Some(Interrupter(self.shared.clone()))
+    }
     fn next_frame(&mut self) -> Result<Option<Frame>, VisionError> {
         let poisoned = || VisionError::Frame {
             reason: format!("{}: camera thread failed", self.what),
@@ -173,6 +207,13 @@ impl FrameSource for Newest {
         let mut slot = self.shared.slot.lock().map_err(|_| poisoned())?;
         loop {
             self.last_skipped = slot.skipped;
+            if self
+                .shared
+                .interrupted
+                .load(std::sync::atomic::Ordering::Relaxed)
+            {
+                return Ok(None);
+            }
             if let Some(f) = slot.frame.take() {
                 return Ok(Some(f));
             }
@@ -681,6 +722,27 @@ mod tests {
         let t = Instant::now();
         assert!(matches!(src.next_frame(), Err(VisionError::Timeout { .. })));
         assert!(t.elapsed() < Duration::from_secs(2));
+    }
+
+    #[test]
+    fn an_interrupted_wait_ends_at_once() {
+        // A camera that went silent, a 5 s frame wait: the daemon stopping must not sit in it.
+        let cam = Ticker {
+            n: 2,
+            seq: 0,
+            period: Duration::from_secs(3),
+        };
+        let mut src = Newest::spawn(Box::new(cam), Duration::from_secs(5)).unwrap();
+        let i = src.interrupter().unwrap();
+        let t = Instant::now();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            i.interrupt();
+        });
+        assert!(src.next_frame().unwrap().is_none());
+        assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+        // From then on, the end.
+        assert!(src.next_frame().unwrap().is_none());
     }
 
     #[test]

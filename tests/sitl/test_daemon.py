@@ -242,6 +242,9 @@ def test_homing_on_vision_alone(flavour: str) -> None:
     # straight line (ArduPilot is farther along it at the cut than PX4), plus the turns.
     flown = r.flown_m()
     assert flown and flown[0] <= 1.8 * flown[1], flown
+    # Stopped by SIGTERM at the end: the vision thread ended within its limit.
+    stopped = r.first(event="stopped")
+    assert stopped and stopped["source_stopped"] is True, stopped
 
 
 def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
