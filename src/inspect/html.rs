@@ -357,8 +357,7 @@ fn timeline(r: &Record, s: &Summary) -> String {
     }
     let _ = write!(
         out,
-        r#"<text class="tick" x="{:.0}" y="92" text-anchor="middle">phases: grey monitoring, light orange requesting control, orange homing, blue handed back, purple yielded; ticks: GPS, outage, legs, arrival, warnings</text>"#,
-        w / 2.0
+        r#"<text class="tick" x="{ml}" y="84">phases: grey monitoring, light orange requesting control, orange homing, blue handed back, purple yielded</text><text class="tick" x="{ml}" y="97">ticks: GPS verdicts, outage, homing start, legs, over home, arrival, warnings and errors, link losses</text>"#
     );
     let _ = write!(
         out,

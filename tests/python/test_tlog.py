@@ -39,3 +39,40 @@ def test_a_cut_tlog_replays_up_to_the_cut(demo_record, tmp_path, cli):
     cut.write_bytes(b[: len(b) // 2 + 5])
     got = replay_counts(cut)
     assert 10000 < sum(got.values()) < 12500
+
+
+def test_a_udpin_flight_logs_every_frame_of_the_pinned_link(tmp_path):
+    """A short SITL flight on the daemon's udpin link (pinned to the autopilot's address,
+    `src/daemon/udp_pinned.rs`), with a takeover and a forger sending HEARTBEATs from another
+    address: the telemetry log holds every frame received from the autopilot and sent by the
+    daemon, pymavlink counts what the daemon counted, and the forgeries (dropped before
+    parsing) are not in it."""
+    import sys
+    from pathlib import Path
+
+    from conftest import ROOT, homeward_bin
+
+    sys.path.insert(0, str(ROOT / "sitl"))
+    from homing_run import Flight, fly, short_scenario
+
+    r = fly(Flight("px4", short_scenario(12.0), duration_s=20.0, transport="udp", binary=Path(homeward_bin()),
+                   forge_heartbeat_at_s=14.5), tmp_path)
+    assert r.daemon_exit_codes == [0], r.daemon_exit_codes
+    assert r.first(event="homing_started"), [e["event"] for e in r.events]
+    assert any("another address" in e["text"] for e in r.all(event="warning"))  # the forger was heard
+    (record,) = sorted((tmp_path / "state" / "flights").glob("flight-*"))
+    summary = json.loads((record / "summary.json").read_text())["tlog"]
+    assert (record / "telemetry.tlog").stat().st_size > 100_000
+    got = replay_counts(record / "telemetry.tlog")
+    assert "BAD_DATA" not in got
+    assert got == collections.Counter(summary["received"]) + collections.Counter(summary["sent"])
+    assert sum(got.values()) == summary["frames"] > 3000 and summary["dropped"] == 0
+    assert summary["received"]["HEARTBEAT"] > 15 and summary["received"]["GLOBAL_POSITION_INT"] > 100
+    assert summary["sent"]["HEARTBEAT"] > 15 and summary["sent"]["SET_POSITION_TARGET_LOCAL_NED"] > 50
+    # The forged HEARTBEATs (PX4 POSCTL) came from another address: none is in the log.
+    m = mavutil.mavlink_connection(str(record / "telemetry.tlog"), dialect="ardupilotmega")
+    modes = set()
+    while (msg := m.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcComponent() == 1:
+            modes.add(msg.custom_mode)
+    assert modes and (3 << 16) not in modes, modes
