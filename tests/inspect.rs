@@ -145,6 +145,26 @@ fn a_state_directory_from_before_flight_records_still_loads() {
 }
 
 #[test]
+fn a_folder_whose_map_started_again_keeps_the_last_map() {
+    // A daemon started on the ground with the previous flight's map (same home) records the
+    // loaded map, then at the arming a new one from n = 1: the folder's map is the new one.
+    // A restarted daemon's loaded map continues (n = loaded + 1, ...): all of it is kept.
+    let d = tmp("two-maps");
+    copy_dir(&demo(), &d);
+    let kf = std::fs::read_to_string(demo().join("keyframes.jsonl")).unwrap();
+    let want = read(&demo()).unwrap().keyframes;
+    assert!(want.len() > 5);
+    let old: String = kf
+        .lines()
+        .take(3)
+        .map(|l| l.replace("\"east_m\":", "\"east_m\":1000.0,\"was\":") + "\n")
+        .collect();
+    std::fs::write(d.join("keyframes.jsonl"), old + &kf).unwrap();
+    let got = read(&d).unwrap().keyframes;
+    assert_eq!(got, want);
+}
+
+#[test]
 fn a_state_directory_means_its_latest_flight_and_several_flights_make_a_table() {
     let d = tmp("state");
     copy_dir(&demo(), &d.join("flights/flight-100"));

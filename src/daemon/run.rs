@@ -1791,6 +1791,16 @@ impl Daemon {
                     s.open_map(&self.cfg.mapping.state_dir, home, reuse, wall_s());
                 }
                 let n = self.map.as_ref().map_or(0, |m| m.keyframes().len());
+                // A map loaded from disk (a daemon restarted mid-flight) goes into the flight
+                // record first, so its folder holds the whole map the homing uses.
+                let t = self.now();
+                if r.loaded > 0
+                    && let Some(m) = &self.map
+                {
+                    for (i, k) in m.keyframes().iter().enumerate() {
+                        self.recorder.keyframe(t, i + 1, k);
+                    }
+                }
                 self.emit(json!({
                     "event": "map", "home": [home.lat_deg, home.lon_deg, home.alt_m],
                     "loaded": r.loaded, "skipped_lines": r.skipped_lines,

@@ -10,7 +10,8 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Files larger than this are read only up to it (a record is a few MiB per hour).
+/// Files larger than this are read only up to it (a record is about 55 MiB per hour of
+/// flight at the demo's rates, `docs/flight-record.md`).
 pub const MAX_FILE_BYTES: u64 = 2 << 30;
 
 /// A position and time from a line file.
@@ -412,7 +413,17 @@ pub fn read(path: &Path) -> Result<Record, String> {
     } else {
         lines(&dir, "keyframes.jsonl", &mut notes, false)
     };
-    r.keyframes = kf_lines
+    // A folder's map starts again at `n` = 1 when the daemon began a new one in it (a map
+    // loaded at start-up, then replaced by a new flight's at the arming): the last is the map.
+    let first = if legacy {
+        0
+    } else {
+        kf_lines
+            .iter()
+            .rposition(|v| v.get("n").and_then(Value::as_u64) == Some(1))
+            .unwrap_or(0)
+    };
+    r.keyframes = kf_lines[first..]
         .iter()
         .filter_map(|v| {
             let e = v.get("enu")?;

@@ -53,8 +53,54 @@ pub struct GpsChange {
     pub t_s: f64,
     /// `healthy`, `suspect`, `lost`.
     pub health: String,
-    /// The detector's reason.
+    /// The detector's verdict as the daemon logged it (`Lost { since_s: .., reason: .. }`).
     pub detail: String,
+    /// The reason in words (`fix type 1`, `eph 12.0 m`, ...), from `detail`.
+    pub reason: String,
+}
+
+/// The detector's reason in words, from the verdict the daemon logged (its `Debug` form:
+/// `Suspect { since_s: 40.3, reason: FixType(1) }`); an unknown form is given as it is.
+pub fn gps_reason(detail: &str) -> String {
+    let Some((_, rest)) = detail.split_once("reason: ") else {
+        return match detail.split_once(" { since_s: ") {
+            Some(("Recovering", t)) => {
+                format!("good again since {} s", t.trim_end_matches([' ', '}']))
+            }
+            _ => detail.to_lowercase(),
+        };
+    };
+    let rest = rest.strip_suffix(" }").unwrap_or(rest);
+    let arg = |name: &str| {
+        rest.strip_prefix(name)
+            .and_then(|r| r.strip_prefix('('))
+            .and_then(|r| r.strip_suffix(')'))
+    };
+    let num = |name: &str| arg(name).and_then(|a| a.parse::<f64>().ok());
+    if let Some(t) = arg("FixType") {
+        format!("fix type {t}")
+    } else if let Some(x) = num("Timeout") {
+        format!("no GPS_RAW_INT for {x:.1} s")
+    } else if let Some(x) = num("Eph") {
+        format!("eph {x:.1} m")
+    } else if let Some(n) = arg("Satellites") {
+        format!("{n} satellites")
+    } else if let Some(j) = rest.strip_prefix("Jump { ") {
+        let field = |k: &str| {
+            j.split(", ").find_map(|kv| {
+                kv.strip_prefix(k)?
+                    .trim_end_matches([' ', '}'])
+                    .parse::<f64>()
+                    .ok()
+            })
+        };
+        match (field("dist_m: "), field("allowed_m: ")) {
+            (Some(d), Some(a)) => format!("position jumped {d:.0} m (at most {a:.0} m possible)"),
+            _ => rest.to_string(),
+        }
+    } else {
+        rest.to_string()
+    }
 }
 
 /// A flight, summarized (the `--json` object).
@@ -268,6 +314,7 @@ pub fn summarize(r: &Record) -> Summary {
             Some(GpsChange {
                 t_s: t_of(e)?,
                 health: s(e, "health")?,
+                reason: gps_reason(&s(e, "detail").unwrap_or_default()),
                 detail: s(e, "detail").unwrap_or_default(),
             })
         })
@@ -488,7 +535,7 @@ impl Summary {
         for g in &self.gps {
             line(
                 "GPS verdict",
-                format!("{:.1} s {} ({})", g.t_s, g.health, g.detail),
+                format!("{:.1} s {}: {}", g.t_s, g.health, g.reason),
             );
         }
         line("takeover after debounce", opt(self.takeover_s, " s"));
@@ -588,4 +635,38 @@ pub fn compare(flights: &[Summary]) -> String {
         ));
     }
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::gps_reason;
+
+    #[test]
+    fn the_gps_reason_is_said_in_words() {
+        for (detail, want) in [
+            (
+                "Suspect { since_s: 40.305550852, reason: FixType(1) }",
+                "fix type 1",
+            ),
+            (
+                "Lost { since_s: 41.2, reason: Timeout(3.04) }",
+                "no GPS_RAW_INT for 3.0 s",
+            ),
+            ("Lost { since_s: 41.2, reason: Eph(12.31) }", "eph 12.3 m"),
+            (
+                "Suspect { since_s: 1.0, reason: Satellites(3) }",
+                "3 satellites",
+            ),
+            (
+                "Lost { since_s: 9.5, reason: Jump { dist_m: 52.4, allowed_m: 10.0 } }",
+                "position jumped 52 m (at most 10 m possible)",
+            ),
+            ("Recovering { since_s: 60.5 }", "good again since 60.5 s"),
+            ("Healthy", "healthy"),
+            ("Lost { since_s: 1.0, reason: Spoofed }", "Spoofed"),
+            ("", ""),
+        ] {
+            assert_eq!(gps_reason(detail), want, "{detail}");
+        }
+    }
 }

@@ -43,10 +43,11 @@ def test_a_cut_tlog_replays_up_to_the_cut(demo_record, tmp_path, cli):
 
 def test_a_udpin_flight_logs_every_frame_of_the_pinned_link(tmp_path):
     """A short SITL flight on the daemon's udpin link (pinned to the autopilot's address,
-    `src/daemon/udp_pinned.rs`), with a takeover and a forger sending HEARTBEATs from another
-    address: the telemetry log holds every frame received from the autopilot and sent by the
-    daemon, pymavlink counts what the daemon counted, and the forgeries (dropped before
-    parsing) are not in it."""
+    `src/daemon/udp_pinned.rs`), the daemon killed and restarted mid-flight, then a takeover,
+    and a forger sending HEARTBEATs from another address: the restarted daemon's folder
+    holds the whole map (the one loaded from disk first), its telemetry log every frame
+    received from the autopilot and sent by the daemon, pymavlink counts what the daemon
+    counted, and the forgeries (dropped before parsing) are not in it."""
     import sys
     from pathlib import Path
 
@@ -55,20 +56,27 @@ def test_a_udpin_flight_logs_every_frame_of_the_pinned_link(tmp_path):
     sys.path.insert(0, str(ROOT / "sitl"))
     from homing_run import Flight, fly, short_scenario
 
-    r = fly(Flight("px4", short_scenario(12.0), duration_s=20.0, transport="udp", binary=Path(homeward_bin()),
-                   forge_heartbeat_at_s=14.5), tmp_path)
-    assert r.daemon_exit_codes == [0], r.daemon_exit_codes
+    r = fly(Flight("px4", short_scenario(14.0), duration_s=22.0, transport="udp", binary=Path(homeward_bin()),
+                   restart_daemon_at_s=8.0, forge_heartbeat_at_s=16.5), tmp_path)
+    assert r.daemon_exit_codes == [-9, 0], r.daemon_exit_codes
     assert r.first(event="homing_started"), [e["event"] for e in r.events]
     assert any("another address" in e["text"] for e in r.all(event="warning"))  # the forger was heard
-    (record,) = sorted((tmp_path / "state" / "flights").glob("flight-*"))
+    killed, record = sorted((tmp_path / "state" / "flights").glob("flight-*"))
+    assert not (killed / "summary.json").exists()
+    # The map: loaded from disk after the restart, recorded first, then the new keyframes.
+    loaded = next(e["loaded"] for e in r.events if e["event"] == "map" and e.get("loaded"))
+    ns = [json.loads(l)["n"] for l in (record / "keyframes.jsonl").read_text().splitlines()]
+    # (without the loaded map the folder would start at n = loaded + 1)
+    assert loaded >= 1 and ns == list(range(1, len(ns) + 1)) and len(ns) > loaded, (loaded, ns)
+    # The telemetry log of the restarted daemon's folder.
     summary = json.loads((record / "summary.json").read_text())["tlog"]
     assert (record / "telemetry.tlog").stat().st_size > 100_000
     got = replay_counts(record / "telemetry.tlog")
     assert "BAD_DATA" not in got
     assert got == collections.Counter(summary["received"]) + collections.Counter(summary["sent"])
     assert sum(got.values()) == summary["frames"] > 3000 and summary["dropped"] == 0
-    assert summary["received"]["HEARTBEAT"] > 15 and summary["received"]["GLOBAL_POSITION_INT"] > 100
-    assert summary["sent"]["HEARTBEAT"] > 15 and summary["sent"]["SET_POSITION_TARGET_LOCAL_NED"] > 50
+    assert summary["received"]["HEARTBEAT"] > 10 and summary["received"]["GLOBAL_POSITION_INT"] > 100
+    assert summary["sent"]["HEARTBEAT"] > 10 and summary["sent"]["SET_POSITION_TARGET_LOCAL_NED"] > 50
     # The forged HEARTBEATs (PX4 POSCTL) came from another address: none is in the log.
     m = mavutil.mavlink_connection(str(record / "telemetry.tlog"), dialect="ardupilotmega")
     modes = set()
