@@ -25,7 +25,7 @@ import math
 import random
 import subprocess
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Iterable, Optional
 
 Pt = tuple[float, float]
 
@@ -151,25 +151,45 @@ def fake_scenario(m: dict) -> dict:
 
 # ------------------------------------------------------------------------ the recorded map
 
-def read_map(state_dir: Path) -> list[Pt]:
-    """The daemon's keyframes (``map.jsonl``: a header line, then one JSON keyframe per line
-    with a tab and a checksum after it), as the planner gets them: home first, then each
-    keyframe's horizontal ENU position (duplicates within 1 mm dropped, as
-    ``KeyframeMap::planner_points`` does)."""
-    pts: list[Pt] = [(0.0, 0.0)]
+def read_map(state_dir: Path, package: Optional[bool] = None) -> list[Pt]:
+    """The daemon's keyframes as the planner gets them: home first, then each keyframe's
+    horizontal ENU position (duplicates within 1 mm dropped, as
+    ``KeyframeMap::planner_points`` does).
+
+    Read with the ``homeward`` Python package (``homeward.Flight(state_dir).keyframes``: the
+    latest flight record's map, which holds a map loaded after a restart too) when it is
+    installed and the state directory has a flight record; otherwise (the package is not
+    installed: ``scripts/test.sh`` builds it after the SITL tests; ``package=False``; a run
+    without a record) from ``map.jsonl`` by hand (a header line, then one JSON keyframe per
+    line with a tab and a checksum after it). Both give the same points, to 1e-9 m
+    (``tests/python/test_tlog.py``)."""
+    if package is not False and (Path(state_dir) / "flights").is_dir():
+        try:
+            import homeward  # type: ignore[import-not-found]
+        except ImportError:
+            if package:
+                raise
+        else:
+            return _planner_points((e, n) for e, n, *_ in homeward.Flight(state_dir).keyframes.tolist())
     path = Path(state_dir) / "map.jsonl"
     if not path.exists():
-        return pts
+        return [(0.0, 0.0)]
+    keyframes = []
     for line in path.read_text().splitlines():
         try:
             k = json.loads(line.split("\t", 1)[0])
         except json.JSONDecodeError:
             continue
-        if "enu" not in k:
-            continue
-        p = (k["enu"]["east_m"], k["enu"]["north_m"])
+        if "enu" in k:
+            keyframes.append((k["enu"]["east_m"], k["enu"]["north_m"]))
+    return _planner_points(keyframes)
+
+
+def _planner_points(keyframes: Iterable[Pt]) -> list[Pt]:
+    pts: list[Pt] = [(0.0, 0.0)]
+    for p in keyframes:
         if math.dist(pts[-1], p) > 1e-3:
-            pts.append(p)
+            pts.append((float(p[0]), float(p[1])))
     return pts
 
 

@@ -48,15 +48,18 @@ def test_a_udpin_flight_logs_every_frame_of_the_pinned_link(tmp_path):
     holds the whole map (the one loaded from disk first), its telemetry log every frame
     received from the autopilot and sent by the daemon, pymavlink counts what the daemon
     counted, and the forgeries (dropped before parsing) are not in it."""
+    import os
     import sys
     from pathlib import Path
 
-    from conftest import ROOT, homeward_bin
-
-    sys.path.insert(0, str(ROOT / "sitl"))
+    root = Path(__file__).resolve().parents[2]
+    binary = Path(os.environ.get("HOMEWARD_BIN") or root / "target" / "debug" / "homeward")
+    if not binary.exists():
+        pytest.skip(f"no homeward binary at {binary} (set HOMEWARD_BIN)")
+    sys.path.insert(0, str(root / "sitl"))
     from homing_run import Flight, fly, short_scenario
 
-    r = fly(Flight("px4", short_scenario(14.0), duration_s=22.0, transport="udp", binary=Path(homeward_bin()),
+    r = fly(Flight("px4", short_scenario(14.0), duration_s=22.0, transport="udp", binary=binary,
                    restart_daemon_at_s=8.0, forge_heartbeat_at_s=16.5), tmp_path)
     assert r.daemon_exit_codes == [-9, 0], r.daemon_exit_codes
     assert r.first(event="homing_started"), [e["event"] for e in r.events]
@@ -68,6 +71,22 @@ def test_a_udpin_flight_logs_every_frame_of_the_pinned_link(tmp_path):
     ns = [json.loads(l)["n"] for l in (record / "keyframes.jsonl").read_text().splitlines()]
     # (without the loaded map the folder would start at n = loaded + 1)
     assert loaded >= 1 and ns == list(range(1, len(ns) + 1)) and len(ns) > loaded, (loaded, ns)
+    # The SITL harness's map reader gives the same points from the record (the package) as
+    # from map.jsonl (by hand), the map loaded at the restart included.
+    import math
+
+    import homing_bench
+
+    by_hand = homing_bench.read_map(tmp_path / "state", package=False)
+    assert len(by_hand) > loaded + 1
+    try:
+        import homeward  # noqa: F401
+    except ImportError:
+        pass  # scripts/test.sh installs it before these tests
+    else:
+        with_package = homing_bench.read_map(tmp_path / "state", package=True)
+        assert len(with_package) == len(by_hand)
+        assert max(math.dist(a, b) for a, b in zip(with_package, by_hand)) < 1e-9
     # The telemetry log of the restarted daemon's folder.
     summary = json.loads((record / "summary.json").read_text())["tlog"]
     assert (record / "telemetry.tlog").stat().st_size > 100_000
