@@ -7,6 +7,9 @@
 use crate::planner::EnuM;
 use serde::{Deserialize, Serialize};
 
+/// A stored map is reused only if its home is within this of the autopilot's, metres.
+pub const SAME_HOME_M: f64 = 2.0;
+
 /// A WGS84 position: latitude and longitude in degrees, altitude in metres (above the
 /// ellipsoid or MSL: the frame only needs it to be consistent with the origin's).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -17,5 +17,6 @@ pub mod geo;
 pub mod inspect;
 pub mod plan_service;
 pub mod planner;
+pub mod position;
 pub mod study;
 pub mod vision;

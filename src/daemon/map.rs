@@ -32,8 +32,7 @@ use std::time::{Duration, Instant};
 /// Keyframe lines the writer thread may hold queued.
 const WRITER_QUEUE: usize = 4096;
 
-/// A stored map is reused only if its home is within this of the autopilot's, metres.
-pub const SAME_HOME_M: f64 = 2.0;
+pub use crate::geo::SAME_HOME_M;
 
 /// A stored keyframe's `enu` may differ this much from the one recomputed from its WGS84
 /// position (the same computation, so only corruption differs), metres.

@@ -51,7 +51,7 @@
 //! 65 MiB after 100 km).
 
 use super::keyframes::{Descriptor, MapKeyframe};
-use crate::daemon::map::SAME_HOME_M;
+use crate::geo::SAME_HOME_M;
 use crate::geo::{LatLonDeg, LocalFrame};
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufReader, Read, Write};
