@@ -486,6 +486,23 @@ fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     let drift = DriftBound::from_ratio(0.05)?;
     let mut out = io::stdout().lock();
+    let request = |pts: &[homeward::planner::EnuM]| -> Result<String> {
+        let (last, kf) = pts.split_last().context("empty map")?;
+        Ok(serde_json::json!({
+            "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+            "position": [last.x, last.y],
+            "alpha_deg": drift.alpha_deg(),
+            "strategy": strategy.name(),
+        })
+        .to_string())
+    };
+    if args.dump_request {
+        // Only the request line (no table header): `homeward plan` reads it as it is.
+        let kind = kinds.first().context("--kinds: none given")?;
+        let n = args.vertices.first().context("--vertices: none given")?;
+        writeln!(out, "{}", request(&kind.path(1, *n))?)?;
+        return Ok(());
+    }
     writeln!(
         out,
         "planning from the GPS-loss point (the last keyframe), alpha {:.4} deg, strategy {}, {} maps each; step: one planning step on a built map (network cached), fastest of repeats; answer: one `homeward plan` request line answered (parse, thinning, map, network, step), fastest of repeats over 20 ms",
@@ -514,30 +531,11 @@ fn cmd_bench_step(args: BenchStepArgs) -> Result<()> {
     };
     for &kind in &kinds {
         for &n in &args.vertices {
-            if args.dump_request {
-                let pts = kind.path(1, n);
-                let (last, kf) = pts.split_last().context("empty map")?;
-                let req = serde_json::json!({
-                    "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
-                    "position": [last.x, last.y],
-                    "alpha_deg": drift.alpha_deg(),
-                    "strategy": strategy.name(),
-                });
-                writeln!(out, "{req}")?;
-                return Ok(());
-            }
             let (mut step_us, mut answer_us, mut cones, mut kept) =
                 (Vec::new(), Vec::new(), Vec::new(), 0);
             for seed in 1..=args.maps as u64 {
                 let pts = kind.path(seed, n);
-                let (last, kf) = pts.split_last().context("empty map")?;
-                let line = serde_json::json!({
-                    "keyframes": kf.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
-                    "position": [last.x, last.y],
-                    "alpha_deg": drift.alpha_deg(),
-                    "strategy": strategy.name(),
-                })
-                .to_string();
+                let line = request(&pts)?;
                 let (map, _) = homeward::planner::MappedPath::thinned(pts.clone())?;
                 kept = map.points().len();
                 let start = map.end();

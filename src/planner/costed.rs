@@ -43,7 +43,7 @@
 //! to an edge, launch back out to the same farther point, the same shortcut again; the
 //! property test in `tests/planner_stateless.rs` finds such a 2-cycle when they are allowed.)
 
-use super::cone::{Cone, ConeVerdict, scan};
+use super::cone::{AngleTable, Cone, ConeFilter, ConeVerdict, scan};
 use super::flight::first_reloc;
 use super::{
     BarrierInfo, Case, DriftBound, EnuM, Footprint, Leg, MappedPath, PathPos, PlanError, Step,
@@ -67,6 +67,16 @@ pub const LAUNCH_POINTS: usize = 4;
 /// Nodes nearest home (by route distance) used as interim goals.
 pub const AIM_NODES: usize = 4;
 
+/// Drift areas the paper's leg may try, per start (its rotation list has up to two entries
+/// per keyframe, so this binds only on maps with more than ~127 keyframes near the line home;
+/// the Table 1 maps have at most 101 keyframes).
+pub const PAPER_MAX_CONES: usize = 256;
+
+/// Drift areas of the rotation list the one-step lookahead costs from the current position
+/// (in the list's order, smallest rotation first). On set 3 (100 keyframes), 200 graphs x 10
+/// runs, seeds 777 and 3, 32 and 256 gave the same ratios to the fourth decimal.
+pub const LOOKAHEAD_CONES: usize = 32;
+
 /// Cost-to-go factor on the straight distance from a crossing point.
 const SHORTCUT_RATIO_ESTIMATE: f64 = 1.01;
 
@@ -86,6 +96,10 @@ pub struct Params {
     pub aim_nodes: usize,
     /// Heading errors sampled per candidate.
     pub samples: usize,
+    /// Also cost the closed drift areas of the paper's rotation list from the current
+    /// position (a one-step lookahead, the first [`LOOKAHEAD_CONES`]), not only the paper's
+    /// first valid one.
+    pub lookahead: bool,
 }
 
 impl Default for Params {
@@ -96,6 +110,7 @@ impl Default for Params {
             launch_points: LAUNCH_POINTS,
             aim_nodes: AIM_NODES,
             samples: SAMPLES,
+            lookahead: true,
         }
     }
 }
@@ -367,7 +382,7 @@ fn plan(
     let decide_m = progress_m / (1.0 - PROGRESS_FRACTION);
 
     // The paper's leg.
-    let paper_step = paper::step(map, at, drift)?;
+    let paper_step = paper::step_capped(map, at, drift, PAPER_MAX_CONES)?;
     cones_tried += paper_step.cones_tried;
     match &paper_step.leg {
         Leg::Arrived => {
@@ -393,6 +408,59 @@ fn plan(
     if best.cost_m <= p.accept_ratio * direct_m {
         best.step.cones_tried = cones_tried;
         return Ok(best);
+    }
+    if p.lookahead
+        && let Some(axis0) = goal_dir
+    {
+        // One-step lookahead (issue 13): every drift area of the paper's rotation list (the
+        // unrotated one first) that a piece of path closes, valid by eq. 6 or not, costed
+        // like any shortcut; the paper takes the first valid one, which on dense maps is
+        // often not the cheapest.
+        let half_rad = drift.planning_half_angle_rad();
+        let table = AngleTable::new(map.points(), s, axis0, map.snap_eps_m());
+        let far_m = map.far_m(s);
+        let list = std::iter::once(paper::Rotation {
+            beta_rad: 0.0,
+            pins: Default::default(),
+        })
+        .chain(paper::rotations(
+            map.points(),
+            &table.phi,
+            s,
+            axis0,
+            half_rad,
+        ))
+        .take(LOOKAHEAD_CONES);
+        for rot in list {
+            let filter = ConeFilter::new(&table, rot.beta_rad, half_rad);
+            let axis = axis0.rotated(rot.beta_rad);
+            let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(rot.pins);
+            cones_tried += 1;
+            let ConeVerdict::RayToRay(b) = scan(map, at, &cone, false, Some(&filter)) else {
+                continue;
+            };
+            if let Some(cost_m) = expected_m(map, at, axis, drift, fp, p, progress_m, best.cost_m)
+                && cost_m < best.cost_m
+            {
+                best = Candidate {
+                    cost_m,
+                    step: Step {
+                        leg: Leg::Shortcut { direction: axis },
+                        case: Case::RayToRay,
+                        rotation_rad: rot.beta_rad,
+                        cones_tried: 0,
+                        barrier: Some(BarrierInfo {
+                            from_t: b.from_t.min(b.to_t),
+                            to_t: b.from_t.max(b.to_t),
+                            close: b.close,
+                            goal_connected: b.goal_connected,
+                        }),
+                        then: None,
+                        origin: None,
+                    },
+                };
+            }
+        }
     }
 
     // Interim goals: the goal, points of its first edge, the nodes nearest home.
@@ -470,7 +538,7 @@ fn plan(
                 leg: Leg::Shortcut { direction },
                 cones_tried: tried,
                 ..
-            }) = paper::step(map, &launch, drift)
+            }) = paper::step_capped(map, &launch, drift, PAPER_MAX_CONES)
             {
                 cones_tried += tried;
                 if let Some(cost_m) = expected_m(

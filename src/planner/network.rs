@@ -3,36 +3,27 @@
 //! touches, ends of collinear overlaps); edges are the pieces of mapped segments between
 //! them. Shortest localized distances to the goal come from one Dijkstra run.
 //!
-//! Junctions are found with an R-tree (`rstar`) over the segments' bounding boxes, and decided
-//! with exact orientation predicates.
+//! Junctions are found with a spatial hash (a uniform grid of cells about a segment long,
+//! hashed into buckets) over the segments' bounding boxes, and decided with exact
+//! orientation predicates.
 
 use super::geom::{EnuM, orient, project_on_segment};
 use super::path::{MappedPath, PathPos};
-use rstar::{AABB, RTree, RTreeObject};
 use std::cmp::Ordering;
 use std::collections::{BinaryHeap, HashMap};
-
-/// A segment's bounding box in the R-tree.
-struct SegBox {
-    seg: usize,
-    aabb: AABB<[f64; 2]>,
-}
-
-impl RTreeObject for SegBox {
-    type Envelope = AABB<[f64; 2]>;
-    fn envelope(&self) -> Self::Envelope {
-        self.aabb
-    }
-}
 
 /// The junction network of a mapped path (see the module docs).
 #[derive(Debug, Clone)]
 pub struct Network {
     /// Position of each node: keyframes first (node `i` is keyframe `i`), then junctions.
+    /// A keyframe at the position of an earlier one is that earlier node (its own node is
+    /// unused, at an infinite distance).
     node_pos: Vec<EnuM>,
-    /// Per segment: the nodes on it, sorted by parameter, with their parameter in [0, 1]
-    /// (the segment's two keyframes included).
-    seg_nodes: Vec<Vec<(f64, usize)>>,
+    /// Per segment `j`, the nodes on it sorted by parameter, with their parameter in [0, 1],
+    /// the segment's two keyframes included: `seg_list[seg_start[j]..seg_start[j + 1]]`.
+    seg_start: Vec<usize>,
+    /// See `seg_start`.
+    seg_list: Vec<(f64, usize)>,
     /// Shortest localized distance from each node to the goal, metres (infinite if none).
     dist_m: Vec<f64>,
     /// Next node towards the goal on a shortest route (`usize::MAX` at the goal).
@@ -60,78 +51,183 @@ impl Ord for Item {
     }
 }
 
+/// Bit pattern of a point (`-0.0` as `0.0`): equal points, equal keys.
+fn point_key(x: EnuM) -> (u64, u64) {
+    ((x.x + 0.0).to_bits(), (x.y + 0.0).to_bits())
+}
+
 impl Network {
     /// Builds the network of `map`.
+    ///
+    /// Cost (issue 13: maps of a million keyframes in well under a second): keyframes at
+    /// the same point are one node (found by sorting, not hashing); segments joining the
+    /// same two points (a lattice flown again and again) are searched for junctions once;
+    /// two segments that only share an end point, not collinear, meet nowhere else and are
+    /// not tested; node lists and adjacency are flat arrays.
     pub fn new(map: &MappedPath) -> Self {
         let pts = map.points();
         let n = pts.len();
         let segs = n.saturating_sub(1);
         let mut node_pos: Vec<EnuM> = pts.to_vec();
         let mut node_seg: Vec<usize> = (0..n).map(|i| i.saturating_sub(1)).collect();
-        let mut seg_nodes: Vec<Vec<(f64, usize)>> =
-            (0..segs).map(|j| vec![(0.0, j), (1.0, j + 1)]).collect();
         let eps = map.snap_eps_m();
-        // Boxes widened by the rounding length: two segments within it of each other are a
-        // candidate pair (the exact test in `contacts` decides).
-        let boxes: Vec<SegBox> = (0..segs)
-            .map(|j| {
-                let (p, q) = (pts[j], pts[j + 1]);
-                SegBox {
-                    seg: j,
-                    aabb: AABB::from_corners(
-                        [p.x.min(q.x) - eps, p.y.min(q.y) - eps],
-                        [p.x.max(q.x) + eps, p.y.max(q.y) + eps],
-                    ),
+        // One node per point: `canon[i]` is the first keyframe at keyframe i's position.
+        let mut by_point: Vec<((u64, u64), usize)> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| (point_key(p), i))
+            .collect();
+        by_point.sort_unstable();
+        let mut canon: Vec<usize> = (0..n).collect();
+        let mut repeated = vec![false; n];
+        for run in by_point.chunk_by(|a, b| a.0 == b.0) {
+            if run.len() > 1 {
+                let first = run[0].1; // sorted by index within a run
+                for &(_, i) in run {
+                    canon[i] = first;
+                    repeated[i] = true;
                 }
-            })
-            .collect();
-        let tree = RTree::bulk_load(boxes);
-        // Candidate pairs from one simultaneous walk of the tree against itself (much faster
-        // than a query per segment), each pair once, in a fixed order (node numbers, and so
-        // ties between equal routes, do not depend on the tree's layout).
-        let mut pairs: Vec<(usize, usize)> = tree
-            .intersection_candidates_with_other_tree(&tree)
-            .filter_map(|(a, b)| (b.seg > a.seg + 1).then_some((a.seg, b.seg)))
-            .collect();
-        pairs.sort_unstable();
-        drop(tree);
-        // One node per point: a junction at a point already a node (a keyframe, or where
-        // other segments met) is that node, so a point where k segments meet makes one node,
-        // not k (k - 1) / 2 (lattice-like maps meet at the same points again and again).
-        let key = |x: EnuM| ((x.x + 0.0).to_bits(), (x.y + 0.0).to_bits());
-        let mut node_at_point: HashMap<(u64, u64), usize> = HashMap::with_capacity(n);
-        for (i, &p) in pts.iter().enumerate() {
-            node_at_point.entry(key(p)).or_insert(i);
-        }
-        for (j, k) in pairs {
-            let (p, q) = (pts[j], pts[j + 1]);
-            for x in contacts(p, q, pts[k], pts[k + 1]) {
-                let id = *node_at_point.entry(key(x)).or_insert_with(|| {
-                    node_pos.push(x);
-                    node_seg.push(j);
-                    node_pos.len() - 1
-                });
-                seg_nodes[j].push((param(p, q, x), id));
-                seg_nodes[k].push((param(pts[k], pts[k + 1], x), id));
             }
         }
-        for list in &mut seg_nodes {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            list.dedup_by_key(|e| e.1);
+        // Segments joining the same two points: the first is the representative, the others
+        // copy its nodes. Only segments between repeated points can repeat.
+        let mut rep: Vec<usize> = (0..segs).collect();
+        let mut flipped = vec![false; segs];
+        {
+            let mut twins: Vec<((usize, usize), usize)> = (0..segs)
+                .filter(|&j| repeated[j] && repeated[j + 1])
+                .map(|j| {
+                    let (a, b) = (canon[j], canon[j + 1]);
+                    ((a.min(b), a.max(b)), j)
+                })
+                .collect();
+            twins.sort_unstable();
+            for run in twins.chunk_by(|a, b| a.0 == b.0) {
+                let first = run[0].1;
+                for &(_, j) in &run[1..] {
+                    rep[j] = first;
+                    flipped[j] = canon[j] != canon[first];
+                }
+            }
         }
-        // Adjacency from the pieces between consecutive nodes of each segment.
-        let mut adj: Vec<Vec<(usize, f64, usize)>> = vec![Vec::new(); node_pos.len()];
-        for (j, list) in seg_nodes.iter().enumerate() {
-            for w in list.windows(2) {
+        let reps: Vec<usize> = (0..segs).filter(|&j| rep[j] == j).collect();
+        let pairs = candidate_pairs(pts, &reps, 2.0 * eps);
+        // The node at a point: a keyframe's (binary search), else a junction made earlier.
+        let mut junction_at: HashMap<(u64, u64), usize> = HashMap::new();
+        // Interior nodes of the representative segments: (segment, parameter, node).
+        let mut extra: Vec<(usize, f64, usize)> = Vec::new();
+        for (j, k) in pairs {
+            let (cj, ck) = ([canon[j], canon[j + 1]], [canon[k], canon[k + 1]]);
+            let (p, q) = (pts[j], pts[j + 1]);
+            if let Some(shared) = cj.iter().position(|c| ck.contains(c)) {
+                // Joined at an end point of both: unless collinear, they meet only there.
+                let far_k = if ck[0] == cj[shared] {
+                    pts[k + 1]
+                } else {
+                    pts[k]
+                };
+                if orient(p, q, far_k) != 0.0 {
+                    continue;
+                }
+            }
+            for x in contacts(p, q, pts[k], pts[k + 1]) {
+                let xk = point_key(x);
+                let id = match by_point.binary_search_by(|e| e.0.cmp(&xk)) {
+                    Ok(at) => canon[by_point[at].1],
+                    Err(_) => *junction_at.entry(xk).or_insert_with(|| {
+                        node_pos.push(x);
+                        node_seg.push(j);
+                        node_pos.len() - 1
+                    }),
+                };
+                if !cj.contains(&id) {
+                    extra.push((j, param(p, q, x), id));
+                }
+                if !ck.contains(&id) {
+                    extra.push((k, param(pts[k], pts[k + 1], x), id));
+                }
+            }
+        }
+        extra.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        // The node lists of the representatives, end points included.
+        let mut rep_start = vec![0usize; segs + 1];
+        let mut rep_list: Vec<(f64, usize)> = Vec::with_capacity(2 * segs + extra.len());
+        let mut e = 0;
+        for j in 0..segs {
+            rep_start[j] = rep_list.len();
+            if rep[j] != j {
+                continue;
+            }
+            let from = rep_list.len();
+            rep_list.push((0.0, canon[j]));
+            while e < extra.len() && extra[e].0 == j {
+                rep_list.push((extra[e].1, extra[e].2));
+                e += 1;
+            }
+            rep_list.push((1.0, canon[j + 1]));
+            // Sorted by parameter (then node), one entry per node in a row.
+            rep_list[from..].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut w = from;
+            for r in from..rep_list.len() {
+                if w == from || rep_list[w - 1].1 != rep_list[r].1 {
+                    rep_list[w] = rep_list[r];
+                    w += 1;
+                }
+            }
+            rep_list.truncate(w);
+            if w - from < 2 {
+                // A zero-length segment (a repeated keyframe): both ends are the one node.
+                rep_list.push((1.0, canon[j + 1]));
+            }
+        }
+        rep_start[segs] = rep_list.len();
+        // Adjacency (flat) from the pieces between consecutive nodes of each representative.
+        let nodes = node_pos.len();
+        let mut degree = vec![0usize; nodes + 1];
+        for j in (0..segs).filter(|&j| rep[j] == j) {
+            for w in rep_list[rep_start[j]..rep_start[j + 1]].windows(2) {
+                degree[w[0].1] += 1;
+                degree[w[1].1] += 1;
+            }
+        }
+        let mut adj_start = vec![0usize; nodes + 1];
+        for u in 0..nodes {
+            adj_start[u + 1] = adj_start[u] + degree[u];
+        }
+        let mut fill = adj_start.clone();
+        let mut adj: Vec<(usize, f64, usize)> = vec![(0, 0.0, 0); adj_start[nodes]];
+        for j in (0..segs).filter(|&j| rep[j] == j) {
+            for w in rep_list[rep_start[j]..rep_start[j + 1]].windows(2) {
                 let (a, b) = (w[0].1, w[1].1);
                 let len = node_pos[a].dist(node_pos[b]);
-                adj[a].push((b, len, j));
-                adj[b].push((a, len, j));
+                adj[fill[a]] = (b, len, j);
+                fill[a] += 1;
+                adj[fill[b]] = (a, len, j);
+                fill[b] += 1;
             }
         }
-        let mut dist_m = vec![f64::INFINITY; node_pos.len()];
-        let mut next = vec![usize::MAX; node_pos.len()];
-        let mut next_seg = vec![0usize; node_pos.len()];
+        // Every segment's list: its representative's, reversed for a twin flown the other way.
+        let (seg_start, seg_list) = if rep.iter().enumerate().all(|(j, &r)| r == j) {
+            (rep_start, rep_list)
+        } else {
+            let mut seg_start = Vec::with_capacity(segs + 1);
+            let mut seg_list = Vec::with_capacity(rep_list.len());
+            for j in 0..segs {
+                seg_start.push(seg_list.len());
+                let r = rep[j];
+                let list = &rep_list[rep_start[r]..rep_start[r + 1]];
+                if r == j || !flipped[j] {
+                    seg_list.extend_from_slice(list);
+                } else {
+                    seg_list.extend(list.iter().rev().map(|&(t, u)| (1.0 - t, u)));
+                }
+            }
+            seg_start.push(seg_list.len());
+            (seg_start, seg_list)
+        };
+        let mut dist_m = vec![f64::INFINITY; nodes];
+        let mut next = vec![usize::MAX; nodes];
+        let mut next_seg = vec![0usize; nodes];
         let mut heap = BinaryHeap::new();
         dist_m[0] = 0.0;
         heap.push(Item(0.0, 0));
@@ -139,7 +235,7 @@ impl Network {
             if d > dist_m[u] {
                 continue;
             }
-            for &(v, len, j) in &adj[u] {
+            for &(v, len, j) in &adj[adj_start[u]..adj_start[u + 1]] {
                 let nd = d + len;
                 if nd < dist_m[v] {
                     dist_m[v] = nd;
@@ -149,11 +245,14 @@ impl Network {
                 }
             }
         }
-        let mut by_dist: Vec<usize> = (1..node_pos.len()).collect();
-        by_dist.sort_by(|&a, &b| dist_m[a].total_cmp(&dist_m[b]));
+        drop(adj);
+        let mut keyed: Vec<(f64, usize)> = (1..nodes).map(|u| (dist_m[u], u)).collect();
+        keyed.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let by_dist = keyed.into_iter().map(|(_, u)| u).collect();
         Self {
             node_pos,
-            seg_nodes,
+            seg_start,
+            seg_list,
             dist_m,
             next,
             node_seg,
@@ -173,7 +272,7 @@ impl Network {
         if at.seg + 1 >= pts.len() {
             return ((0.0, 0), (0.0, 0));
         }
-        let list = &self.seg_nodes[at.seg];
+        let list = &self.seg_list[self.seg_start[at.seg]..self.seg_start[at.seg + 1]];
         let t = param(pts[at.seg], pts[at.seg + 1], at.pos);
         let i = list
             .partition_point(|&(u, _)| u <= t)
@@ -277,6 +376,136 @@ impl Network {
     }
 }
 
+/// Candidate pairs `(a, b)`, `a + 1 < b`, sorted, each once, of the segments `segs` (segment
+/// `j` joins `pts[j]` and `pts[j + 1]`): every two of them that come within `pad` of each
+/// other are a pair (and others may be). Each segment is cut into pieces no longer than a
+/// cell (the mean segment's side) and each piece's box, widened by `pad`, is entered in the
+/// cells it covers; cells are hashed into buckets, and segments sharing a bucket are a pair.
+/// Linear in the number of segments plus pairs (a million-keyframe walk: ~0.1 s), where an
+/// R-tree's bulk load alone took ~0.5 s.
+fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)> {
+    if segs.len() < 2 {
+        return Vec::new();
+    }
+    let side = |j: usize| {
+        let d = pts[j + 1] - pts[j];
+        d.x.abs().max(d.y.abs())
+    };
+    let (mut lo, mut hi) = (pts[segs[0]], pts[segs[0]]);
+    for &j in segs {
+        for p in [pts[j], pts[j + 1]] {
+            lo = EnuM::new(lo.x.min(p.x), lo.y.min(p.y));
+            hi = EnuM::new(hi.x.max(p.x), hi.y.max(p.y));
+        }
+    }
+    let extent = (hi.x - lo.x).max(hi.y - lo.y);
+    let mean_side = segs.iter().map(|&j| side(j)).sum::<f64>() / segs.len() as f64;
+    // At most 2^30 cells a side (cell indices fit the hash), never zero.
+    let cell = mean_side
+        .max(extent / f64::from(1u32 << 30))
+        .max(pad)
+        .max(f64::MIN_POSITIVE);
+    let index = |v: f64, origin: f64| ((v - origin) / cell).floor().max(0.0) as u64;
+    // Widened boxes, and the number of cell entries (the bucket table is sized to them).
+    // Indexed by segment (not by position in `segs`): one indirection less per pair.
+    let boxes: Vec<[f64; 4]> = (0..segs.last().map_or(0, |&j| j + 1))
+        .map(|j| {
+            let (p, q) = (pts[j], pts[j + 1]);
+            [
+                p.x.min(q.x) - pad,
+                p.y.min(q.y) - pad,
+                p.x.max(q.x) + pad,
+                p.y.max(q.y) + pad,
+            ]
+        })
+        .collect();
+    let pieces_of = |j: usize| ((side(j) / cell).ceil() as usize).clamp(1, 1 << 20);
+    let estimate: usize = segs.iter().map(|&j| 2 * pieces_of(j)).sum();
+    let bits = (estimate.max(2) as u64)
+        .next_power_of_two()
+        .trailing_zeros();
+    let bucket_of = |cx: u64, cy: u64| -> u32 {
+        let h = cx.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ cy.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+        (h.wrapping_mul(0xD6E8_FEB8_6659_FD93) >> (64 - bits)) as u32
+    };
+    // (bucket, segment) entries, in segment order.
+    let mut entries: Vec<(u32, u32)> = Vec::with_capacity(estimate);
+    for &j in segs {
+        let (p, q) = (pts[j], pts[j + 1]);
+        let pieces = pieces_of(j);
+        let mut a = p;
+        let mut last = u32::MAX;
+        for k in 1..=pieces {
+            let b = if k == pieces {
+                q
+            } else {
+                p + (q - p) * (k as f64 / pieces as f64)
+            };
+            let (x0, x1) = (
+                index(a.x.min(b.x) - pad, lo.x),
+                index(a.x.max(b.x) + pad, lo.x),
+            );
+            let (y0, y1) = (
+                index(a.y.min(b.y) - pad, lo.y),
+                index(a.y.max(b.y) + pad, lo.y),
+            );
+            for cx in x0..=x1 {
+                for cy in y0..=y1 {
+                    let bucket = bucket_of(cx, cy);
+                    if bucket != last {
+                        entries.push((bucket, j as u32));
+                        last = bucket;
+                    }
+                }
+            }
+            a = b;
+        }
+    }
+    let buckets = 1usize << bits;
+    let mut start = vec![0u32; buckets + 1];
+    for &(b, _) in &entries {
+        start[b as usize + 1] += 1;
+    }
+    for b in 0..buckets {
+        start[b + 1] += start[b];
+    }
+    let mut members = vec![0u32; entries.len()];
+    {
+        let mut fill = start.clone();
+        for &(b, i) in &entries {
+            members[fill[b as usize] as usize] = i;
+            fill[b as usize] += 1;
+        }
+    }
+    drop(entries);
+    let overlap =
+        |a: &[f64; 4], b: &[f64; 4]| a[0] <= b[2] && b[0] <= a[2] && a[1] <= b[3] && b[1] <= a[3];
+    let mut pairs: Vec<(usize, usize)> = Vec::new();
+    for b in 0..buckets {
+        let list = &members[start[b] as usize..start[b + 1] as usize];
+        // In segment order (entered in that order); a segment may be in a bucket more than
+        // once (other cells hashed there too).
+        for (k, &a) in list.iter().enumerate() {
+            if k > 0 && list[k - 1] == a {
+                continue;
+            }
+            let (ja, ba) = (a as usize, &boxes[a as usize]);
+            for (m, &c) in list.iter().enumerate().skip(k + 1) {
+                let jc = c as usize;
+                if list[m - 1] == c || jc <= ja + 1 {
+                    continue;
+                }
+                if overlap(ba, &boxes[jc]) {
+                    pairs.push((ja, jc));
+                }
+            }
+        }
+    }
+    pairs.sort_unstable();
+    pairs.dedup();
+    pairs
+}
+
 /// Parameter of `x` along `p..q` (0 at `p`, 1 at `q`).
 fn param(p: EnuM, q: EnuM, x: EnuM) -> f64 {
     let d = q - p;
@@ -374,6 +603,70 @@ mod tests {
         assert_eq!(net.route_home(&map, &at), vec![p(50., 0.), p(0., 0.)]);
         // Retrace along the polyline: 100 + 50 + 50 + 100 = 300 m.
         assert!((map.way_home_length_m(&at) - 300.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_spatial_hash_finds_every_pair_that_meets() {
+        use rand::{Rng, SeedableRng};
+        // Random walks (smooth, on a lattice, with long jumps) and random polygons: every
+        // pair of segments that the exact test says meet is a candidate.
+        for seed in 0..40u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let n = rng.gen_range(2..300);
+            let mut pts = vec![p(0., 0.)];
+            for i in 1..n {
+                let last = pts[i - 1];
+                let next = match seed % 4 {
+                    0 => last + p(rng.gen_range(-5.0..5.0), rng.gen_range(-5.0..5.0)),
+                    1 => {
+                        let d = [p(5., 0.), p(-5., 0.), p(0., 5.), p(0., -5.)];
+                        last + d[rng.gen_range(0..4)]
+                    }
+                    2 if rng.gen_bool(0.05) => p(rng.gen_range(-500.0..500.0), 0.0),
+                    2 => last + p(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)),
+                    _ => p(rng.gen_range(0.0..500.0), rng.gen_range(0.0..500.0)),
+                };
+                pts.push(next);
+            }
+            let segs: Vec<usize> = (0..n - 1).collect();
+            let map = MappedPath::new(pts.clone()).unwrap();
+            let pairs = candidate_pairs(&pts, &segs, 2.0 * map.snap_eps_m());
+            assert!(pairs.windows(2).all(|w| w[0] < w[1]), "sorted, each once");
+            for a in 0..n - 1 {
+                for b in a + 2..n - 1 {
+                    if !contacts(pts[a], pts[a + 1], pts[b], pts[b + 1]).is_empty() {
+                        assert!(
+                            pairs.binary_search(&(a, b)).is_ok(),
+                            "seed {seed}: segments {a} and {b} meet, not a candidate pair"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_lattice_flown_again_is_one_network() {
+        // Out and back along the same lattice edges, then across: the twins share nodes, and
+        // the route from the end goes straight back along x = 0.
+        let map = MappedPath::new(vec![
+            p(0., 0.),
+            p(0., 10.),
+            p(10., 10.),
+            p(0., 10.),
+            p(0., 0.),
+            p(0., 10.),
+            p(0., 20.),
+            p(5., 20.),
+            p(5., 5.),
+            p(-5., 5.),
+        ])
+        .unwrap();
+        let net = Network::new(&map);
+        let at = map.end();
+        // From (-5, 5): to (0, 5) on x = 0 (a junction), then 5 m home.
+        assert!((net.dist_home_m(&map, &at) - 10.0).abs() < 1e-9);
+        assert_eq!(net.route_home(&map, &at), vec![p(0., 5.), p(0., 0.)]);
     }
 
     #[test]

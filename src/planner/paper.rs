@@ -19,6 +19,21 @@ use super::{
 
 /// One planning step of the paper's algorithm from `at` (not the goal).
 pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, PlanError> {
+    step_capped(map, at, drift, usize::MAX)
+}
+
+/// [`step`], trying at most `max_cones` drift areas: when none of them is a direct or a
+/// ray-to-ray connection, the answer is the mapped way home (case `fallback`, safe). The
+/// rotation list holds up to two entries per keyframe near the line home, so on a map with
+/// thousands of keyframes in that direction (a survey seen from its far end) the full list
+/// costs keyframes x keyframes; [`super::costed`] takes the paper's leg as one candidate among
+/// many and caps it.
+pub(crate) fn step_capped(
+    map: &MappedPath,
+    at: &PathPos,
+    drift: DriftBound,
+    max_cones: usize,
+) -> Result<Step, PlanError> {
     let s = at.pos;
     let Some(axis0) = (map.goal() - s).direction() else {
         return Ok(Step {
@@ -76,7 +91,10 @@ pub fn step(map: &MappedPath, at: &PathPos, drift: DriftBound) -> Result<Step, P
     }
     // Case 3. The vertex angles serve both the rotation list and the cones' filter.
     let table = AngleTable::new(map.points(), s, axis0, map.snap_eps_m());
-    for rot in rotations(map.points(), &table.phi, s, axis0, half_rad) {
+    for rot in rotations(map.points(), &table.phi, s, axis0, half_rad)
+        .into_iter()
+        .take(max_cones.saturating_sub(1))
+    {
         let filter = ConeFilter::new(&table, rot.beta_rad, half_rad);
         if let Some(step) = try_cone(rot.beta_rad, rot.pins, Some(&filter)) {
             return Ok(step);

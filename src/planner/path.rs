@@ -84,8 +84,9 @@ impl MappedPath {
     pub fn thinned(pts: Vec<EnuM>) -> Result<(Self, Thinning), PlanError> {
         validate(&pts)?;
         let n = pts.len();
-        let mut kept: Vec<EnuM> = Vec::with_capacity(n.min(1 << 16));
-        let mut orig: Vec<usize> = Vec::with_capacity(n.min(1 << 16));
+        // Reserved in full: untouched capacity costs no memory, regrowing costs copies.
+        let mut kept: Vec<EnuM> = Vec::with_capacity(n);
+        let mut orig: Vec<usize> = Vec::with_capacity(n);
         for (i, &p) in pts.iter().enumerate() {
             if let Some(&last) = kept.last() {
                 if p == last && i + 1 < n {
