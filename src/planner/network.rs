@@ -384,6 +384,9 @@ impl Network {
 /// Linear in the number of segments plus pairs (a million-keyframe walk: ~0.1 s), where an
 /// R-tree's bulk load alone took ~0.5 s.
 fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)> {
+    // Cell side in mean segment sides: larger cells, fewer entries (each a random write)
+    // but more pairs to test in a bucket (mostly consecutive segments, cheap).
+    const CELL_SIDES: f64 = 4.0;
     if segs.len() < 2 {
         return Vec::new();
     }
@@ -401,7 +404,7 @@ fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)
     let extent = (hi.x - lo.x).max(hi.y - lo.y);
     let mean_side = segs.iter().map(|&j| side(j)).sum::<f64>() / segs.len() as f64;
     // At most 2^30 cells a side (cell indices fit the hash), never zero.
-    let cell = mean_side
+    let cell = (CELL_SIDES * mean_side)
         .max(extent / f64::from(1u32 << 30))
         .max(pad)
         .max(f64::MIN_POSITIVE);
