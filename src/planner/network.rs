@@ -130,15 +130,22 @@ impl Network {
                     continue;
                 }
             }
+            let ends = [(p, cj[0]), (q, cj[1]), (pts[k], ck[0]), (pts[k + 1], ck[1])];
             for x in contacts(p, q, pts[k], pts[k + 1]) {
+                // Most contacts are an end point of one of the two (touches, the ends of
+                // collinear overlaps): its node without a search.
                 let xk = point_key(x);
-                let id = match by_point.binary_search_by(|e| e.0.cmp(&xk)) {
-                    Ok(at) => canon[by_point[at].1],
-                    Err(_) => *junction_at.entry(xk).or_insert_with(|| {
-                        node_pos.push(x);
-                        node_seg.push(j);
-                        node_pos.len() - 1
-                    }),
+                let end = ends.iter().find(|e| point_key(e.0) == xk).map(|e| e.1);
+                let id = match end {
+                    Some(id) => id,
+                    None => match by_point.binary_search_by(|e| e.0.cmp(&xk)) {
+                        Ok(at) => canon[by_point[at].1],
+                        Err(_) => *junction_at.entry(xk).or_insert_with(|| {
+                            node_pos.push(x);
+                            node_seg.push(j);
+                            node_pos.len() - 1
+                        }),
+                    },
                 };
                 if !cj.contains(&id) {
                     extra.push((j, param(p, q, x), id));
