@@ -28,6 +28,9 @@ pub struct Estimate {
     /// The autopilot time the estimate is for (the camera frame's, on `time_boot_ms`),
     /// seconds; `None` when the source does not know it.
     pub autopilot_t_s: Option<f64>,
+    /// For a fix: the id of the keyframe of the source's own map it matched (the vision
+    /// map's), if the source has one.
+    pub matched_keyframe: Option<u32>,
 }
 
 impl Estimate {

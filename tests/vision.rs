@@ -398,6 +398,9 @@ fn vision_source_maps_with_gps_then_estimates_and_fixes_during_the_outage() {
     };
     let (ests, fixes) = split_outputs(&out);
     assert!(ests.len() > 50, "{} estimates", ests.len());
+    // A fix names the vision keyframe it matched (for the flight record); odometry none.
+    assert!(fixes.iter().all(|f| f.matched_keyframe.is_some()));
+    assert!(ests.iter().all(|e| e.matched_keyframe.is_none()));
     assert!(!fixes.is_empty(), "no fix: {stats:?}");
     for f in &fixes {
         assert!(err(f) < 1.5, "fix {f:?} is {} m off", err(f));

@@ -197,6 +197,7 @@ impl PositionSource for SitlOdometry {
             sigma_m: self.cfg.fix_noise_m,
             since_fix_m: 0.0,
             autopilot_t_s: None,
+            matched_keyframe: None,
         };
         self.state = Some((est, reference));
         self.near = true; // it starts on the mapped path (the GPS-loss point)

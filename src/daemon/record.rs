@@ -436,6 +436,7 @@ impl Recorder {
                 "t_s": t_s, "time_s": e.time_s, "position": [p.x, p.y], "sigma_m": e.sigma_m,
                 "autopilot_t_s": e.autopilot_t_s, "correction_m": correction,
                 "keyframe": nearest.map(|n| n.0), "keyframe_dist_m": nearest.map(|n| n.1),
+                "matched_keyframe": e.matched_keyframe,
             }),
         );
     }

@@ -1358,6 +1358,7 @@ impl Daemon {
             sigma_m: 0.5,
             autopilot_t_s: None,
             since_fix_m: 0.0,
+            matched_keyframe: None,
         });
         let name = src.name();
         self.emit(

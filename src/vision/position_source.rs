@@ -427,6 +427,7 @@ impl Worker {
             sigma_m: o.sigma0_m + self.cfg.vo.sigma_per_m * o.since_fix_m,
             since_fix_m: o.since_fix_m,
             autopilot_t_s: Some(f.t_us as f64 * 1e-6),
+            matched_keyframe: None,
         };
         if self.stats.frames % QUERY_EVERY == 0 {
             self.stats.queries += 1;
@@ -443,6 +444,7 @@ impl Worker {
                     est.position = EnuM::new(fix.position_m[0], fix.position_m[1]);
                     est.sigma_m = fix.sigma_m;
                     est.since_fix_m = 0.0;
+                    est.matched_keyframe = Some(fix.keyframe_id);
                     self.stats.fixes += 1;
                     let _ = out.send(Output::Fix(est));
                     return Ok(());
