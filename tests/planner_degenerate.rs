@@ -186,3 +186,31 @@ fn orbit_junction_creep_regression() {
         fly_home_with(&map, map.end(), Strategy::Homeward, drift(), || -alpha).expect("arrives");
     assert!(out.legs <= 100, "{} legs", out.legs);
 }
+
+/// The fleet benchmark's polygon mission 1016 (`scripts/bench-homing`, seed 1, run 16): the
+/// daemon's request after a fix 19.6 m from home. The planner answered a launch 6 cm from
+/// home with a committed shortcut, which the vehicle flew 151 m away from home before the
+/// drift bound tripped. No launch point may lie that close to the goal.
+#[test]
+fn no_launch_next_to_the_goal_polygon_1016() {
+    let req = include_str!("data/plan-request-polygon-1016.json");
+    let answer: serde_json::Value =
+        serde_json::from_str(&homeward::plan_service::answer(req.trim())).expect("JSON answer");
+    assert!(answer.get("error").is_none(), "{answer}");
+    if answer["case"] == "launch" {
+        let last = answer["waypoints"]
+            .as_array()
+            .and_then(|w| w.last())
+            .and_then(|p| p.as_array())
+            .expect("waypoints");
+        let (x, y) = (
+            last[0].as_f64().unwrap_or(0.0),
+            last[1].as_f64().unwrap_or(0.0),
+        );
+        assert!(
+            x.hypot(y) >= 5.0,
+            "launch {:.2} m from home: {answer}",
+            x.hypot(y)
+        );
+    }
+}

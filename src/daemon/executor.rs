@@ -664,6 +664,18 @@ impl Executor {
             if done {
                 let (end, then) = (*end, *then);
                 match then {
+                    // A committed shortcut next to home could only end on home's own few
+                    // metres of path, inside the leg's leave distance where fixes do not
+                    // count: the last metres straight instead.
+                    Some(_) if end.pos.dist(home) <= self.cfg.leave_m => {
+                        self.leg = ActiveLeg::Direct;
+                        out.push(Progress::Leg {
+                            kind: "direct (home in sight)",
+                            case: "committed",
+                            direction: None,
+                            from: pos,
+                        });
+                    }
                     Some(dir) => self.start_shortcut(dir, &end, "committed", &mut out),
                     None => {
                         if let Err(e) = self.plan(&end, end.pos, &mut out) {
@@ -1045,6 +1057,49 @@ mod tests {
             }
         }
         assert!(joins > 0, "no fix needed a join: the test does not test it");
+    }
+
+    #[test]
+    fn a_committed_shortcut_next_to_home_is_flown_as_the_last_metres_straight() {
+        // The fleet benchmark's polygon 1016: a follow leg ended 6 cm from home with a
+        // committed shortcut, which flew 151 m away and failed. Now: straight home, arrived.
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 100.0),
+            EnuM::new(-100.0, 100.0),
+        ];
+        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(0.0, 40.0)).unwrap();
+        let end = EnuM::new(0.05, 0.05);
+        ex.leg = ActiveLeg::Follow {
+            start: EnuM::new(0.0, 40.0),
+            waypoints: vec![end],
+            next: 0,
+            end: PathPos { pos: end, seg: 0 },
+            then: (EnuM::new(0.93, -0.37)).direction(),
+        };
+        let (_, p) = ex.step(EnuM::new(0.0, 1.5), 30.0);
+        assert!(
+            p.iter().any(|p| matches!(
+                p,
+                Progress::Leg {
+                    kind: "direct (home in sight)",
+                    ..
+                }
+            )),
+            "{p:?}"
+        );
+        assert_eq!(*ex.leg(), ActiveLeg::Direct);
+        let mut at = EnuM::new(0.0, 1.5);
+        let mut arrived = false;
+        for _ in 0..100 {
+            let (sp, p) = ex.step(at, 30.0);
+            if p.contains(&Progress::Arrived) {
+                arrived = true;
+                break;
+            }
+            at = at + sp.vel_m_s * 0.05;
+        }
+        assert!(arrived && at.norm() <= 1.0, "{at:?}");
     }
 
     #[test]

@@ -64,6 +64,13 @@ pub const PROGRESS_FRACTION: f64 = 0.001;
 /// Launch points considered along the route home (its first nodes).
 pub const LAUNCH_POINTS: usize = 4;
 
+/// No launch point this close to the goal, metres: a committed shortcut from there can only
+/// close its drift area on the goal's own few metres of path, which an executor cannot tell
+/// from the ground it leaves (the daemon ignores fixes in a shortcut's first 5 m), and
+/// following the route the last metres is as short. Found by the fleet benchmark (polygon
+/// mission 1016): a launch 6 cm from home, then a committed shortcut flown 151 m away.
+pub const LAUNCH_MIN_FROM_GOAL_M: f64 = 5.0;
+
 /// Nodes nearest home (by route distance) used as interim goals.
 pub const AIM_NODES: usize = 4;
 
@@ -525,7 +532,7 @@ fn plan(
         {
             continue;
         }
-        if spec != LaunchPoint::Here && launch_m > decide_m {
+        if spec != LaunchPoint::Here && (launch_m > decide_m || launch_m < LAUNCH_MIN_FROM_GOAL_M) {
             continue;
         }
         if matches!(spec, LaunchPoint::Node(_)) {
