@@ -4,7 +4,7 @@
 (red), the daemon's estimate (orange dots), the relocalization fixes (green) and where each
 leg started.
 
-    python3 scripts/plot_homing.py OUT_DIR [--worst N] [--runs AUTOPILOT-RUN ...] [--from DIR]
+    python3 scripts/plot_homing.py OUT_DIR [--worst N] [--runs AUTOPILOT-RUN ...] [--from DIR] [--dpi D]
 
 Reads DIR/runs.jsonl of `scripts/bench-homing --out DIR` (default target/bench-homing) and
 each run's files; writes OUT_DIR/homing-AUTOPILOT-RUN.png (matplotlib), or .svg when
@@ -51,17 +51,30 @@ def title(row: dict) -> str:
     return (f"{row['autopilot']} run {row['run']} ({row['family']}, seed {row['seed']}, {row['height_m']} m, "
             f"wind {row['wind_m_s']} m/s)\nflown/direct {f(row.get('ratio'), '.3f')}, predicted "
             f"{f(row.get('predicted_ratio'), '.3f')}, home {f(row.get('home_err_m'))} m"
-            f"{'' if row['success'] else ', FAILED: ' + str(row.get('failure'))}")
+            f"{'' if row['success'] else chr(10) + 'FAILED: ' + _wrap(str(row.get('failure')))}")
 
 
-def draw_png(row: dict, out: Path) -> Path:
+def _wrap(text: str, width: int = 90) -> str:
+    """`text` broken into lines of at most about `width` characters (a failure reason in a
+    title is longer than the figure is wide)."""
+    lines, cur = [], ""
+    for w in text.split():
+        if cur and len(cur) + 1 + len(w) > width:
+            lines.append(cur)
+            cur = w
+        else:
+            cur = f"{cur} {w}" if cur else w
+    return "\n".join(lines + [cur])
+
+
+def draw_png(row: dict, out: Path, dpi: int = 110) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     lines, marks = layers(row)
-    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=dpi)
     style = {"mission": ("-", "0.75", 1.0, "mission (truth)"), "map": ("-", "black", 1.4, "keyframe map"),
              "predicted": ("--", "tab:blue", 1.6, "planner's prediction"),
              "homing": ("-", "tab:red", 1.6, "homing (truth)")}
@@ -89,7 +102,7 @@ def draw_png(row: dict, out: Path) -> Path:
     return path
 
 
-def draw_svg(row: dict, out: Path) -> Path:
+def draw_svg(row: dict, out: Path, dpi: int = 110) -> Path:
     lines, marks = layers(row)
     allp = [p for v in lines.values() for p in v] + [(0.0, 0.0)]
     x0, x1 = min(p[0] for p in allp) - 10, max(p[0] for p in allp) + 10
@@ -120,6 +133,7 @@ def main() -> int:
     ap.add_argument("--from", dest="src", type=Path, default=REPO / "target" / "bench-homing")
     ap.add_argument("--worst", type=int, default=0)
     ap.add_argument("--runs", nargs="*", default=[], help="AUTOPILOT-RUN, e.g. px4-3")
+    ap.add_argument("--dpi", type=int, default=110, help="PNG resolution (7 x 7 inches; 70 for docs/img)")
     args = ap.parse_args()
     rows = [json.loads(line) for line in (args.src / "runs.jsonl").read_text().splitlines() if line.strip()]
     chosen = [r for r in rows if f"{r['autopilot']}-{r['run']}" in args.runs]
@@ -132,7 +146,7 @@ def main() -> int:
     except ImportError:
         draw = draw_svg
     for r in chosen:
-        print(draw(r, args.out))
+        print(draw(r, args.out, args.dpi))
     return 0
 
 

@@ -24,7 +24,7 @@ BIN = homing_run.default_binary()
 needs_bin = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
 
 SUMMARY_KEYS = {"runs", "success_rate", "ratio_p50", "ratio_p95", "ratio_max", "predicted_ratio_p50",
-                "home_err_m_p50", "home_err_m_p95", "takeover_s_p95", "wall_s", "by_flavour", "failures"}
+                "home_err_m_p50", "home_err_m_p95", "takeover_s_p95", "wall_s", "by_flavour", "by_family", "failures"}
 
 
 def test_missions_are_seeded_and_within_the_ranges() -> None:
@@ -58,20 +58,26 @@ def test_prediction_of_an_l_is_a_shortcut_home() -> None:
 def test_one_run_on_the_fake_px4_has_the_schema(tmp_path: Path) -> None:
     out = tmp_path / "bench"
     # Seed 37's polygon is one of the shortest missions (35 m high, cut 67 m out): ~80 s.
+    # --out relative to another working directory: the runs' files are recorded by absolute
+    # path (the real ArduCopter, started in its run directory, panicked on a relative one).
     p = subprocess.run(
         [sys.executable, str(REPO / "scripts" / "bench-homing"), "--runs", "1", "--flavour", "px4", "--json",
-         "--seed", "37", "--family", "polygon", "--out", str(out)],
-        capture_output=True, text=True, timeout=240, env={**os.environ, "HOMEWARD_BIN": str(BIN)},
+         "--seed", "37", "--family", "polygon", "--out", "bench"],
+        capture_output=True, text=True, timeout=240, cwd=tmp_path,
+        env={**os.environ, "HOMEWARD_BIN": str(BIN.resolve())},
     )
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert SUMMARY_KEYS <= set(summary), sorted(SUMMARY_KEYS - set(summary))
     assert summary["runs"] == 1 and set(summary["by_flavour"]) == {"px4"}
+    assert set(summary["by_family"]) == {"polygon"}
     assert summary == json.loads((out / "summary.json").read_text())
     with open(out / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 1 and rows[0]["autopilot"] == "px4" and rows[0]["family"] == "polygon"
     run = json.loads((out / "runs.jsonl").read_text().splitlines()[0])
+    assert Path(run["workdir"]) == (out / "runs" / "px4-000").resolve()
+    assert (Path(run["workdir"]) / "truth.jsonl").exists()
     # Every run says why it failed, or that it did not.
     assert run["success"] == (run["failure"] is None), run["failure"]
     if run["success"]:
