@@ -18,5 +18,9 @@ fn vision_does_not_import_the_daemon() {
             }
         }
     }
-    assert!(offending.is_empty(), "vision imports the daemon:\n{}", offending.join("\n"));
+    assert!(
+        offending.is_empty(),
+        "vision imports the daemon:\n{}",
+        offending.join("\n")
+    );
 }
