@@ -41,17 +41,7 @@ pub struct PathPos {
 impl MappedPath {
     /// Validates and indexes keyframe positions (goal first).
     pub fn new(pts: Vec<EnuM>) -> Result<Self, PlanError> {
-        if pts.is_empty() {
-            return Err(PlanError::EmptyMap);
-        }
-        for (i, p) in pts.iter().enumerate() {
-            if !p.is_finite() || p.max_abs() > MAX_COORD_M {
-                return Err(PlanError::BadCoordinate {
-                    field: format!("keyframes[{i}]"),
-                    value: *p,
-                });
-            }
-        }
+        validate(&pts)?;
         let mut cum_m = Vec::with_capacity(pts.len());
         let mut acc = 0.0;
         cum_m.push(0.0);
