@@ -654,6 +654,24 @@ def max_speed(truth: list[dict], t0: float, t1: float) -> float:
     return max((math.hypot(r["ve_m_s"], r["vn_m_s"]) for r in truth if t0 <= r["t_s"] <= t1), default=0.0)
 
 
+def max_sustained_speed(truth: list[dict], t0: float, t1: float, window_s: float = 1.0) -> float:
+    """The highest true ground speed held over `window_s` (distance over time between truth
+    rows `window_s` apart): what the vehicle was flown at, without the sub-second transients
+    of PX4's velocity loop tracking its own (vision-aided, decimetre-noisy) velocity estimate."""
+    rows = [r for r in truth if t0 <= r["t_s"] <= t1]
+    best = 0.0
+    j = 0
+    for i, a in enumerate(rows):
+        j = max(j, i)
+        while j < len(rows) and rows[j]["t_s"] - a["t_s"] < window_s:
+            j += 1
+        if j == len(rows):
+            break
+        b = rows[j]
+        best = max(best, math.hypot(b["x_e_m"] - a["x_e_m"], b["y_n_m"] - a["y_n_m"]) / (b["t_s"] - a["t_s"]))
+    return best
+
+
 def fly(flight: Px4Flight, workdir: Optional[Path] = None) -> tuple[homing_run.Result, Px4Extras]:
     """One PX4 SIH flight (real time, about 2 minutes). Raises if PX4 does not come up."""
     why = px4_available()
@@ -989,6 +1007,7 @@ def summary(r: homing_run.Result, x: Px4Extras, speed_m_s: Optional[float] = Non
     if control is not None:
         end = homing_end["t_s"] if homing_end else (td["t_s"] if td else control + 60)
         s["max_speed_homing_m_s"] = max_speed(r.truth, control, end)
+        s["max_speed_1s_homing_m_s"] = max_sustained_speed(r.truth, control, end)
         s["homing_speed_m_s"] = speed_m_s
         flown = r.flown_m()
         s["flown_m"], s["direct_m"] = (flown if flown else (None, None))

@@ -144,6 +144,8 @@ struct Daemon {
     last_good: Option<(EnuM, f64)>,
     executor: Option<Executor>,
     hold: bool,
+    /// Braking on a quiet position source (see [`ESTIMATE_BRAKE_S`]).
+    braking: bool,
     /// The autopilot's local NED minus our home-frame NED (EKF origin vs home), metres.
     ned_offset: Option<(f64, f64)>,
     source_set: Option<SourceSet>,
@@ -246,6 +248,13 @@ const VISION_ATTITUDE_HZ: f32 = 50.0;
 /// During homing, an estimate older than this (seconds) means the position source stopped:
 /// flying on would be flying blind.
 const ESTIMATE_STALE_S: f64 = 2.0;
+
+/// While homing, an estimate older than this (seconds: six frames at 12 Hz) makes the daemon
+/// brake (zero-velocity setpoints) instead of flying on at cruise speed towards where its last
+/// estimate pointed, until a new estimate comes or the source is declared silent. Measured on
+/// PX4 SIH with the camera killed mid-homing: flying on for the whole 2 s silence carried the
+/// vehicle 10 m farther, and the touchdown 18-39 m from where the camera died.
+const ESTIMATE_BRAKE_S: f64 = 0.5;
 
 /// ArduPilot stays on the vision source set only while estimates younger than this
 /// (seconds) flow: with source set 2 and no vision data its EKF dead-reckons and, measured on
@@ -416,6 +425,7 @@ impl Daemon {
             last_good: None,
             executor: None,
             hold: false,
+            braking: false,
             ned_offset: None,
             source_set: None,
             params: ParamCheck::default(),
@@ -1130,7 +1140,28 @@ impl Daemon {
         // Setpoints.
         let alt = self.height_up_m().unwrap_or(self.cfg.homing.altitude_m);
         let ms = self.time_boot_ms();
-        if let (Some(pos), Some(ex)) = (self.position(), &mut self.executor) {
+        let quiet_s = match (self.outage, self.estimate) {
+            (Some(_), Some(e)) if self.executor.is_some() => Some(t - e.time_s),
+            _ => None,
+        }
+        .filter(|age| *age > ESTIMATE_BRAKE_S);
+        if quiet_s.is_some() != self.braking {
+            self.braking = quiet_s.is_some();
+            self.emit(json!({"event": "braking", "on": self.braking, "estimate_age_s": quiet_s}));
+        }
+        if quiet_s.is_some() {
+            // No estimate for a while: stop where the vehicle is (its own velocity estimate
+            // still holds for seconds on the IMU) rather than fly on blind.
+            let brake = Setpoint {
+                vel_m_s: EnuM::new(0.0, 0.0),
+                up_m_s: 0.0,
+            };
+            self.link
+                .send(&mav::velocity_setpoint(self.target, ms, brake))
+                .await;
+            self.timing.setpoint_sent(t);
+            self.recorder.setpoint(t, "brake", None, &brake, None);
+        } else if let (Some(pos), Some(ex)) = (self.position(), &mut self.executor) {
             let (sp, progress) = ex.step(pos, alt);
             let target = match ex.leg() {
                 ActiveLeg::Follow {

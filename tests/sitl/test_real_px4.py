@@ -155,7 +155,10 @@ def test_c_vision_homing_with_ev_ctrl_set(baseline: dict[str, Any]) -> None:
     # Takeover: PX4 reports the GPS bad (GPS_RAW_INT fix 0) about 1 s after the injection; the
     # daemon debounces 0.5 s, and PX4 must have accepted OFFBOARD within 1 s of that report.
     assert s["takeover_after_gps_bad_s"] is not None and s["takeover_after_gps_bad_s"] <= 1.0, s
-    assert s["max_speed_homing_m_s"] <= flight.homing_speed_m_s + 1.5, s
+    # Speed held over 1 s (instantaneous peaks reached 6.7 m/s on a loaded machine: PX4's
+    # velocity loop tracks its own vision-aided velocity estimate); the issue was 9 m/s flown
+    # for 5 configured.
+    assert s["max_speed_1s_homing_m_s"] <= flight.homing_speed_m_s + 1.0, s
     _never_worse(s, baseline)
     # The goal.
     short = []
