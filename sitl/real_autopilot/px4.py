@@ -655,20 +655,21 @@ def max_speed(truth: list[dict], t0: float, t1: float) -> float:
 
 
 def max_sustained_speed(truth: list[dict], t0: float, t1: float, window_s: float = 1.0) -> float:
-    """The highest true ground speed held over `window_s` (distance over time between truth
-    rows `window_s` apart): what the vehicle was flown at, without the sub-second transients
-    of PX4's velocity loop tracking its own (vision-aided, decimetre-noisy) velocity estimate."""
-    rows = [r for r in truth if t0 <= r["t_s"] <= t1]
+    """The highest true ground speed held over `window_s` (the mean of SIH's true velocity
+    over every window of truth rows that long): what the vehicle was flown at, without the
+    sub-second peaks of PX4's velocity loop tracking its own vision-aided velocity estimate."""
+    rows = [(r["t_s"], math.hypot(r["ve_m_s"], r["vn_m_s"])) for r in truth if t0 <= r["t_s"] <= t1]
     best = 0.0
     j = 0
-    for i, a in enumerate(rows):
-        j = max(j, i)
-        while j < len(rows) and rows[j]["t_s"] - a["t_s"] < window_s:
+    total = 0.0
+    for i, (ta, _) in enumerate(rows):
+        while j < len(rows) and rows[j][0] - ta < window_s:
+            total += rows[j][1]
             j += 1
         if j == len(rows):
             break
-        b = rows[j]
-        best = max(best, math.hypot(b["x_e_m"] - a["x_e_m"], b["y_n_m"] - a["y_n_m"]) / (b["t_s"] - a["t_s"]))
+        best = max(best, total / (j - i))
+        total -= rows[i][1]
     return best
 
 

@@ -24,11 +24,22 @@ pub enum Incoming {
     Closed(String),
 }
 
-/// The transport: the mavlink crate's, or for `udpin` our own with the peer pinned.
+/// The transport: the mavlink crate's, for `udpin` our own with the peer pinned, or an
+/// in-process channel pair (tests with simulated time: see [`Link::in_memory`]).
 #[derive(Clone)]
 enum Conn {
     Crate(Arc<AsyncConnection<MavMessage>>),
     Pinned(Arc<PinnedUdp>),
+    Memory(mpsc::UnboundedSender<(MavHeader, MavMessage)>),
+}
+
+/// The autopilot's end of an in-memory link: what it sends reaches the daemon's reader as if
+/// read from a wire, and every message the daemon sends arrives on `from_daemon`.
+pub struct MemoryPeer {
+    /// To the daemon (header as the autopilot would send it).
+    pub to_daemon: mpsc::UnboundedSender<(MavHeader, MavMessage)>,
+    /// From the daemon, in order.
+    pub from_daemon: mpsc::UnboundedReceiver<(MavHeader, MavMessage)>,
 }
 
 /// An open connection and its reader task.
@@ -137,7 +148,52 @@ async fn open(
     Ok((Conn::Crate(conn), reader, rx))
 }
 
+fn spawn_memory_reader(
+    mut from_peer: mpsc::UnboundedReceiver<(MavHeader, MavMessage)>,
+    tx: mpsc::Sender<Incoming>,
+    tap: TlogTap,
+) -> JoinHandle<()> {
+    tokio::spawn(async move {
+        while let Some((h, m)) = from_peer.recv().await {
+            tap.received(h, &m);
+            if tx.send(Incoming::Message(h, Box::new(m))).await.is_err() {
+                return;
+            }
+        }
+        let _ = tx.send(Incoming::Closed("peer gone".into())).await;
+    })
+}
+
 impl Link {
+    /// A link to an autopilot in the same process (a test's simulated vehicle), over
+    /// channels: no socket, so that a paused tokio clock governs the whole exchange. It
+    /// cannot be reopened once closed (a reconnect fails).
+    pub fn in_memory(header: MavHeader, target: (u8, u8)) -> (Self, MemoryPeer) {
+        let (to_daemon, from_peer) = mpsc::unbounded_channel();
+        let (to_peer, from_daemon) = mpsc::unbounded_channel();
+        let tap = TlogTap::default();
+        let (tx, rx) = mpsc::channel(1024);
+        let reader = spawn_memory_reader(from_peer, tx, tap.clone());
+        let link = Self {
+            address: "memory:".into(),
+            target,
+            conn: Some(Conn::Memory(to_peer)),
+            reader,
+            rx,
+            header,
+            signing: None,
+            corrupt_frames: 0,
+            tap,
+        };
+        (
+            link,
+            MemoryPeer {
+                to_daemon,
+                from_daemon,
+            },
+        )
+    }
+
     /// Opens `address` (`udpin:`, `udpout:`, `tcpout:`, `serial:DEV:BAUD`) and starts reading;
     /// with `signing`, MAVLink 2 signed both ways.
     pub async fn connect(
@@ -185,6 +241,10 @@ impl Link {
     /// Closes and reopens the connection (after a link loss). On failure the link stays
     /// closed; call again later.
     pub async fn reconnect(&mut self) -> std::io::Result<()> {
+        if matches!(self.conn, Some(Conn::Memory(_))) {
+            // An in-memory link does not reopen: the reader goes on (it ends with its peer).
+            return Ok(());
+        }
         self.close().await;
         let (conn, reader, rx) = open(
             &self.address,
@@ -217,6 +277,10 @@ impl Link {
         let sent = match conn {
             Conn::Crate(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
             Conn::Pinned(c) => c.send(&self.header, msg).await.map_err(|e| e.to_string()),
+            Conn::Memory(c) => c
+                .send((self.header, msg.clone()))
+                .map(|()| 0usize)
+                .map_err(|e| e.to_string()),
         };
         match sent {
             Ok(_) => {

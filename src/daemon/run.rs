@@ -37,7 +37,10 @@ use anyhow::{Context, Result};
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult, MavSeverity};
 use serde_json::{Value, json};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+// The daemon's clock: tokio's, so that a test with a paused clock drives it (the same
+// monotonic clock as std's otherwise).
+use tokio::time::Instant;
 
 /// Messages requested from the autopilot: (id, rate or `None` for the telemetry rate, name).
 const STREAMS: [(u32, Option<f32>, &str); 6] = [
@@ -303,8 +306,39 @@ pub async fn run(cfg: Config) -> Result<()> {
             }
         }
     };
-    let mut d = Daemon::new(cfg, link).context("daemon set-up")?;
-    d.main_loop().await
+    run_with(cfg, link, None, shutdown_signal()).await
+}
+
+/// Resolves at SIGTERM or Ctrl-C (never, if the SIGTERM handler cannot be installed: then
+/// Ctrl-C only, said in the log).
+async fn shutdown_signal() {
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut sigterm) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = sigterm.recv() => {}
+            }
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "no SIGTERM handler: stop with Ctrl-C");
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+/// Runs the daemon on an open `link` until `shutdown` resolves, then hands back (LAND if in
+/// control) and saves. `source` replaces the position source `cfg` names (a test's scripted
+/// source); `None` builds the configured one. What [`run`] does with the configured link and
+/// the process's signals; tests pass an in-memory link ([`Link::in_memory`]) and run it on a
+/// paused tokio clock.
+pub async fn run_with(
+    cfg: Config,
+    link: Link,
+    source: Option<Box<dyn PositionSource>>,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<()> {
+    let mut d = Daemon::new(cfg, link, source).context("daemon set-up")?;
+    d.main_loop(shutdown).await
 }
 
 enum Wake {
@@ -317,22 +351,24 @@ enum Wake {
 }
 
 impl Daemon {
-    fn new(cfg: Config, link: Link) -> Result<Self> {
+    fn new(cfg: Config, link: Link, given: Option<Box<dyn PositionSource>>) -> Result<Self> {
         let started = Instant::now();
         // One question is out at a time; a few slots so that a late answer never waits.
         let (plans_tx, plans_rx) = tokio::sync::mpsc::channel(4);
         let mut pose_feed = None;
         let no_source = match cfg.estimator.source {
+            _ if given.is_some() => None,
             EstimatorSource::Vision => cfg.vision.uncalibrated(),
             EstimatorSource::SitlOdometry => None,
         };
         let source: Option<Box<dyn PositionSource>> = match cfg.estimator.source {
+            _ if given.is_some() => given,
             EstimatorSource::Vision if no_source.is_some() => None,
             EstimatorSource::Vision => {
                 let address = FrameAddress::parse(&cfg.vision.frames)
                     .with_context(|| format!("vision.frames {:?}", cfg.vision.frames))?;
                 let reopen = address.reopens();
-                let epoch = started;
+                let epoch = started.into_std();
                 let vision = cfg.vision_config();
                 let size_px = (vision.camera.width_px, vision.camera.height_px);
                 let opener: Opener = Box::new(move || address.open(epoch, size_px));
@@ -492,15 +528,15 @@ impl Daemon {
         self.link.send(&mav::statustext(severity, text)).await;
     }
 
-    async fn main_loop(&mut self) -> Result<()> {
+    async fn main_loop(&mut self, shutdown: impl std::future::Future<Output = ()>) -> Result<()> {
         let mut heartbeat =
             tokio::time::interval(Duration::from_secs_f64(1.0 / self.cfg.link.heartbeat_hz));
         let mut control =
             tokio::time::interval(Duration::from_secs_f64(1.0 / self.cfg.homing.setpoint_hz));
         control.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         let mut slow = tokio::time::interval(Duration::from_secs(1));
-        let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .context("SIGTERM handler")?;
+        let shutdown = std::pin::pin!(shutdown);
+        let mut shutdown = shutdown;
         let source = self.source.as_ref().map(|s| s.name());
         self.emit(json!({
             "event": "started", "connection": self.cfg.link.connection,
@@ -515,8 +551,7 @@ impl Daemon {
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
         loop {
             let wake = tokio::select! {
-                _ = tokio::signal::ctrl_c() => Wake::Stop,
-                _ = sigterm.recv() => Wake::Stop,
+                () = &mut shutdown => Wake::Stop,
                 _ = heartbeat.tick() => Wake::Heartbeat,
                 _ = control.tick() => Wake::Control,
                 _ = slow.tick() => Wake::Slow,
@@ -859,7 +894,7 @@ impl Daemon {
         let seq = self.homing_seq;
         let tx = self.plans_tx.clone();
         tokio::task::spawn_blocking(move || {
-            let t = Instant::now();
+            let t = std::time::Instant::now(); // CPU time taken, whatever the daemon's clock
             let executor = Executor::start(cfg, points, at).map(|(mut ex, p)| {
                 ex.offload_plans();
                 (ex, p)

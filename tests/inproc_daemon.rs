@@ -1,0 +1,777 @@
+//! The daemon in-process, on a paused tokio clock, against a simulated PX4 over an in-memory
+//! link: the timing rules of the autopilot contract (takeover latency, the setpoint stream,
+//! braking on a quiet position source, yielding to a pilot, an offboard-loss failsafe)
+//! checked in simulated time, so that a loaded machine cannot make them pass or fail.
+//!
+//! The simulated PX4 is modelled on the facts in `AUTOPILOT-FACTS.md` and on the pymavlink
+//! fake (`sitl/`): custom modes main << 16 | sub << 24; OFFBOARD accepted only while
+//! setpoints arrive; `COM_OF_LOSS_T` 1 s without a setpoint in OFFBOARD runs the loss
+//! action (LAND here: no GPS); the GPS cut is GPS_RAW_INT fix type 0. Its kinematics are a
+//! first-order velocity response (0.4 s), enough for timing, not for flight quality (the
+//! SITL tests fly the real PX4 and ArduPilot for that).
+
+use homeward::daemon::config;
+use homeward::daemon::estimator::{SitlOdometry, SitlOdometryConfig, TruthSample};
+use homeward::daemon::link::{Link, MemoryPeer};
+use homeward::daemon::run::run_with;
+use homeward::planner::EnuM;
+use homeward::position::{Output, PositionSource};
+use mavlink::MavHeader;
+use mavlink::dialects::ardupilotmega::{
+    COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, GPS_RAW_INT_DATA,
+    GpsFixType, HEARTBEAT_DATA, HOME_POSITION_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
+    MavLandedState, MavMessage, MavModeFlag, MavParamType, MavResult, MavState, MavType,
+    MavVtolState, PARAM_VALUE_DATA, TIMESYNC_DATA,
+};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::time::Instant;
+
+const HOME_LAT_DEG: f64 = 47.397_742;
+const HOME_LON_DEG: f64 = 8.545_594;
+const HOME_ALT_M: f64 = 488.0;
+const EARTH_R_M: f64 = 6_378_137.0;
+
+const fn px4_mode(main: u32, sub: u32) -> u32 {
+    (main << 16) | (sub << 24)
+}
+const TAKEOFF: u32 = px4_mode(4, 2);
+const LOITER: u32 = px4_mode(4, 3);
+const MISSION: u32 = px4_mode(4, 4);
+const LAND: u32 = px4_mode(4, 6);
+const OFFBOARD: u32 = px4_mode(6, 0);
+const POSCTL: u32 = px4_mode(3, 0);
+
+/// PX4's COM_OF_LOSS_T default, seconds.
+const OFFBOARD_LOSS_S: f64 = 1.0;
+
+/// What the test scripts, in simulated seconds from the start.
+#[derive(Debug, Clone, Default)]
+struct Script {
+    /// Mission waypoints (east, north), flown at 5 m/s after a take-off to 30 m.
+    mission: Vec<[f64; 2]>,
+    /// GPS_RAW_INT fix type 0 from here on.
+    gps_cut_s: Option<f64>,
+    /// Take off at all (false: armed on the ground).
+    take_off: bool,
+    /// The position source goes quiet from here on (the camera died).
+    source_quiet_s: Option<f64>,
+    /// A pilot's mode change to POSCTL here (an RC switch).
+    pilot_posctl_s: Option<f64>,
+    /// Both directions of the link dead over [from, to) (a radio drop).
+    link_down: Option<(f64, f64)>,
+    /// Stop the daemon here (SIGTERM).
+    stop_s: f64,
+}
+
+/// What the simulated PX4 saw, for the assertions.
+#[derive(Debug, Default)]
+struct Log {
+    /// (t_s, mode) at each mode change, with why.
+    modes: Vec<(f64, u32, &'static str)>,
+    /// DO_SET_MODE requests: (t_s, main, sub, result).
+    set_mode: Vec<(f64, u32, u32, MavResult)>,
+    /// Setpoints: (t_s, mode at the time, velocity north/east/down or None for a position one).
+    setpoints: Vec<(f64, u32, Option<[f32; 3]>)>,
+    /// True state every 0.1 s: (t_s, east, north, up, ground speed).
+    track: Vec<(f64, f64, f64, f64, f64)>,
+    /// Touchdown (t_s, east, north).
+    touchdown: Option<(f64, f64, f64)>,
+    /// HEARTBEATs sent: (t_s, mode).
+    heartbeats: Vec<(f64, u32)>,
+}
+
+impl Log {
+    fn first_mode(&self, mode: u32, after_s: f64) -> Option<f64> {
+        self.modes
+            .iter()
+            .find(|(t, m, _)| *m == mode && *t >= after_s)
+            .map(|m| m.0)
+    }
+
+    fn speed_at(&self, t_s: f64) -> f64 {
+        self.track
+            .iter()
+            .find(|r| r.0 >= t_s)
+            .map_or(f64::NAN, |r| r.4)
+    }
+
+    fn offboard_requests_after(&self, t_s: f64) -> usize {
+        self.set_mode
+            .iter()
+            .filter(|r| r.0 > t_s && r.1 == 6)
+            .count()
+    }
+}
+
+/// The vehicle's truth the scripted position source reads (it stands for the camera).
+#[derive(Debug, Default)]
+struct Shared {
+    position: EnuM,
+    quiet: bool,
+}
+
+/// The simulation-only odometry source on the simulated vehicle's truth, silenced on cue.
+struct ScriptedSource {
+    inner: SitlOdometry,
+    shared: Arc<Mutex<Shared>>,
+}
+
+impl PositionSource for ScriptedSource {
+    fn name(&self) -> &'static str {
+        "scripted (test)"
+    }
+    fn set_map(&mut self, points: &[EnuM]) {
+        self.inner.set_map(points);
+    }
+    fn begin_outage(&mut self, at: EnuM, at_time_s: f64, now_s: f64) {
+        self.inner.begin_outage(at, at_time_s, now_s);
+    }
+    fn end_outage(&mut self) {
+        self.inner.end_outage();
+    }
+    fn poll(&mut self, now_s: f64) -> Vec<Output> {
+        let (position, quiet) = match self.shared.lock() {
+            Ok(s) => (s.position, s.quiet),
+            Err(_) => return Vec::new(),
+        };
+        if quiet {
+            return Vec::new();
+        }
+        self.inner.on_truth(TruthSample {
+            time_s: now_s,
+            position,
+        });
+        self.inner.poll(now_s)
+    }
+}
+
+struct Px4Sim {
+    script: Script,
+    start: Instant,
+    east_m: f64,
+    north_m: f64,
+    up_m: f64,
+    vel: [f64; 3],
+    armed: bool,
+    landed: bool,
+    mode: u32,
+    wp: usize,
+    /// Last setpoint: (t_s, velocity ENU-up or a position north/east).
+    setpoint: Option<(f64, Target)>,
+    landed_at_s: Option<f64>,
+    log: Log,
+    seq: u8,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Target {
+    Velocity([f64; 3]),
+    Position([f64; 2]),
+}
+
+impl Px4Sim {
+    fn new(script: Script) -> Self {
+        Self {
+            script,
+            start: Instant::now(),
+            east_m: 0.0,
+            north_m: 0.0,
+            up_m: 0.0,
+            vel: [0.0; 3],
+            armed: true,
+            landed: true,
+            mode: LOITER,
+            wp: 0,
+            setpoint: None,
+            landed_at_s: None,
+            log: Log::default(),
+            seq: 0,
+        }
+    }
+
+    fn t(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    fn set_mode(&mut self, mode: u32, why: &'static str) {
+        if mode != self.mode {
+            self.mode = mode;
+            let t = self.t();
+            self.log.modes.push((t, mode, why));
+        }
+    }
+
+    fn link_up(&self, t: f64) -> bool {
+        self.script
+            .link_down
+            .is_none_or(|(a, b)| !(a..b).contains(&t))
+    }
+
+    fn gps_ok(&self, t: f64) -> bool {
+        self.script.gps_cut_s.is_none_or(|c| t < c)
+    }
+
+    fn send(&mut self, peer: &MemoryPeer, msg: MavMessage) {
+        if !self.link_up(self.t()) {
+            return;
+        }
+        self.seq = self.seq.wrapping_add(1);
+        let h = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: self.seq,
+        };
+        let _ = peer.to_daemon.send((h, msg));
+    }
+
+    fn on_daemon(&mut self, peer: &MemoryPeer, msg: MavMessage) {
+        let t = self.t();
+        if !self.link_up(t) {
+            return;
+        }
+        match msg {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => {
+                let velocity_only = sp.type_mask.bits() & 0b111 == 0b111;
+                let target = if velocity_only {
+                    Target::Velocity([f64::from(sp.vy), f64::from(sp.vx), -f64::from(sp.vz)])
+                } else {
+                    Target::Position([f64::from(sp.x), f64::from(sp.y)])
+                };
+                self.setpoint = Some((t, target));
+                let v = velocity_only.then_some([sp.vx, sp.vy, sp.vz]);
+                self.log.setpoints.push((t, self.mode, v));
+            }
+            MavMessage::COMMAND_LONG(c) => {
+                let result = match c.command {
+                    MavCmd::MAV_CMD_DO_SET_MODE => {
+                        let (main, sub) = (c.param2 as u32, c.param3 as u32);
+                        let wanted = px4_mode(main, sub);
+                        let streaming = self
+                            .setpoint
+                            .is_some_and(|(ts, _)| t - ts < OFFBOARD_LOSS_S);
+                        let r = if wanted == OFFBOARD && !streaming {
+                            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+                        } else {
+                            self.set_mode(wanted, "DO_SET_MODE");
+                            MavResult::MAV_RESULT_ACCEPTED
+                        };
+                        self.log.set_mode.push((t, main, sub, r));
+                        r
+                    }
+                    _ => MavResult::MAV_RESULT_ACCEPTED,
+                };
+                self.send(
+                    peer,
+                    MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        command: c.command,
+                        result,
+                        ..Default::default()
+                    }),
+                );
+            }
+            MavMessage::PARAM_REQUEST_READ(p) => {
+                // PX4: integers in the bytewise encoding. EKF2_EV_CTRL 1 (vision position).
+                let mut id = [0u8; 16];
+                id[..12].copy_from_slice(b"EKF2_EV_CTRL");
+                if p.param_id.as_slice().starts_with(b"EKF2_EV_CTRL") {
+                    self.send(
+                        peer,
+                        MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+                            param_value: f32::from_bits(1),
+                            param_count: 1,
+                            param_index: 0,
+                            param_id: id.into(),
+                            param_type: MavParamType::MAV_PARAM_TYPE_INT32,
+                        }),
+                    );
+                }
+            }
+            MavMessage::TIMESYNC(ts) if ts.tc1 == 0 => {
+                let now_ns = (t * 1e9) as i64;
+                self.send(
+                    peer,
+                    MavMessage::TIMESYNC(TIMESYNC_DATA {
+                        tc1: now_ns,
+                        ts1: ts.ts1,
+                        ..Default::default()
+                    }),
+                );
+            }
+            _ => {}
+        }
+    }
+
+    /// One 20 ms physics step.
+    fn step(&mut self, dt: f64) {
+        let t = self.t();
+        if self.script.pilot_posctl_s.is_some_and(|p| t >= p) && self.mode != POSCTL {
+            self.script.pilot_posctl_s = None;
+            self.set_mode(POSCTL, "pilot");
+        }
+        if self.mode == OFFBOARD && self.setpoint.is_none_or(|(ts, _)| t - ts > OFFBOARD_LOSS_S) {
+            self.set_mode(LAND, "offboard loss (COM_OF_LOSS_T)");
+        }
+        if self.landed && self.mode == LOITER && self.script.take_off {
+            self.script.take_off = false;
+            self.landed = false;
+            self.set_mode(TAKEOFF, "take-off");
+        }
+        let want: [f64; 3] = match self.mode {
+            TAKEOFF => [0.0, 0.0, 2.0],
+            MISSION => match self.script.mission.get(self.wp) {
+                Some(w) => {
+                    let (de, dn) = (w[0] - self.east_m, w[1] - self.north_m);
+                    let d = de.hypot(dn);
+                    if d < 1.0 {
+                        self.wp += 1;
+                        [0.0, 0.0, 0.0]
+                    } else {
+                        let s = 5.0_f64.min(d) / d;
+                        [de * s, dn * s, 0.0]
+                    }
+                }
+                None => {
+                    self.set_mode(LOITER, "mission done");
+                    [0.0; 3]
+                }
+            },
+            OFFBOARD => match self.setpoint {
+                Some((_, Target::Velocity(v))) => v,
+                Some((_, Target::Position([n, e]))) => {
+                    let (de, dn) = (e - self.east_m, n - self.north_m);
+                    let d = de.hypot(dn).max(1e-9);
+                    let s = (0.8 * d).min(5.0) / d;
+                    [de * s, dn * s, 0.0]
+                }
+                None => [0.0; 3],
+            },
+            LAND => [0.0, 0.0, -1.0],
+            _ => [0.0; 3],
+        };
+        if self.landed {
+            self.vel = [0.0; 3];
+            return;
+        }
+        let k = (dt / 0.4).min(1.0);
+        for (v, w) in self.vel.iter_mut().zip(want) {
+            *v += (w - *v) * k;
+        }
+        self.east_m += self.vel[0] * dt;
+        self.north_m += self.vel[1] * dt;
+        self.up_m += self.vel[2] * dt;
+        if self.mode == TAKEOFF && self.up_m >= 30.0 {
+            self.set_mode(MISSION, "take-off done");
+        }
+        if self.up_m <= 0.0 && !self.landed {
+            self.up_m = 0.0;
+            self.landed = true;
+            self.landed_at_s = Some(t);
+            self.log.touchdown = Some((t, self.east_m, self.north_m));
+        }
+        if self.landed && self.landed_at_s.is_some_and(|l| t - l > 2.0) {
+            self.armed = false;
+        }
+    }
+
+    fn telemetry(&mut self, peer: &MemoryPeer, tick: u64) {
+        let t = self.t();
+        let ms = (t * 1000.0) as u32;
+        let lat = HOME_LAT_DEG + (self.north_m / EARTH_R_M).to_degrees();
+        let lon = HOME_LON_DEG
+            + (self.east_m / (EARTH_R_M * HOME_LAT_DEG.to_radians().cos())).to_degrees();
+        if tick % 50 == 0 {
+            let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+            if self.armed {
+                base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+            }
+            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: self.mode,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: base,
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            });
+            self.send(peer, hb);
+            self.log.heartbeats.push((t, self.mode));
+            let home = MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+                latitude: (HOME_LAT_DEG * 1e7) as i32,
+                longitude: (HOME_LON_DEG * 1e7) as i32,
+                altitude: (HOME_ALT_M * 1e3) as i32,
+                ..Default::default()
+            });
+            self.send(peer, home);
+        }
+        if tick % 10 == 0 {
+            let ok = self.gps_ok(t);
+            let gps = MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+                time_usec: (t * 1e6) as u64,
+                lat: (lat * 1e7) as i32,
+                lon: (lon * 1e7) as i32,
+                alt: ((HOME_ALT_M + self.up_m) * 1e3) as i32,
+                eph: if ok { 80 } else { u16::MAX },
+                epv: if ok { 120 } else { u16::MAX },
+                fix_type: if ok {
+                    GpsFixType::GPS_FIX_TYPE_3D_FIX
+                } else {
+                    GpsFixType::GPS_FIX_TYPE_NO_FIX
+                },
+                satellites_visible: if ok { 12 } else { 0 },
+                ..Default::default()
+            });
+            self.send(peer, gps);
+        }
+        if tick % 25 == 0 {
+            let landed_state = if self.landed {
+                MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            } else {
+                MavLandedState::MAV_LANDED_STATE_IN_AIR
+            };
+            let s = MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                vtol_state: MavVtolState::MAV_VTOL_STATE_MC,
+                landed_state,
+            });
+            self.send(peer, s);
+        }
+        if tick % 5 == 0 {
+            let g = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                time_boot_ms: ms,
+                lat: (lat * 1e7) as i32,
+                lon: (lon * 1e7) as i32,
+                alt: ((HOME_ALT_M + self.up_m) * 1e3) as i32,
+                relative_alt: (self.up_m * 1e3) as i32,
+                vx: (self.vel[1] * 100.0) as i16,
+                vy: (self.vel[0] * 100.0) as i16,
+                vz: (-self.vel[2] * 100.0) as i16,
+                hdg: 0,
+            });
+            self.send(peer, g);
+            let l = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: ms,
+                x: self.north_m as f32,
+                y: self.east_m as f32,
+                z: -self.up_m as f32,
+                vx: self.vel[1] as f32,
+                vy: self.vel[0] as f32,
+                vz: -self.vel[2] as f32,
+            });
+            self.send(peer, l);
+            let speed = self.vel[0].hypot(self.vel[1]);
+            self.log
+                .track
+                .push((t, self.east_m, self.north_m, self.up_m, speed));
+        }
+        if tick % 2 == 0 {
+            let a = MavMessage::ATTITUDE(mavlink::dialects::ardupilotmega::ATTITUDE_DATA {
+                time_boot_ms: ms,
+                ..Default::default()
+            });
+            self.send(peer, a);
+        }
+    }
+}
+
+fn state_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("homeward-inproc-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Flies `script` with the daemon in-process; returns what the simulated PX4 saw.
+async fn fly(name: &str, script: Script) -> Log {
+    let dir = state_dir(name);
+    let text = format!(
+        "[mapping]\nstate_dir = {:?}\n[homing]\nenabled = true\n",
+        dir.display().to_string()
+    );
+    let cfg = match config::parse(&text) {
+        Ok(c) => c,
+        Err(e) => panic!("test config: {e:?}"),
+    };
+    let header = MavHeader {
+        system_id: 1,
+        component_id: 191,
+        sequence: 0,
+    };
+    let (link, mut peer) = Link::in_memory(header, (1, 1));
+    let shared = Arc::new(Mutex::new(Shared::default()));
+    let source = ScriptedSource {
+        inner: SitlOdometry::new(SitlOdometryConfig {
+            heading_error_rad: 2.0_f64.to_radians(),
+            scale_error: 0.01,
+            reloc_radius_m: 5.0,
+            fix_noise_m: 0.3,
+            fix_interval_s: 1.0,
+            seed: 7,
+        }),
+        shared: shared.clone(),
+    };
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let stop_s = script.stop_s;
+    let quiet_s = script.source_quiet_s;
+    let vehicle = async move {
+        let mut sim = Px4Sim::new(script);
+        let mut tick = tokio::time::interval(Duration::from_millis(20));
+        let mut n: u64 = 0;
+        let mut stop = Some(stop_tx);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    sim.step(0.02);
+                    sim.telemetry(&peer, n);
+                    n += 1;
+                    let t = sim.t();
+                    if let Ok(mut s) = shared.lock() {
+                        s.position = EnuM::new(sim.east_m, sim.north_m);
+                        s.quiet = quiet_s.is_some_and(|q| t >= q);
+                    }
+                    if t >= stop_s {
+                        if let Some(s) = stop.take() {
+                            let _ = s.send(());
+                        }
+                    }
+                    if t >= stop_s + 5.0 {
+                        return sim.log;
+                    }
+                }
+                m = peer.from_daemon.recv() => match m {
+                    Some((_, msg)) => sim.on_daemon(&peer, msg),
+                    None => return sim.log,
+                },
+            }
+        }
+    };
+    let daemon = run_with(cfg, link, Some(Box::new(source)), async move {
+        let _ = stop_rx.await;
+    });
+    let (result, log) = tokio::join!(daemon, vehicle);
+    if let Err(e) = result {
+        panic!("daemon: {e:#}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    eprintln!(
+        "[{name}] modes {:?}; set_mode {:?}; {} setpoints; touchdown {:?}",
+        log.modes,
+        log.set_mode,
+        log.setpoints.len(),
+        log.touchdown
+    );
+    log
+}
+
+/// Out 150 m north and 60 m east, GPS cut near the far end.
+fn mission_script() -> Script {
+    Script {
+        mission: vec![[0.0, 150.0], [60.0, 150.0]],
+        take_off: true,
+        gps_cut_s: Some(40.0),
+        stop_s: 160.0,
+        ..Script::default()
+    }
+}
+
+fn gps_loss_seen_s(script: &Script) -> f64 {
+    // GPS_RAW_INT goes at 5 Hz: the first fix-0 sample comes within 0.2 s of the cut.
+    script.gps_cut_s.unwrap_or(f64::NAN)
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn takes_offboard_within_the_debounce_streams_setpoints_without_gaps_and_lands_home() {
+    let script = mission_script();
+    let cut = gps_loss_seen_s(&script);
+    let log = fly("home", script).await;
+    let taken = log.first_mode(OFFBOARD, cut);
+    // Debounce 0.5 s, GPS_RAW_INT every 0.2 s, the hold stream before the request.
+    assert!(
+        taken.is_some_and(|t| t - cut <= 1.0),
+        "OFFBOARD at {taken:?}, GPS cut at {cut}: {:?}",
+        log.set_mode
+    );
+    let taken = taken.unwrap_or_default();
+    // Every setpoint gap while in OFFBOARD (the stream at 20 Hz, 50 ms).
+    let in_control: Vec<f64> = log
+        .setpoints
+        .iter()
+        .filter(|s| s.0 >= taken && s.1 == OFFBOARD)
+        .map(|s| s.0)
+        .collect();
+    assert!(
+        in_control.len() > 100,
+        "{} setpoints in OFFBOARD",
+        in_control.len()
+    );
+    let mut gaps: Vec<f64> = in_control.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.sort_by(f64::total_cmp);
+    let p99 = gaps[(gaps.len() * 99) / 100 - 1];
+    let worst = gaps.last().copied().unwrap_or_default();
+    assert!(
+        p99 <= 0.075 && worst <= 0.5,
+        "setpoint gap p99 {p99:.3} s, worst {worst:.3} s"
+    );
+    // No offboard-loss failsafe, and the vehicle came home and landed.
+    assert!(
+        !log.modes.iter().any(|m| m.2.starts_with("offboard loss")),
+        "{:?}",
+        log.modes
+    );
+    let (t_td, e, n) = log.touchdown.unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+    assert!(
+        e.hypot(n) <= 3.0,
+        "touched down at ({e:.1}, {n:.1}) at {t_td:.1} s; modes {:?}",
+        log.modes
+    );
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds() {
+    let mut script = mission_script();
+    let quiet = 50.0;
+    script.source_quiet_s = Some(quiet);
+    let log = fly("quiet", script).await;
+    assert!(
+        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < quiet),
+        "{:?}",
+        log.modes
+    );
+    // Cruise before the silence, brake setpoints (zero velocity) from 0.5 s after it.
+    assert!(
+        log.speed_at(quiet - 0.1) > 3.0,
+        "{:.1} m/s before",
+        log.speed_at(quiet - 0.1)
+    );
+    let late: Vec<_> = log
+        .setpoints
+        .iter()
+        .filter(|s| s.0 > quiet + 0.6 && s.1 == OFFBOARD)
+        .collect();
+    assert!(!late.is_empty(), "no setpoints after the silence");
+    assert!(
+        late.iter()
+            .all(|s| s.2.is_some_and(|v| v[0].hypot(v[1]) < 1e-3)),
+        "not braking: {:?}",
+        &late[..late.len().min(5)]
+    );
+    assert!(
+        log.speed_at(quiet + 1.8) < 1.0,
+        "{:.1} m/s 1.8 s after",
+        log.speed_at(quiet + 1.8)
+    );
+    // LAND asked for within 2 s (+ a control period) of the last estimate.
+    let land = log
+        .set_mode
+        .iter()
+        .find(|r| r.0 > quiet && r.1 == 4 && r.2 == 6)
+        .map(|r| r.0);
+    assert!(
+        land.is_some_and(|t| t - quiet <= 2.2),
+        "LAND at {land:?} for a source quiet at {quiet}"
+    );
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good() {
+    let mut script = mission_script();
+    let pilot = 48.0;
+    script.pilot_posctl_s = Some(pilot);
+    let log = fly("pilot", script).await;
+    assert!(
+        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < pilot),
+        "{:?}",
+        log.modes
+    );
+    // PX4 sends HEARTBEAT at 1 Hz: the daemon learns of the switch from the first one.
+    let seen = log
+        .heartbeats
+        .iter()
+        .find(|h| h.0 >= pilot && h.1 == POSCTL)
+        .map_or(f64::NAN, |h| h.0);
+    assert!(seen - pilot <= 1.0, "POSCTL heartbeat at {seen}");
+    let after: Vec<_> = log.setpoints.iter().filter(|s| s.0 > seen + 0.1).collect();
+    assert!(
+        after.is_empty(),
+        "{} setpoints after the pilot's switch, first {:?}",
+        after.len(),
+        after.first()
+    );
+    assert_eq!(log.offboard_requests_after(pilot), 0, "{:?}", log.set_mode);
+    assert!(
+        !log.set_mode.iter().any(|r| r.0 > seen + 0.1),
+        "mode commands after the pilot took over: {:?}",
+        log.set_mode
+    );
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn after_a_radio_drop_that_tripped_offboard_loss_the_daemon_never_takes_control_again() {
+    let mut script = mission_script();
+    let drop = (50.0, 53.0);
+    script.link_down = Some(drop);
+    let log = fly("drop", script).await;
+    assert!(
+        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < drop.0),
+        "{:?}",
+        log.modes
+    );
+    let loss = log
+        .modes
+        .iter()
+        .find(|m| m.2.starts_with("offboard loss"))
+        .map(|m| m.0);
+    assert!(
+        loss.is_some_and(|t| (drop.0..drop.1).contains(&t)),
+        "offboard loss at {loss:?} (drop {drop:?}): {:?}",
+        log.modes
+    );
+    assert_eq!(log.offboard_requests_after(drop.0), 0, "{:?}", log.set_mode);
+    assert!(
+        !log.setpoints
+            .iter()
+            .any(|s| s.0 > drop.1 + 0.1 && s.1 == LAND),
+        "setpoints streamed into the failsafe's LAND"
+    );
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn a_gps_loss_on_the_ground_never_takes_control() {
+    let script = Script {
+        mission: vec![],
+        take_off: false,
+        gps_cut_s: Some(10.0),
+        stop_s: 30.0,
+        ..Script::default()
+    };
+    let log = fly("ground", script).await;
+    assert!(log.set_mode.is_empty(), "{:?}", log.set_mode);
+    assert!(log.first_mode(OFFBOARD, 0.0).is_none(), "{:?}", log.modes);
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits() {
+    let mut script = mission_script();
+    script.stop_s = 50.0;
+    let log = fly("stop", script).await;
+    assert!(
+        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < 50.0),
+        "{:?}",
+        log.modes
+    );
+    let land = log
+        .set_mode
+        .iter()
+        .find(|r| r.0 >= 50.0 && r.1 == 4 && r.2 == 6);
+    assert!(
+        land.is_some_and(|r| r.0 - 50.0 <= 0.1 && r.3 == MavResult::MAV_RESULT_ACCEPTED),
+        "LAND at stop: {:?}",
+        log.set_mode
+    );
+    assert!(
+        !log.modes.iter().any(|m| m.2.starts_with("offboard loss")),
+        "{:?}",
+        log.modes
+    );
+    assert!(
+        !log.setpoints.iter().any(|s| s.0 > 50.1),
+        "setpoints after the stop"
+    );
+}
