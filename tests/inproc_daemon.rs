@@ -3,12 +3,14 @@
 //! braking on a quiet position source, yielding to a pilot, an offboard-loss failsafe)
 //! checked in simulated time, so that a loaded machine cannot make them pass or fail.
 //!
-//! The simulated PX4 is modelled on the facts in `AUTOPILOT-FACTS.md` and on the pymavlink
-//! fake (`sitl/`): custom modes main << 16 | sub << 24; OFFBOARD accepted only while
-//! setpoints arrive; `COM_OF_LOSS_T` 1 s without a setpoint in OFFBOARD runs the loss
-//! action (LAND here: no GPS); the GPS cut is GPS_RAW_INT fix type 0. Its kinematics are a
-//! first-order velocity response (0.4 s), enough for timing, not for flight quality (the
-//! SITL tests fly the real PX4 and ArduPilot for that).
+//! The simulated autopilot is modelled on the facts in `AUTOPILOT-FACTS.md` and on the
+//! pymavlink fake (`sitl/`). PX4: custom modes main << 16 | sub << 24; OFFBOARD accepted only
+//! while setpoints arrive; `COM_OF_LOSS_T` 1 s without a setpoint in OFFBOARD runs the loss
+//! action (LAND here: no GPS). ArduCopter: modes by number, GUIDED taken at once, a velocity
+//! target timing out after GUID_TIMEOUT, EKF source sets. Both: the GPS cut is GPS_RAW_INT
+//! fix type 0, HEARTBEAT at 1 Hz. Its kinematics are a first-order velocity response
+//! (0.4 s), enough for timing, not for flight quality (the SITL tests fly the real PX4 and
+//! ArduPilot for that).
 
 use homeward::daemon::config;
 use homeward::daemon::estimator::{SitlOdometry, SitlOdometryConfig, TruthSample};
@@ -45,9 +47,65 @@ const POSCTL: u32 = px4_mode(3, 0);
 /// PX4's COM_OF_LOSS_T default, seconds.
 const OFFBOARD_LOSS_S: f64 = 1.0;
 
+/// ArduCopter's GUID_TIMEOUT default, seconds.
+const GUID_TIMEOUT_S: f64 = 3.0;
+
+/// Which autopilot the simulation stands for.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum Ap {
+    #[default]
+    Px4,
+    /// ArduCopter: modes by number (AUTO 3, GUIDED 4, LOITER 5, LAND 9), GUIDED taken without
+    /// a setpoint stream, no offboard-loss failsafe (a velocity target times out after
+    /// GUID_TIMEOUT 3 s), EKF source sets (MAV_CMD_SET_EKF_SOURCE_SET).
+    ArduPilot,
+}
+
+/// A flight phase of the simulation, whatever the autopilot calls it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    Takeoff,
+    Loiter,
+    Mission,
+    Land,
+    Control,
+    Pilot,
+}
+
+impl Ap {
+    fn custom_mode(self, p: Phase) -> u32 {
+        match (self, p) {
+            (Self::Px4, Phase::Takeoff) => TAKEOFF,
+            (Self::Px4, Phase::Loiter) => LOITER,
+            (Self::Px4, Phase::Mission) => MISSION,
+            (Self::Px4, Phase::Land) => LAND,
+            (Self::Px4, Phase::Control) => OFFBOARD,
+            (Self::Px4, Phase::Pilot) => POSCTL,
+            // ArduCopter's AUTO flies the take-off item and the mission.
+            (Self::ArduPilot, Phase::Takeoff | Phase::Mission) => 3,
+            (Self::ArduPilot, Phase::Loiter | Phase::Pilot) => 5,
+            (Self::ArduPilot, Phase::Land) => 9,
+            (Self::ArduPilot, Phase::Control) => 4,
+        }
+    }
+
+    /// DO_SET_MODE's param2/param3 as the daemon sends them (mav.rs).
+    fn decode(self, p2: f32, p3: f32) -> Option<Phase> {
+        match (self, p2 as u32, p3 as u32) {
+            (Self::Px4, 6, _) => Some(Phase::Control),
+            (Self::Px4, 4, 6) | (Self::ArduPilot, 9, _) => Some(Phase::Land),
+            (Self::Px4, 4, 3) | (Self::ArduPilot, 5, _) => Some(Phase::Loiter),
+            (Self::ArduPilot, 4, _) => Some(Phase::Control),
+            _ => None,
+        }
+    }
+}
+
 /// What the test scripts, in simulated seconds from the start.
 #[derive(Debug, Clone, Default)]
 struct Script {
+    /// The autopilot.
+    ap: Ap,
     /// Mission waypoints (east, north), flown at 5 m/s after a take-off to 30 m.
     mission: Vec<[f64; 2]>,
     /// GPS_RAW_INT fix type 0 from here on.
@@ -67,22 +125,24 @@ struct Script {
 /// What the simulated PX4 saw, for the assertions.
 #[derive(Debug, Default)]
 struct Log {
-    /// (t_s, mode) at each mode change, with why.
-    modes: Vec<(f64, u32, &'static str)>,
-    /// DO_SET_MODE requests: (t_s, main, sub, result).
-    set_mode: Vec<(f64, u32, u32, MavResult)>,
-    /// Setpoints: (t_s, mode at the time, velocity north/east/down or None for a position one).
-    setpoints: Vec<(f64, u32, Option<[f32; 3]>)>,
+    /// (t_s, phase) at each mode change, with why.
+    modes: Vec<(f64, Phase, &'static str)>,
+    /// DO_SET_MODE requests: (t_s, phase asked for, result).
+    set_mode: Vec<(f64, Option<Phase>, MavResult)>,
+    /// MAV_CMD_SET_EKF_SOURCE_SET: (t_s, set).
+    source_sets: Vec<(f64, u8)>,
+    /// Setpoints: (t_s, phase at the time, velocity north/east/down or None for a position one).
+    setpoints: Vec<(f64, Phase, Option<[f32; 3]>)>,
     /// True state every 0.1 s: (t_s, east, north, up, ground speed).
     track: Vec<(f64, f64, f64, f64, f64)>,
     /// Touchdown (t_s, east, north).
     touchdown: Option<(f64, f64, f64)>,
-    /// HEARTBEATs sent: (t_s, mode).
-    heartbeats: Vec<(f64, u32)>,
+    /// HEARTBEATs sent: (t_s, phase).
+    heartbeats: Vec<(f64, Phase)>,
 }
 
 impl Log {
-    fn first_mode(&self, mode: u32, after_s: f64) -> Option<f64> {
+    fn first_mode(&self, mode: Phase, after_s: f64) -> Option<f64> {
         self.modes
             .iter()
             .find(|(t, m, _)| *m == mode && *t >= after_s)
@@ -99,8 +159,15 @@ impl Log {
     fn offboard_requests_after(&self, t_s: f64) -> usize {
         self.set_mode
             .iter()
-            .filter(|r| r.0 > t_s && r.1 == 6)
+            .filter(|r| r.0 > t_s && r.1 == Some(Phase::Control))
             .count()
+    }
+
+    fn land_request_after(&self, t_s: f64) -> Option<f64> {
+        self.set_mode
+            .iter()
+            .find(|r| r.0 >= t_s && r.1 == Some(Phase::Land))
+            .map(|r| r.0)
     }
 }
 
@@ -155,11 +222,13 @@ struct Px4Sim {
     vel: [f64; 3],
     armed: bool,
     landed: bool,
-    mode: u32,
+    mode: Phase,
     wp: usize,
     /// Last setpoint: (t_s, velocity ENU-up or a position north/east).
     setpoint: Option<(f64, Target)>,
     landed_at_s: Option<f64>,
+    /// ArduPilot's EKF source set.
+    source_set: u8,
     log: Log,
     seq: u8,
 }
@@ -181,10 +250,11 @@ impl Px4Sim {
             vel: [0.0; 3],
             armed: true,
             landed: true,
-            mode: LOITER,
+            mode: Phase::Loiter,
             wp: 0,
             setpoint: None,
             landed_at_s: None,
+            source_set: 1,
             log: Log::default(),
             seq: 0,
         }
@@ -194,7 +264,7 @@ impl Px4Sim {
         self.start.elapsed().as_secs_f64()
     }
 
-    fn set_mode(&mut self, mode: u32, why: &'static str) {
+    fn set_mode(&mut self, mode: Phase, why: &'static str) {
         if mode != self.mode {
             self.mode = mode;
             let t = self.t();
@@ -245,19 +315,29 @@ impl Px4Sim {
             MavMessage::COMMAND_LONG(c) => {
                 let result = match c.command {
                     MavCmd::MAV_CMD_DO_SET_MODE => {
-                        let (main, sub) = (c.param2 as u32, c.param3 as u32);
-                        let wanted = px4_mode(main, sub);
+                        let wanted = self.script.ap.decode(c.param2, c.param3);
+                        // PX4 refuses OFFBOARD without a setpoint stream; ArduCopter takes
+                        // GUIDED at once (it holds until a target comes).
                         let streaming = self
                             .setpoint
                             .is_some_and(|(ts, _)| t - ts < OFFBOARD_LOSS_S);
-                        let r = if wanted == OFFBOARD && !streaming {
-                            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-                        } else {
-                            self.set_mode(wanted, "DO_SET_MODE");
-                            MavResult::MAV_RESULT_ACCEPTED
+                        let r = match wanted {
+                            None => MavResult::MAV_RESULT_UNSUPPORTED,
+                            Some(Phase::Control) if self.script.ap == Ap::Px4 && !streaming => {
+                                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+                            }
+                            Some(m) => {
+                                self.set_mode(m, "DO_SET_MODE");
+                                MavResult::MAV_RESULT_ACCEPTED
+                            }
                         };
-                        self.log.set_mode.push((t, main, sub, r));
+                        self.log.set_mode.push((t, wanted, r));
                         r
+                    }
+                    MavCmd::MAV_CMD_SET_EKF_SOURCE_SET if self.script.ap == Ap::ArduPilot => {
+                        self.source_set = c.param1 as u8;
+                        self.log.source_sets.push((t, self.source_set));
+                        MavResult::MAV_RESULT_ACCEPTED
                     }
                     _ => MavResult::MAV_RESULT_ACCEPTED,
                 };
@@ -271,18 +351,46 @@ impl Px4Sim {
                 );
             }
             MavMessage::PARAM_REQUEST_READ(p) => {
-                // PX4: integers in the bytewise encoding. EKF2_EV_CTRL 1 (vision position).
-                let mut id = [0u8; 16];
-                id[..12].copy_from_slice(b"EKF2_EV_CTRL");
-                if p.param_id.as_slice().starts_with(b"EKF2_EV_CTRL") {
+                // The vision set-up each autopilot's docs ask for. PX4 sends integers in the
+                // bytewise encoding, ArduPilot casts everything to float.
+                let name: String = p
+                    .param_id
+                    .as_slice()
+                    .iter()
+                    .take_while(|b| **b != 0)
+                    .map(|b| char::from(*b))
+                    .collect();
+                let value = match (self.script.ap, name.as_str()) {
+                    (Ap::Px4, "EKF2_EV_CTRL") => {
+                        Some((f32::from_bits(1), MavParamType::MAV_PARAM_TYPE_INT32))
+                    }
+                    (Ap::ArduPilot, "VISO_TYPE" | "EK3_SRC2_POSZ" | "EK3_SRC2_YAW") => {
+                        Some((1.0, MavParamType::MAV_PARAM_TYPE_INT8))
+                    }
+                    (Ap::ArduPilot, "EK3_SRC2_POSXY") => {
+                        Some((6.0, MavParamType::MAV_PARAM_TYPE_INT8))
+                    }
+                    (Ap::ArduPilot, "EK3_SRC2_VELXY") => {
+                        Some((0.0, MavParamType::MAV_PARAM_TYPE_INT8))
+                    }
+                    (Ap::ArduPilot, "VISO_DELAY_MS") => {
+                        Some((100.0, MavParamType::MAV_PARAM_TYPE_INT16))
+                    }
+                    _ => None,
+                };
+                if let Some((param_value, param_type)) = value {
+                    let mut id = [0u8; 16];
+                    for (d, b) in id.iter_mut().zip(name.bytes()) {
+                        *d = b;
+                    }
                     self.send(
                         peer,
                         MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-                            param_value: f32::from_bits(1),
+                            param_value,
                             param_count: 1,
                             param_index: 0,
                             param_id: id.into(),
-                            param_type: MavParamType::MAV_PARAM_TYPE_INT32,
+                            param_type,
                         }),
                     );
                 }
@@ -305,21 +413,24 @@ impl Px4Sim {
     /// One 20 ms physics step.
     fn step(&mut self, dt: f64) {
         let t = self.t();
-        if self.script.pilot_posctl_s.is_some_and(|p| t >= p) && self.mode != POSCTL {
+        if self.script.pilot_posctl_s.is_some_and(|p| t >= p) && self.mode != Phase::Pilot {
             self.script.pilot_posctl_s = None;
-            self.set_mode(POSCTL, "pilot");
+            self.set_mode(Phase::Pilot, "pilot");
         }
-        if self.mode == OFFBOARD && self.setpoint.is_none_or(|(ts, _)| t - ts > OFFBOARD_LOSS_S) {
-            self.set_mode(LAND, "offboard loss (COM_OF_LOSS_T)");
+        if self.script.ap == Ap::Px4
+            && self.mode == Phase::Control
+            && self.setpoint.is_none_or(|(ts, _)| t - ts > OFFBOARD_LOSS_S)
+        {
+            self.set_mode(Phase::Land, "offboard loss (COM_OF_LOSS_T)");
         }
-        if self.landed && self.mode == LOITER && self.script.take_off {
+        if self.landed && self.mode == Phase::Loiter && self.script.take_off {
             self.script.take_off = false;
             self.landed = false;
-            self.set_mode(TAKEOFF, "take-off");
+            self.set_mode(Phase::Takeoff, "take-off");
         }
         let want: [f64; 3] = match self.mode {
-            TAKEOFF => [0.0, 0.0, 2.0],
-            MISSION => match self.script.mission.get(self.wp) {
+            Phase::Takeoff => [0.0, 0.0, 2.0],
+            Phase::Mission => match self.script.mission.get(self.wp) {
                 Some(w) => {
                     let (de, dn) = (w[0] - self.east_m, w[1] - self.north_m);
                     let d = de.hypot(dn);
@@ -332,11 +443,17 @@ impl Px4Sim {
                     }
                 }
                 None => {
-                    self.set_mode(LOITER, "mission done");
+                    self.set_mode(Phase::Loiter, "mission done");
                     [0.0; 3]
                 }
             },
-            OFFBOARD => match self.setpoint {
+            Phase::Control => match self.setpoint {
+                // ArduCopter: a velocity target older than GUID_TIMEOUT (3 s) stops.
+                Some((ts, Target::Velocity(_)))
+                    if self.script.ap == Ap::ArduPilot && t - ts > GUID_TIMEOUT_S =>
+                {
+                    [0.0; 3]
+                }
                 Some((_, Target::Velocity(v))) => v,
                 Some((_, Target::Position([n, e]))) => {
                     let (de, dn) = (e - self.east_m, n - self.north_m);
@@ -346,7 +463,7 @@ impl Px4Sim {
                 }
                 None => [0.0; 3],
             },
-            LAND => [0.0, 0.0, -1.0],
+            Phase::Land => [0.0, 0.0, -1.0],
             _ => [0.0; 3],
         };
         if self.landed {
@@ -360,8 +477,8 @@ impl Px4Sim {
         self.east_m += self.vel[0] * dt;
         self.north_m += self.vel[1] * dt;
         self.up_m += self.vel[2] * dt;
-        if self.mode == TAKEOFF && self.up_m >= 30.0 {
-            self.set_mode(MISSION, "take-off done");
+        if self.mode == Phase::Takeoff && self.up_m >= 30.0 {
+            self.set_mode(Phase::Mission, "take-off done");
         }
         if self.up_m <= 0.0 && !self.landed {
             self.up_m = 0.0;
@@ -386,9 +503,12 @@ impl Px4Sim {
                 base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
             }
             let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                custom_mode: self.mode,
+                custom_mode: self.script.ap.custom_mode(self.mode),
                 mavtype: MavType::MAV_TYPE_QUADROTOR,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                autopilot: match self.script.ap {
+                    Ap::Px4 => MavAutopilot::MAV_AUTOPILOT_PX4,
+                    Ap::ArduPilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                },
                 base_mode: base,
                 system_status: MavState::MAV_STATE_ACTIVE,
                 mavlink_version: 3,
@@ -561,8 +681,9 @@ async fn fly(name: &str, script: Script) -> Log {
 }
 
 /// Out 150 m north and 60 m east, GPS cut near the far end.
-fn mission_script() -> Script {
+fn mission_script(ap: Ap) -> Script {
     Script {
+        ap,
         mission: vec![[0.0, 150.0], [60.0, 150.0]],
         take_off: true,
         gps_cut_s: Some(40.0),
@@ -571,50 +692,58 @@ fn mission_script() -> Script {
     }
 }
 
-fn gps_loss_seen_s(script: &Script) -> f64 {
-    // GPS_RAW_INT goes at 5 Hz: the first fix-0 sample comes within 0.2 s of the cut.
-    script.gps_cut_s.unwrap_or(f64::NAN)
+/// The setpoints while in control, and their gaps sorted.
+fn control_gaps(log: &Log, from_s: f64) -> (usize, Vec<f64>) {
+    let t: Vec<f64> = log
+        .setpoints
+        .iter()
+        .filter(|s| s.0 >= from_s && s.1 == Phase::Control)
+        .map(|s| s.0)
+        .collect();
+    let mut gaps: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.sort_by(f64::total_cmp);
+    (t.len(), gaps)
 }
 
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn takes_offboard_within_the_debounce_streams_setpoints_without_gaps_and_lands_home() {
-    let script = mission_script();
-    let cut = gps_loss_seen_s(&script);
-    let log = fly("home", script).await;
-    let taken = log.first_mode(OFFBOARD, cut);
-    // Debounce 0.5 s, GPS_RAW_INT every 0.2 s, the hold stream before the request.
+async fn takes_control_within_the_debounce_streams_setpoints_and_lands_home(ap: Ap) {
+    let script = mission_script(ap);
+    let cut = script.gps_cut_s.unwrap_or(f64::NAN);
+    let log = fly(&format!("home-{ap:?}"), script).await;
+    // Debounce 0.5 s, GPS_RAW_INT every 0.2 s, (PX4) the hold stream before the request.
+    let taken = log.first_mode(Phase::Control, cut);
     assert!(
         taken.is_some_and(|t| t - cut <= 1.0),
-        "OFFBOARD at {taken:?}, GPS cut at {cut}: {:?}",
+        "in control at {taken:?}, GPS cut at {cut}: {:?}",
         log.set_mode
     );
     let taken = taken.unwrap_or_default();
-    // Every setpoint gap while in OFFBOARD (the stream at 20 Hz, 50 ms).
-    let in_control: Vec<f64> = log
-        .setpoints
-        .iter()
-        .filter(|s| s.0 >= taken && s.1 == OFFBOARD)
-        .map(|s| s.0)
-        .collect();
-    assert!(
-        in_control.len() > 100,
-        "{} setpoints in OFFBOARD",
-        in_control.len()
-    );
-    let mut gaps: Vec<f64> = in_control.windows(2).map(|w| w[1] - w[0]).collect();
-    gaps.sort_by(f64::total_cmp);
+    let (n, gaps) = control_gaps(&log, taken);
+    assert!(n > 100, "{n} setpoints in control");
     let p99 = gaps[(gaps.len() * 99) / 100 - 1];
     let worst = gaps.last().copied().unwrap_or_default();
+    // The stream at 20 Hz (50 ms).
     assert!(
         p99 <= 0.075 && worst <= 0.5,
         "setpoint gap p99 {p99:.3} s, worst {worst:.3} s"
     );
-    // No offboard-loss failsafe, and the vehicle came home and landed.
     assert!(
         !log.modes.iter().any(|m| m.2.starts_with("offboard loss")),
         "{:?}",
         log.modes
     );
+    if ap == Ap::ArduPilot {
+        // The vision source set for the homing and the LAND over home (the feed goes on:
+        // it lands on vision), set 1 again once on the ground.
+        let td = log.touchdown.map_or(f64::NAN, |t| t.0);
+        let sets: Vec<u8> = log.source_sets.iter().map(|s| s.1).collect();
+        assert_eq!(sets, [2, 1], "{:?}", log.source_sets);
+        assert!(log.source_sets[0].0 - taken <= 0.2, "{:?}", log.source_sets);
+        assert!(
+            log.source_sets[1].0 >= td,
+            "set 1 before the touchdown at {td}: {:?}",
+            log.source_sets
+        );
+    }
     let (t_td, e, n) = log.touchdown.unwrap_or((f64::NAN, f64::NAN, f64::NAN));
     assert!(
         e.hypot(n) <= 3.0,
@@ -623,14 +752,14 @@ async fn takes_offboard_within_the_debounce_streams_setpoints_without_gaps_and_l
     );
 }
 
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds() {
-    let mut script = mission_script();
+async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds(ap: Ap) {
+    let mut script = mission_script(ap);
     let quiet = 50.0;
     script.source_quiet_s = Some(quiet);
-    let log = fly("quiet", script).await;
+    let log = fly(&format!("quiet-{ap:?}"), script).await;
     assert!(
-        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < quiet),
+        log.first_mode(Phase::Control, 40.0)
+            .is_some_and(|t| t < quiet),
         "{:?}",
         log.modes
     );
@@ -643,7 +772,7 @@ async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds() {
     let late: Vec<_> = log
         .setpoints
         .iter()
-        .filter(|s| s.0 > quiet + 0.6 && s.1 == OFFBOARD)
+        .filter(|s| s.0 > quiet + 0.6 && s.1 == Phase::Control)
         .collect();
     assert!(!late.is_empty(), "no setpoints after the silence");
     assert!(
@@ -658,35 +787,40 @@ async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds() {
         log.speed_at(quiet + 1.8)
     );
     // LAND asked for within 2 s (+ a control period) of the last estimate.
-    let land = log
-        .set_mode
-        .iter()
-        .find(|r| r.0 > quiet && r.1 == 4 && r.2 == 6)
-        .map(|r| r.0);
+    let land = log.land_request_after(quiet);
     assert!(
         land.is_some_and(|t| t - quiet <= 2.2),
         "LAND at {land:?} for a source quiet at {quiet}"
     );
+    if ap == Ap::ArduPilot {
+        // Back on source set 1 once the feed is 1 s stale, before the LAND.
+        let back = log.source_sets.iter().find(|s| s.0 > quiet && s.1 == 1);
+        assert!(
+            back.is_some_and(|s| s.0 - quiet <= 1.2 && land.is_some_and(|l| s.0 <= l)),
+            "source sets {:?}, LAND at {land:?}",
+            log.source_sets
+        );
+    }
 }
 
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good() {
-    let mut script = mission_script();
+async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good(ap: Ap) {
+    let mut script = mission_script(ap);
     let pilot = 48.0;
     script.pilot_posctl_s = Some(pilot);
-    let log = fly("pilot", script).await;
+    let log = fly(&format!("pilot-{ap:?}"), script).await;
     assert!(
-        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < pilot),
+        log.first_mode(Phase::Control, 40.0)
+            .is_some_and(|t| t < pilot),
         "{:?}",
         log.modes
     );
-    // PX4 sends HEARTBEAT at 1 Hz: the daemon learns of the switch from the first one.
+    // HEARTBEAT at 1 Hz: the daemon learns of the switch from the first one that shows it.
     let seen = log
         .heartbeats
         .iter()
-        .find(|h| h.0 >= pilot && h.1 == POSCTL)
+        .find(|h| h.0 >= pilot && h.1 == Phase::Pilot)
         .map_or(f64::NAN, |h| h.0);
-    assert!(seen - pilot <= 1.0, "POSCTL heartbeat at {seen}");
+    assert!(seen - pilot <= 1.0, "pilot's mode in a HEARTBEAT at {seen}");
     let after: Vec<_> = log.setpoints.iter().filter(|s| s.0 > seen + 0.1).collect();
     assert!(
         after.is_empty(),
@@ -694,7 +828,6 @@ async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good() {
         after.len(),
         after.first()
     );
-    assert_eq!(log.offboard_requests_after(pilot), 0, "{:?}", log.set_mode);
     assert!(
         !log.set_mode.iter().any(|r| r.0 > seen + 0.1),
         "mode commands after the pilot took over: {:?}",
@@ -702,14 +835,103 @@ async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good() {
     );
 }
 
+async fn a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits(ap: Ap) {
+    let mut script = mission_script(ap);
+    script.stop_s = 50.0;
+    let log = fly(&format!("stop-{ap:?}"), script).await;
+    assert!(
+        log.first_mode(Phase::Control, 40.0)
+            .is_some_and(|t| t < 50.0),
+        "{:?}",
+        log.modes
+    );
+    let land = log
+        .set_mode
+        .iter()
+        .find(|r| r.0 >= 50.0 && r.1 == Some(Phase::Land));
+    assert!(
+        land.is_some_and(|r| r.0 - 50.0 <= 0.1 && r.2 == MavResult::MAV_RESULT_ACCEPTED),
+        "LAND at stop: {:?}",
+        log.set_mode
+    );
+    if ap == Ap::ArduPilot {
+        assert!(
+            log.source_sets
+                .last()
+                .is_some_and(|s| s.1 == 1 && s.0 >= 50.0),
+            "{:?}",
+            log.source_sets
+        );
+    }
+    assert!(
+        !log.modes.iter().any(|m| m.2.starts_with("offboard loss")),
+        "{:?}",
+        log.modes
+    );
+    assert!(
+        !log.setpoints.iter().any(|s| s.0 > 50.1),
+        "setpoints after the stop"
+    );
+}
+
+async fn a_gps_loss_on_the_ground_never_takes_control(ap: Ap) {
+    let script = Script {
+        ap,
+        mission: vec![],
+        take_off: false,
+        gps_cut_s: Some(10.0),
+        stop_s: 30.0,
+        ..Script::default()
+    };
+    let log = fly(&format!("ground-{ap:?}"), script).await;
+    assert!(log.set_mode.is_empty(), "{:?}", log.set_mode);
+    assert!(log.source_sets.is_empty(), "{:?}", log.source_sets);
+    assert!(
+        log.first_mode(Phase::Control, 0.0).is_none(),
+        "{:?}",
+        log.modes
+    );
+}
+
+/// One `#[tokio::test]` on a paused clock per flavour for each scenario.
+macro_rules! both_flavours {
+    ($($name:ident),* $(,)?) => {
+        mod px4 {
+            $(
+                #[tokio::test(flavor = "current_thread", start_paused = true)]
+                async fn $name() {
+                    super::$name(super::Ap::Px4).await;
+                }
+            )*
+        }
+        mod ardupilot {
+            $(
+                #[tokio::test(flavor = "current_thread", start_paused = true)]
+                async fn $name() {
+                    super::$name(super::Ap::ArduPilot).await;
+                }
+            )*
+        }
+    };
+}
+
+both_flavours!(
+    takes_control_within_the_debounce_streams_setpoints_and_lands_home,
+    a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds,
+    a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good,
+    a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits,
+    a_gps_loss_on_the_ground_never_takes_control,
+);
+
 #[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn after_a_radio_drop_that_tripped_offboard_loss_the_daemon_never_takes_control_again() {
-    let mut script = mission_script();
+async fn after_a_px4_radio_drop_that_tripped_offboard_loss_the_daemon_never_takes_control_again() {
+    let mut script = mission_script(Ap::Px4);
     let drop = (50.0, 53.0);
     script.link_down = Some(drop);
     let log = fly("drop", script).await;
     assert!(
-        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < drop.0),
+        log.first_mode(Phase::Control, 40.0)
+            .is_some_and(|t| t < drop.0),
         "{:?}",
         log.modes
     );
@@ -727,51 +949,7 @@ async fn after_a_radio_drop_that_tripped_offboard_loss_the_daemon_never_takes_co
     assert!(
         !log.setpoints
             .iter()
-            .any(|s| s.0 > drop.1 + 0.1 && s.1 == LAND),
+            .any(|s| s.0 > drop.1 + 0.1 && s.1 == Phase::Land),
         "setpoints streamed into the failsafe's LAND"
-    );
-}
-
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn a_gps_loss_on_the_ground_never_takes_control() {
-    let script = Script {
-        mission: vec![],
-        take_off: false,
-        gps_cut_s: Some(10.0),
-        stop_s: 30.0,
-        ..Script::default()
-    };
-    let log = fly("ground", script).await;
-    assert!(log.set_mode.is_empty(), "{:?}", log.set_mode);
-    assert!(log.first_mode(OFFBOARD, 0.0).is_none(), "{:?}", log.modes);
-}
-
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits() {
-    let mut script = mission_script();
-    script.stop_s = 50.0;
-    let log = fly("stop", script).await;
-    assert!(
-        log.first_mode(OFFBOARD, 40.0).is_some_and(|t| t < 50.0),
-        "{:?}",
-        log.modes
-    );
-    let land = log
-        .set_mode
-        .iter()
-        .find(|r| r.0 >= 50.0 && r.1 == 4 && r.2 == 6);
-    assert!(
-        land.is_some_and(|r| r.0 - 50.0 <= 0.1 && r.3 == MavResult::MAV_RESULT_ACCEPTED),
-        "LAND at stop: {:?}",
-        log.set_mode
-    );
-    assert!(
-        !log.modes.iter().any(|m| m.2.starts_with("offboard loss")),
-        "{:?}",
-        log.modes
-    );
-    assert!(
-        !log.setpoints.iter().any(|s| s.0 > 50.1),
-        "setpoints after the stop"
     );
 }

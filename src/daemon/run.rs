@@ -1478,15 +1478,18 @@ impl Daemon {
     }
 
     /// ArduPilot's EKF source set follows one rule: set 2 (vision) while the daemon feeds
-    /// fresh estimates in an outage, set 1 otherwise (only once it ever left set 1). So a
-    /// camera that dies, or a daemon that gives up, leaves ArduPilot on a set whose failsafe
-    /// lands in place, not on one that waits for vision data that never comes.
+    /// fresh estimates in an outage to a vehicle in the air, set 1 otherwise (only once it
+    /// ever left set 1). So a camera that dies, or a daemon that gives up, leaves ArduPilot
+    /// on a set whose failsafe lands in place, not on one that waits for vision data that
+    /// never comes; and a vehicle on the ground keeps the set its pilot armed it with (found
+    /// by the in-process tests: a GPS loss on the ground switched it to set 2).
     async fn update_source_set(&mut self) {
         if self.vehicle.flavour != Some(Flavour::ArduPilot) {
             return;
         }
         let t = self.now();
         let vision = self.outage.is_some()
+            && self.vehicle.airborne
             && self.cfg.homing.enabled
             && self.feed.stopped.is_none()
             && self.params.blocking.is_none()
