@@ -145,6 +145,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 since_fix0_m: 2000.0,
                 query_every: 3,
                 apply_fixes: false,
+                errors: InputErrors::default(),
             }
         } else {
             // A drifted start: 150 m since the last fix, 4.5 m off (60 % of the bound).
@@ -153,6 +154,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 since_fix0_m: 150.0,
                 query_every: 3,
                 apply_fixes: true,
+                errors: InputErrors::default(),
             }
         };
         let q = run_reloc(
@@ -239,7 +241,66 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter(|r| r.query_s > 0.0005)
         .map(|r| 1000.0 * r.query_s)
         .collect();
+    // Fix error with the autopilot's attitude and height off as after a GPS cut on PX4 SIH
+    // (roll and pitch 2 deg each, yaw 1 deg, height 8 % high), with and without the pose
+    // refinement (reloc.refine_pose), over the crossings.
+    let input_errors = InputErrors {
+        yaw_bias_deg: 1.0,
+        tilt_bias_deg: 2.0,
+        height_scale_error: 0.08,
+    };
+    let err_with_input_errors =
+        |refine: bool| -> Result<(Vec<f64>, usize), Box<dyn std::error::Error>> {
+            let mut c = cfg.reloc.clone();
+            c.refine_pose = refine;
+            let mut rl = Relocalizer::new(c, OrbExtractor::new(cfg.map.features, cam.clone())?);
+            let (mut errs, mut eligible) = (Vec::new(), 0);
+            for s in scenarios
+                .iter()
+                .filter(|s| s["kind"] == "cross" && !s["grass"].as_bool().unwrap_or(false))
+            {
+                let m = maps
+                    .get(s["map"].as_str().unwrap_or_default())
+                    .ok_or("manifest: unknown map")?;
+                let run = RelocRun {
+                    prior_offset_m: [3.0, -3.36],
+                    since_fix0_m: 150.0,
+                    query_every: 3,
+                    apply_fixes: true,
+                    errors: input_errors,
+                };
+                let q = run_reloc(
+                    &PathBuf::from(s["dir"].as_str().unwrap_or_default()),
+                    &cfg,
+                    m,
+                    &mut rl,
+                    run,
+                )?;
+                eligible += q.iter().filter(|r| r.eligible).count();
+                errs.extend(q.iter().filter_map(|r| r.err_m));
+            }
+            Ok((errs, eligible))
+        };
+    let (errs_refined, eligible_ie) = err_with_input_errors(true)?;
+    let (errs_rigid, _) = err_with_input_errors(false)?;
+    eprintln!(
+        "fixes with input errors: refined {} fixes, median {:.2} m, p95 {:.2} m; 2-D fit only {} fixes, median {:.2} m, p95 {:.2} m ({} eligible)",
+        errs_refined.len(),
+        percentile(&errs_refined, 50.0),
+        percentile(&errs_refined, 95.0),
+        errs_rigid.len(),
+        percentile(&errs_rigid, 50.0),
+        percentile(&errs_rigid, 95.0),
+        eligible_ie
+    );
     let out = json!({
+        "reloc_err_m_median_input_errors_refined": percentile(&errs_refined, 50.0),
+        "reloc_err_m_p95_input_errors_refined": percentile(&errs_refined, 95.0),
+        "reloc_fixes_input_errors_refined": errs_refined.len(),
+        "reloc_err_m_median_input_errors_2d": percentile(&errs_rigid, 50.0),
+        "reloc_err_m_p95_input_errors_2d": percentile(&errs_rigid, 95.0),
+        "reloc_fixes_input_errors_2d": errs_rigid.len(),
+        "reloc_eligible_input_errors": eligible_ie,
         "vo_drift_pct_mean": drifts.iter().sum::<f64>() / drifts.len().max(1) as f64,
         "vo_drift_pct_p95": percentile(&drifts, 95.0),
         "vo_legs": drifts.len(),

@@ -94,6 +94,7 @@ fn a_crossing_relocalizes_accurately_and_the_gate_rejects_a_far_estimate() {
         since_fix0_m: 150.0,
         query_every: 3,
         apply_fixes: true,
+        errors: Default::default(),
     };
     let q = run_reloc(&scenarios().join("cross0"), &cfg, &map, &mut reloc, run).unwrap();
     let eligible = q.iter().filter(|r| r.eligible).count();

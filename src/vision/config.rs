@@ -196,6 +196,9 @@ pub struct RelocConfig {
     pub map_sigma_m: f64,
     /// RANSAC iterations.
     pub ransac_iters: usize,
+    /// Re-estimate a fix's camera pose (position, height, attitude corrections) on the image
+    /// instead of trusting the autopilot's attitude and height (docs/vision.md).
+    pub refine_pose: bool,
 }
 
 impl Default for RelocConfig {
@@ -212,6 +215,7 @@ impl Default for RelocConfig {
             max_candidates: 8,
             ransac_iters: 300,
             map_sigma_m: 0.5,
+            refine_pose: true,
         }
     }
 }

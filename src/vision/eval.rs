@@ -217,6 +217,8 @@ pub struct RelocRun {
     pub query_every: usize,
     /// Apply accepted fixes to the odometry (as the daemon would).
     pub apply_fixes: bool,
+    /// Errors of the autopilot's attitude and height the odometry and the queries get.
+    pub errors: InputErrors,
 }
 
 /// Flies a leg on odometry, querying the map; returns every query.
@@ -237,7 +239,8 @@ pub fn run_reloc(
     let mut k = 0usize;
     while let Some(f) = src.next_frame()? {
         let Some(t) = truth.get(&f.seq) else { continue };
-        let pose = t.pose();
+        let true_pose = t.pose();
+        let pose = run.errors.apply(true_pose);
         let vo = vo.get_or_insert_with(|| {
             let p = t.xy();
             VisualOdometry::new(
@@ -253,7 +256,7 @@ pub fn run_reloc(
         if k % run.query_every.max(1) != 0 {
             continue;
         }
-        let proj = GroundProjector::new(&cfg.camera, pose.attitude, pose.height_m);
+        let proj = GroundProjector::new(&cfg.camera, true_pose.attitude, true_pose.height_m);
         let c = proj.center_offset().unwrap_or([0.0; 2]);
         let center = [t.x_e_m + c[0], t.y_n_m + c[1]];
         let short = proj.footprint_width_m(cfg.camera.width_px.min(cfg.camera.height_px));

@@ -49,6 +49,8 @@ pub struct GroundFeatures {
     pub offsets_m: Vec<[f64; 2]>,
     /// Their descriptors.
     pub descriptors: Vec<Descriptor>,
+    /// Their (undistorted) pixels, parallel to `offsets_m`.
+    pub pixels_px: Vec<[f64; 2]>,
 }
 
 /// ORB detector + ground projection.
@@ -152,6 +154,7 @@ impl OrbExtractor {
             d.copy_from_slice(&row[..32]);
             out.offsets_m.push(g);
             out.descriptors.push(d);
+            out.pixels_px.push(*u);
         }
         Ok(out)
     }

@@ -94,8 +94,14 @@ pub struct Relocalizer {
 }
 
 /// Ratio-test matches from the query to one keyframe: (query offset, map point).
-fn matches(cfg: &RelocConfig, q: &GroundFeatures, kf: &MapKeyframe) -> Vec<([f64; 2], [f64; 2])> {
+/// Matched pairs for the 2-D fit: (query ground offset, map point), metres.
+type Pairs = Vec<([f64; 2], [f64; 2])>;
+
+/// Ratio-test matches of the query against one keyframe: (query ground offset, map point),
+/// and the query feature index of each.
+fn matches(cfg: &RelocConfig, q: &GroundFeatures, kf: &MapKeyframe) -> (Pairs, Vec<usize>) {
     let mut out = Vec::new();
+    let mut idx = Vec::new();
     for (qi, qd) in q.descriptors.iter().enumerate() {
         let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, 0);
         for (j, d) in kf.descriptors.iter().enumerate() {
@@ -111,9 +117,10 @@ fn matches(cfg: &RelocConfig, q: &GroundFeatures, kf: &MapKeyframe) -> Vec<([f64
         if best <= cfg.max_hamming && f64::from(best) < cfg.ratio * f64::from(second) {
             let p = kf.points_m[bi];
             out.push((q.offsets_m[qi], [f64::from(p[0]), f64::from(p[1])]));
+            idx.push(qi);
         }
     }
-    out
+    (out, idx)
 }
 
 impl Relocalizer {
@@ -157,10 +164,10 @@ impl Relocalizer {
         }
         let q = self.orb.extract(image, pose)?;
         let max_theta = self.cfg.max_rotation_deg.to_radians();
-        let mut best: Option<(usize, f64, u32, super::ransac::RigidFit)> = None;
+        let mut best: Option<(usize, f64, u32, super::ransac::RigidFit, Vec<Observation>)> = None;
         let mut best_any = (0usize, 0.0f64);
         for kf in cands {
-            let pairs = matches(&self.cfg, &q, kf);
+            let (pairs, qidx) = matches(&self.cfg, &q, kf);
             let Some(fit) = fit_rigid(
                 &pairs,
                 self.cfg.inlier_m,
@@ -179,15 +186,38 @@ impl Relocalizer {
                 && ratio >= self.cfg.min_inlier_ratio
                 && best.as_ref().is_none_or(|b| n > b.0)
             {
-                best = Some((n, ratio, kf.id, fit));
+                let obs = fit
+                    .inliers
+                    .iter()
+                    .filter_map(|&i| {
+                        Some(Observation {
+                            pixel_px: *q.pixels_px.get(*qidx.get(i)?)?,
+                            map_m: pairs[i].1,
+                        })
+                    })
+                    .collect();
+                best = Some((n, ratio, kf.id, fit, obs));
             }
         }
-        let Some((n, ratio, id, fit)) = best else {
+        let Some((n, ratio, id, mut fit, obs)) = best else {
             return Ok(Outcome::Rejected(Rejection::NotVerified {
                 inliers: best_any.0,
                 ratio: best_any.1,
             }));
         };
+        let refined = if self.cfg.refine_pose {
+            refine_pose(&self.orb.camera().cfg, pose, &fit, &obs)
+        } else {
+            None
+        };
+        if let Some(r) = &refined {
+            tracing::debug!(
+                rigid_m = ?fit.position_m, refined_m = ?r.position_m, height_m = r.height_m,
+                droll_deg = r.correction_rad[0].to_degrees(), dpitch_deg = r.correction_rad[1].to_degrees(),
+                rms_px = r.rms_px, "vision: fix pose refined on the image"
+            );
+            fit.position_m = r.position_m;
+        }
         let gate = self.gate_m(prior);
         let dist = (fit.position_m[0] - prior.estimate_m[0])
             .hypot(fit.position_m[1] - prior.estimate_m[1]);
@@ -211,5 +241,322 @@ impl Relocalizer {
             theta_deg: fit.theta_rad.to_degrees(),
             correction_m: dist,
         }))
+    }
+}
+
+/// A verified match for the pose refinement: the query feature's undistorted pixel and the
+/// georeferenced ground point it matched.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// Undistorted pixel (column, row).
+    pub pixel_px: [f64; 2],
+    /// Ground point (east, north), home frame, metres (on flat ground).
+    pub map_m: [f64; 2],
+}
+
+/// A fix's camera pose refined on the image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefinedPose {
+    /// Camera position (east, north), metres.
+    pub position_m: [f64; 2],
+    /// Lens height above the ground, metres.
+    pub height_m: f64,
+    /// Correction to the autopilot's roll, pitch, yaw, radians.
+    pub correction_rad: [f64; 3],
+    /// RMS reprojection error of the observations, pixels.
+    pub rms_px: f64,
+}
+
+/// One-sigma priors of the refinement: how far the autopilot's attitude and height may be
+/// off (measured on PX4 SIH after a GPS cut: roll 1.5-4 deg and height up to 9 % off the
+/// simulator's truth), and the pixel noise of a match (the map's georeferencing at the
+/// ground sample distance dominates it).
+const TILT_SIGMA_RAD: f64 = 0.07;
+const YAW_SIGMA_RAD: f64 = 0.09;
+const HEIGHT_SIGMA_FRAC: f64 = 0.12;
+const PIXEL_SIGMA_PX: f64 = 3.0;
+
+/// The corrections a refinement may find before it is refused (a wrong minimum, or a
+/// geometry that cannot separate tilt from position): 10 deg of tilt, 30 % of height.
+const MAX_TILT_CORRECTION_RAD: f64 = 0.175;
+
+/// The refined pose is taken only if its reprojection RMS is this many times below the
+/// autopilot pose's (at the 2-D fit's position).
+const MIN_RMS_GAIN: f64 = 1.3;
+const MAX_HEIGHT_CORRECTION_FRAC: f64 = 0.3;
+
+/// The camera position a 2-D fit gives is only as good as the attitude and height the
+/// ground offsets were projected with: at 30 m, 1 deg of roll moves every offset, and so the
+/// fix, by half a metre, and a tilt error is a translation to a 2-D fit. Here the pose is
+/// re-estimated from the image itself: Gauss-Newton on the reprojection error of the
+/// verified matches over (east, north, height, roll, pitch, yaw corrections), with the
+/// autopilot's attitude and height as priors (so that a geometry that cannot tell tilt
+/// from position keeps the autopilot's). `None` (keep the 2-D fit) with fewer than 8
+/// observations, no convergence, or corrections beyond the plausible.
+pub fn refine_pose(
+    cam: &super::config::CameraConfig,
+    pose: &FramePose,
+    fit: &super::ransac::RigidFit,
+    obs: &[Observation],
+) -> Option<RefinedPose> {
+    use super::geometry::{AttitudeRad, GroundProjector};
+    use nalgebra::{SMatrix, SVector};
+    if obs.len() < 8 || !pose.height_m.is_finite() || pose.height_m <= 0.0 {
+        return None;
+    }
+    let h0 = pose.height_m;
+    let a0 = pose.attitude;
+    // x = [east, north, height, droll, dpitch, dyaw]; the 2-D fit's heading correction
+    // (anticlockwise) is a yaw correction (clockwise) of the opposite sign.
+    let mut x = SVector::<f64, 6>::new(
+        fit.position_m[0],
+        fit.position_m[1],
+        h0,
+        0.0,
+        0.0,
+        -fit.theta_rad,
+    );
+    let residuals = |x: &SVector<f64, 6>| -> Option<Vec<f64>> {
+        let att = AttitudeRad {
+            roll: a0.roll + x[3],
+            pitch: a0.pitch + x[4],
+            yaw: a0.yaw + x[5],
+        };
+        let proj = GroundProjector::new(cam, att, x[2]);
+        let mut r = Vec::with_capacity(2 * obs.len() + 4);
+        for o in obs {
+            let px = proj.pixel_of([o.map_m[0] - x[0], o.map_m[1] - x[1]])?;
+            r.push((px[0] - o.pixel_px[0]) / PIXEL_SIGMA_PX);
+            r.push((px[1] - o.pixel_px[1]) / PIXEL_SIGMA_PX);
+        }
+        r.push(x[3] / TILT_SIGMA_RAD);
+        r.push(x[4] / TILT_SIGMA_RAD);
+        r.push((x[5] + fit.theta_rad) / YAW_SIGMA_RAD);
+        r.push((x[2] - h0) / (HEIGHT_SIGMA_FRAC * h0));
+        r.iter().all(|v| v.is_finite()).then_some(r)
+    };
+    let cost = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
+    let steps = [1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5];
+    let mut r = residuals(&x)?;
+    let n = obs.len();
+    let pixel_rms = |r: &[f64]| {
+        (r[..2 * n].iter().map(|v| v * v).sum::<f64>() / n as f64).sqrt() * PIXEL_SIGMA_PX
+    };
+    let rms0_px = pixel_rms(&r);
+    let mut c = cost(&r);
+    let mut lambda = 1e-3;
+    let mut converged = false;
+    for _ in 0..20 {
+        let m = r.len();
+        let mut jtj = SMatrix::<f64, 6, 6>::zeros();
+        let mut jtr = SVector::<f64, 6>::zeros();
+        let mut cols: Vec<Vec<f64>> = Vec::with_capacity(6);
+        for (k, h) in steps.iter().enumerate() {
+            let mut xk = x;
+            xk[k] += h;
+            let rk = residuals(&xk)?;
+            cols.push((0..m).map(|i| (rk[i] - r[i]) / h).collect());
+        }
+        for a in 0..6 {
+            jtr[a] = (0..m).map(|i| cols[a][i] * r[i]).sum();
+            for b in a..6 {
+                let v: f64 = (0..m).map(|i| cols[a][i] * cols[b][i]).sum();
+                jtj[(a, b)] = v;
+                jtj[(b, a)] = v;
+            }
+        }
+        let mut stepped = false;
+        for _ in 0..8 {
+            let mut damped = jtj;
+            for k in 0..6 {
+                damped[(k, k)] *= 1.0 + lambda;
+            }
+            let Some(dx) = damped.cholesky().map(|ch| ch.solve(&(-jtr))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let xn = x + dx;
+            if let Some(rn) = residuals(&xn) {
+                let cn = cost(&rn);
+                if cn < c {
+                    let small =
+                        dx.fixed_rows::<3>(0).norm() < 1e-3 && dx.fixed_rows::<3>(3).norm() < 1e-6;
+                    x = xn;
+                    r = rn;
+                    c = cn;
+                    lambda = (lambda * 0.3).max(1e-9);
+                    stepped = true;
+                    converged = small;
+                    break;
+                }
+            }
+            lambda *= 10.0;
+        }
+        if !stepped {
+            converged = true; // no step lowers the cost: at the minimum
+        }
+        if converged {
+            break;
+        }
+    }
+    let rms_px = pixel_rms(&r);
+    // Only a refinement that explains the image clearly better than the autopilot's pose
+    // does: with a right attitude the six free parameters fit the pixel noise, and the 2-D
+    // fit (three) is the more accurate (measured on the bench: 0.11 m median error for the
+    // 2-D fit, 0.29 m refined).
+    let significant = rms0_px > MIN_RMS_GAIN * rms_px;
+    let plausible = significant
+        && x[3].abs() <= MAX_TILT_CORRECTION_RAD
+        && x[4].abs() <= MAX_TILT_CORRECTION_RAD
+        && (x[2] / h0 - 1.0).abs() <= MAX_HEIGHT_CORRECTION_FRAC;
+    (converged && plausible && x.iter().all(|v| v.is_finite())).then_some(RefinedPose {
+        position_m: [x[0], x[1]],
+        height_m: x[2],
+        correction_rad: [x[3], x[4], x[5]],
+        rms_px,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::config::CameraConfig;
+    use crate::vision::geometry::{AttitudeRad, GroundProjector};
+    use crate::vision::ransac::fit_rigid;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Matches a camera at `truth` sees, with the query's ground offsets projected with the
+    /// autopilot's `believed` attitude and height (pixel noise `noise_px`); returns the pairs
+    /// for the 2-D fit and the observations for the refinement.
+    fn scene(
+        cam: &CameraConfig,
+        truth: (AttitudeRad, f64, [f64; 2]),
+        believed: (AttitudeRad, f64),
+        noise_px: f64,
+        seed: u64,
+    ) -> (Pairs, Vec<Observation>) {
+        let (att, h, c) = truth;
+        let real = GroundProjector::new(cam, att, h);
+        let seen = GroundProjector::new(cam, believed.0, believed.1);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut pairs, mut obs) = (Vec::new(), Vec::new());
+        while obs.len() < 120 {
+            // Matches over the right half of the image only: the overlap with a keyframe
+            // beside the track (the hard case for telling tilt from position).
+            let u = rng.gen_range(0.5..1.0) * f64::from(cam.width_px);
+            let v = rng.gen_range(0.0..1.0) * f64::from(cam.height_px);
+            let Some(g) = real.ground_offset(u, v) else {
+                continue;
+            };
+            let map = [c[0] + g[0], c[1] + g[1]];
+            let (nu, nv) = (
+                u + rng.gen_range(-noise_px..=noise_px),
+                v + rng.gen_range(-noise_px..=noise_px),
+            );
+            let Some(q) = seen.ground_offset(nu, nv) else {
+                continue;
+            };
+            pairs.push((q, map));
+            obs.push(Observation {
+                pixel_px: [nu, nv],
+                map_m: map,
+            });
+        }
+        (pairs, obs)
+    }
+
+    fn err(a: [f64; 2], b: [f64; 2]) -> f64 {
+        (a[0] - b[0]).hypot(a[1] - b[1])
+    }
+
+    #[test]
+    fn refinement_removes_the_error_of_a_biased_roll_and_height_that_a_2d_fit_keeps() {
+        let cam = CameraConfig::sitl_default();
+        let truth_att = AttitudeRad {
+            roll: -0.2,
+            pitch: 0.35,
+            yaw: -1.5,
+        };
+        let c = [10.0, 20.0];
+        // As measured on PX4 SIH after the cut: roll 3.5 deg off, height 9 % low, yaw 3 deg.
+        let believed = AttitudeRad {
+            roll: truth_att.roll + 3.5_f64.to_radians(),
+            pitch: truth_att.pitch - 0.5_f64.to_radians(),
+            yaw: truth_att.yaw - 3.0_f64.to_radians(),
+        };
+        let (pairs, obs) = scene(&cam, (truth_att, 33.0, c), (believed, 30.0), 1.0, 7);
+        let fit = fit_rigid(&pairs, 1.0, 8.0_f64.to_radians(), 300, 1).expect("2-D fit");
+        let rigid_err = err(fit.position_m, c);
+        let pose = FramePose {
+            t_us: 0,
+            attitude: believed,
+            height_m: 30.0,
+        };
+        let r = refine_pose(&cam, &pose, &fit, &obs).expect("refined");
+        let refined_err = err(r.position_m, c);
+        eprintln!("2-D fit {rigid_err:.2} m off, refined {refined_err:.2} m off: {r:?}");
+        assert!(
+            rigid_err > 1.5,
+            "the 2-D fit was already good: {rigid_err:.2} m"
+        );
+        assert!(
+            refined_err < 0.5 && refined_err < 0.3 * rigid_err,
+            "2-D fit {rigid_err:.2} m, refined {refined_err:.2} m ({r:?})"
+        );
+        assert!((r.height_m - 33.0).abs() < 1.5, "{r:?}");
+        assert!(
+            (r.correction_rad[0] + 3.5_f64.to_radians()).abs() < 1.0_f64.to_radians(),
+            "{r:?}"
+        );
+    }
+
+    #[test]
+    fn a_right_attitude_keeps_the_2d_fit() {
+        let cam = CameraConfig::sitl_default();
+        let att = AttitudeRad {
+            roll: 0.05,
+            pitch: -0.1,
+            yaw: 0.7,
+        };
+        let c = [-40.0, 5.0];
+        let (pairs, obs) = scene(&cam, (att, 30.0, c), (att, 30.0), 1.0, 11);
+        let fit = fit_rigid(&pairs, 1.0, 5.0_f64.to_radians(), 300, 2).expect("2-D fit");
+        let pose = FramePose {
+            t_us: 0,
+            attitude: att,
+            height_m: 30.0,
+        };
+        assert!(err(fit.position_m, c) < 0.3, "{fit:?}");
+        // Six parameters would only fit the pixel noise: no significant gain, no refinement.
+        let r = refine_pose(&cam, &pose, &fit, &obs);
+        assert!(r.is_none(), "{r:?}");
+    }
+
+    #[test]
+    fn too_few_or_non_finite_observations_keep_the_2d_fit() {
+        let cam = CameraConfig::sitl_default();
+        let pose = FramePose {
+            t_us: 0,
+            attitude: AttitudeRad::default(),
+            height_m: 30.0,
+        };
+        let fit = super::super::ransac::RigidFit {
+            position_m: [0.0, 0.0],
+            theta_rad: 0.0,
+            inliers: vec![],
+            rms_m: 0.0,
+        };
+        let o = Observation {
+            pixel_px: [f64::NAN, 1.0],
+            map_m: [0.0, 0.0],
+        };
+        assert!(refine_pose(&cam, &pose, &fit, &[o; 3]).is_none());
+        assert!(refine_pose(&cam, &pose, &fit, &[o; 20]).is_none());
+        let nan_height = FramePose {
+            height_m: f64::NAN,
+            ..pose
+        };
+        assert!(refine_pose(&cam, &nan_height, &fit, &[o; 20]).is_none());
     }
 }
