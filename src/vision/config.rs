@@ -153,6 +153,11 @@ pub struct MapConfig {
     /// Keyframes kept at most; beyond it the map is culled to 90 %, keeping the way home
     /// (bounded memory).
     pub max_keyframes: usize,
+    /// A keyframe needs the lens at least this high above the ground, metres: the climb out
+    /// of home sees a few metres of ground whose every height error is magnified at the
+    /// homing height (measured on PX4 SIH: fixes on the take-off keyframe were 6.5 m off
+    /// where the others were 2.3 m).
+    pub min_height_m: f64,
 }
 
 impl Default for MapConfig {
@@ -161,6 +166,7 @@ impl Default for MapConfig {
             min_overlap: 0.6,
             features: 500,
             max_keyframes: 20_000,
+            min_height_m: 10.0,
         }
     }
 }
@@ -304,6 +310,9 @@ impl VisionConfig {
                 "map.max_keyframes = {}: at least 10",
                 m.max_keyframes
             ));
+        }
+        if !(m.min_height_m.is_finite() && (0.0..=1000.0).contains(&m.min_height_m)) {
+            errors.push(format!("map.min_height_m = {}: 0..=1000", m.min_height_m));
         }
         let r = &self.reloc;
         if !(r.alpha > 0.0 && r.alpha < 1.0) {

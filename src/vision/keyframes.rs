@@ -274,6 +274,9 @@ impl KeyframeMap {
         pose: &FramePose,
         camera_m: [f64; 2],
     ) -> Result<Option<u32>, VisionError> {
+        if !(pose.height_m >= self.cfg.min_height_m) {
+            return Ok(None); // too low (the take-off climb), or no height
+        }
         let cam = orb.camera().cfg.clone();
         let proj = GroundProjector::new(&cam, pose.attitude, pose.height_m);
         let Some(c) = proj.center_offset() else {
@@ -441,6 +444,47 @@ mod tests {
             points_m: vec![[x as f32, 0.0]; 10],
             descriptors: vec![[0; 32]; 10],
         }
+    }
+
+    #[test]
+    fn no_keyframe_below_the_minimum_height_or_without_one() {
+        use crate::vision::camera::CameraModel;
+        use crate::vision::config::CameraConfig;
+        use crate::vision::geometry::AttitudeRad;
+        use opencv::core::{CV_8UC1, Scalar};
+        let cam_cfg = CameraConfig::sitl_default();
+        let cam = CameraModel::new(&cam_cfg).expect("camera");
+        let mut orb = OrbExtractor::new(500, cam).expect("orb");
+        // Textured enough: a checkerboard of 16 px squares.
+        let (w, h) = (cam_cfg.width_px as i32, cam_cfg.height_px as i32);
+        let mut img =
+            Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0)).expect("mat");
+        for r in 0..h {
+            for c in 0..w {
+                if ((r / 16) + (c / 16)) % 2 == 0 {
+                    *img.at_2d_mut::<u8>(r, c).expect("px") = 255;
+                }
+            }
+        }
+        let mut m = KeyframeMap::new(MapConfig::default());
+        let pose = |height_m: f64| FramePose {
+            t_us: 1,
+            attitude: AttitudeRad::default(),
+            height_m,
+        };
+        for low in [0.5, 9.9, f64::NAN] {
+            assert_eq!(
+                m.offer(&mut orb, &img, &pose(low), [0.0, 0.0])
+                    .expect("offer"),
+                None,
+                "{low}"
+            );
+        }
+        assert!(
+            m.offer(&mut orb, &img, &pose(30.0), [0.0, 0.0])
+                .expect("offer")
+                .is_some()
+        );
     }
 
     #[test]
