@@ -274,7 +274,7 @@ impl KeyframeMap {
         pose: &FramePose,
         camera_m: [f64; 2],
     ) -> Result<Option<u32>, VisionError> {
-        if !(pose.height_m >= self.cfg.min_height_m) {
+        if pose.height_m.is_nan() || pose.height_m < self.cfg.min_height_m {
             return Ok(None); // too low (the take-off climb), or no height
         }
         let cam = orb.camera().cfg.clone();
