@@ -57,6 +57,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // The bench georeferences its keyframes with the renderer's truth: no map error to add
     // to a fix's covariance (in flight, map_sigma_m stands for the autopilot's GPS error).
     cfg.reloc.map_sigma_m = 0.0;
+    // As the daemon runs it with the default homing.alpha_deg (10): a fix is accepted at
+    // the heading error the planner allows (docs/vision.md).
+    cfg.reloc.max_rotation_deg = 10.0;
     cfg.validate()?;
     let cam = CameraModel::new(&cfg.camera)?;
     let scenarios = manifest["scenarios"]

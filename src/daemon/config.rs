@@ -337,6 +337,13 @@ impl Config {
         if planner.is_finite() && reloc.alpha < planner {
             reloc.alpha = planner;
         }
+        // The planner assumes the heading is off by up to alpha: a fix must be accepted at
+        // that rotation too (on PX4 SIH the yaw estimate moved 4-10 degrees after the GPS cut,
+        // and a 5-degree limit refused every fix).
+        let alpha_deg = self.homing.alpha_deg;
+        if alpha_deg.is_finite() && reloc.max_rotation_deg < alpha_deg {
+            reloc.max_rotation_deg = alpha_deg;
+        }
         VisionConfig {
             camera: v.camera.clone().unwrap_or_else(CameraConfig::sitl_default),
             vo: v.vo.clone(),
@@ -827,6 +834,16 @@ mod tests {
         assert!((a - 2.0 * (5.0f64).to_radians().sin()).abs() < 1e-12, "{a}");
         cfg.vision.reloc.alpha = 0.5;
         assert_eq!(cfg.vision_config().reloc.alpha, 0.5);
+    }
+
+    #[test]
+    fn a_fix_is_accepted_at_the_heading_error_the_planner_allows() {
+        let mut cfg = Config::default();
+        cfg.homing.alpha_deg = 10.0;
+        assert_eq!(cfg.vision.reloc.max_rotation_deg, 5.0);
+        assert_eq!(cfg.vision_config().reloc.max_rotation_deg, 10.0);
+        cfg.vision.reloc.max_rotation_deg = 12.0;
+        assert_eq!(cfg.vision_config().reloc.max_rotation_deg, 12.0);
     }
 
     #[test]
