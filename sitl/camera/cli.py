@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("world")
     g.add_argument("--seed", type=int, default=1, help="world / sensor seed (default 1)")
     g.add_argument("--world-res-m", type=float, default=0.125, help="texture ground resolution, m/px (default 0.125)")
+    g.add_argument("--relief-m", type=float, default=0.0,
+                   help="terrain relief: hills within +-R m of the home ground (sitl/terrain.py; default 0 = flat)")
+    g.add_argument("--terrain-seed", type=int, default=None,
+                   help="seed of the relief (default: --seed); give the fake autopilot's --terrain-seed the same")
     g.add_argument("--cache-tiles", type=int, default=192, help="tile cache size in tiles (~0.7 MiB each; default 192)")
     g = p.add_argument_group("camera")
     g.add_argument("--width", type=int, default=640)
@@ -131,7 +135,11 @@ class App:
             raise SystemExit("--rate-hz must be within 1..120")
         if not (10.0 <= a.rate_hz <= 30.0):
             log.warning("--rate-hz %.1f is outside the intended 10-30 Hz", a.rate_hz)
-        self.world = World(WorldConfig(seed=a.seed, res_m_px=a.world_res_m, max_cached_tiles=a.cache_tiles))
+        try:
+            self.world = World(WorldConfig(seed=a.seed, res_m_px=a.world_res_m, max_cached_tiles=a.cache_tiles,
+                                           relief_m=a.relief_m, terrain_seed=a.terrain_seed))
+        except ValueError as e:
+            raise SystemExit(f"--relief-m: {e}") from None
         mr = [math.radians(v) for v in _floats(a.mount_rpy_deg, 3)]
         self.cam = CameraModel(a.width, a.height, a.hfov_deg, a.k1, a.k2, mount_rotation(*mr))
         sc = SensorConfig(enabled=not a.no_sensor, read_noise_dn=a.read_noise_dn, shot_noise_dn2_per_dn=a.shot_noise,
@@ -167,6 +175,7 @@ class App:
         """Static stream description (also written as camera.json)."""
         return {"format": "GRAY8" if not self.a.color else "BGR8", "rate_hz": self.a.rate_hz,
                 "intrinsics": self.cam.intrinsics(), "seed": self.a.seed, "world_res_m_px": self.world.cfg.res_m_px,
+                "relief_m": self.world.terrain.relief_m, "terrain_seed": self.world.terrain.seed,
                 "timestamps": "t_us = exposure mid-time, µs on the autopilot boot time base",
                 "files": "<seq:06d>.png, listed in timestamps.csv"}
 
@@ -196,6 +205,7 @@ class App:
         if self.truth is not None:
             rec = {"seq": seq, "t_us": t_us, "t_s": round(fr.t_s, 6)}
             rec.update({k: round(v, 9) for k, v in pose.to_dict().items() if k != "t_s"})
+            rec.update({"ground_u_m": round(fr.ground_u_m, 4), "height_agl_m": round(pose.z_u_m - fr.ground_u_m, 4)})
             if fr.center_ground_m is not None:
                 cx, cy = fr.center_ground_m
                 rec.update({"center_x_e_m": round(cx, 4), "center_y_n_m": round(cy, 4),
@@ -354,6 +364,7 @@ class App:
         warm = run(lambda t: self.renderer.render(tr.pose_at(t), t, pose_at=tr.pose_at, color=a.color))
         ideal = run(lambda t: self.renderer.ideal(tr.pose_at(t)))
         res = {"frames": n, "size": f"{a.width}x{a.height}", "height_m": a.height_m, "speed_m_s": a.speed_m_s,
+               "relief_m": a.relief_m,
                "fps_cold_incl_tile_generation": round(n / cold, 1), "fps_warm_full_pipeline": round(n / warm, 1),
                "fps_warm_ideal_warp_only": round(n / ideal, 1), "ms_per_frame_warm": round(1e3 * warm / n, 2),
                "tiles_generated": st["tiles_generated"], "tile_gen_ms_mean": round(st["tile_gen_ms_mean"], 1),

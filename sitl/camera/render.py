@@ -11,6 +11,16 @@ For a pose the renderer
    with ``cv2.warpPerspective`` (no distortion) or ``cv2.remap`` through the
    precomputed undistortion grid (k1/k2 set);
 4. hands the ideal image to the sensor model (blur, exposure, noise).
+
+With terrain relief (``world.terrain.enabled``, sitl/terrain.py) step 3 is a true
+perspective projection of the height field instead: the line of sight of every node of a
+coarse grid of image pixels (``relief_grid_px`` apart) is intersected with the terrain
+(Newton iterations from the hit of the flat ground at the height under the camera), the
+ground coordinates are interpolated bilinearly to every pixel (the terrain is smooth at
+that scale: see tests/sitl/test_camera_relief.py for the error) and the mosaic is sampled
+there with ``cv2.remap``. Parallax is real: a hill top moves faster across the image than
+the valley floor. No occlusion (slopes stay below the lines of sight for relief <= 30 m at
+nadir). The mip level uses the height above the ground hit by the optical axis.
 """
 
 from __future__ import annotations
@@ -23,7 +33,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .geometry import CameraModel, ground_to_pixel, homography_ground_to_image, pixel_to_ground, rot_enu_from_cam
+from .geometry import (CameraModel, ground_to_pixel, homography_ground_to_image, pixel_rays_enu, pixel_to_ground,
+                       rot_enu_from_cam)
 from .pose import Pose
 from .regions import Region
 from .sensor import SensorModel
@@ -55,6 +66,8 @@ class RenderOptions:
     force_level: int | None = None
     max_mosaic_px: int = 4096
     min_height_m: float = 0.3    # the camera never gets closer to the ground (landing gear)
+    relief_grid_px: int = 8      # relief: pixel spacing of the exactly ray-cast grid
+    relief_newton_iters: int = 4  # relief: Newton iterations per grid node (3: 0.6 mm, 4: 1e-10 m)
 
 
 @dataclass
@@ -69,6 +82,7 @@ class Frame:
     blur_px: tuple[float, float]    # image motion during the exposure (px)
     level: int                      # mip level used
     center_ground_m: tuple[float, float] | None  # where the optical axis meets the ground
+    ground_u_m: float = 0.0         # ground height right under the camera (0 without relief)
 
 
 class Renderer:
@@ -89,16 +103,91 @@ class Renderer:
                                        [[camera.cx_px, camera.cy_px]]])
         self._center = np.array([[camera.cx_px, camera.cy_px]])
         self.last_level = 0
+        self.terrain = world.terrain
+        self._relief_cache: tuple[Pose, tuple] | None = None
+        if self.terrain.enabled:
+            g = max(1, int(self.opt.relief_grid_px))
+            nu, nv = -(-(w - 1) // g) + 1, -(-(h - 1) // g) + 1
+            gu, gv = np.meshgrid(np.arange(nu) * float(g), np.arange(nv) * float(g))
+            self._node_shape = gv.shape
+            # the grid nodes, then the principal point (the optical axis) as one more ray
+            xy = camera.pixel_to_normalized(np.vstack([np.stack([gu.ravel(), gv.ravel()], 1), self._center]))
+            self._node_rays_cam = np.column_stack([xy, np.ones(len(xy))])
+            u, v = np.meshgrid(np.arange(w, dtype=np.float32) / g, np.arange(h, dtype=np.float32) / g)
+            self._node_map = (u, v)  # every output pixel in node-grid coordinates
 
     # ---- geometry helpers ------------------------------------------------------------
     def clamp(self, pose: Pose) -> Pose:
-        """The pose with the height raised to ``min_height_m`` if it is lower (landed vehicle)."""
-        if pose.z_u_m >= self.opt.min_height_m:
+        """The pose with the height raised to ``min_height_m`` above the ground under it if it is
+        lower (landed vehicle, or a hill higher than the barometric height)."""
+        floor = self.opt.min_height_m + (float(self.terrain.height_m(pose.x_e_m, pose.y_n_m))
+                                         if self.terrain.enabled else 0.0)
+        if pose.z_u_m >= floor:
             return pose
-        return dataclasses.replace(pose, z_u_m=self.opt.min_height_m)
+        return dataclasses.replace(pose, z_u_m=floor)
+
+    def ground_under(self, pose: Pose) -> float:
+        """Ground height (m, ENU up) right under the camera: 0 on flat ground."""
+        return float(self.terrain.height_m(pose.x_e_m, pose.y_n_m)) if self.terrain.enabled else 0.0
+
+    def axis_ground(self, pose: Pose) -> tuple[float, float, float] | None:
+        """Where the optical axis meets the ground (x, y, z), None if it misses it."""
+        if self.terrain.enabled:
+            hit = self.relief_nodes(pose)[3]
+            return None if hit is None else (hit[0], hit[1], float(self.terrain.height_m(hit[0], hit[1])))
+        g = pixel_to_ground(pose, self.cam, self._center)[0]
+        return (float(g[0]), float(g[1]), 0.0) if np.all(np.isfinite(g)) else None
+
+    def _flat_equivalent(self, pose: Pose) -> Pose:
+        """Relief: the pose lowered by the ground height where the optical axis meets it (the
+        local flat-ground stand-in for the mip level and the motion blur)."""
+        if not self.terrain.enabled:
+            return pose
+        hit = self.axis_ground(pose)
+        z0 = hit[2] if hit is not None else self.ground_under(pose)
+        return dataclasses.replace(pose, z_u_m=max(pose.z_u_m - z0, 1e-3))
+
+    def relief_nodes(self, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float] | None]:
+        """Ray-cast grid: ground x, y (m) and slant range (m, inf = no hit) of every grid node,
+        and the ground point (x, y) of the optical axis (None if it misses)."""
+        c = self._relief_cache
+        if c is not None and c[0] == pose:
+            return c[1]
+        r = rot_enu_from_cam(pose.roll_rad, pose.pitch_rad, pose.yaw_rad, self.cam)
+        d = self._node_rays_cam @ r.T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        ox, oy, oz = pose.x_e_m, pose.y_n_m, pose.z_u_m
+        down = dz < -1e-6
+        h0 = self.ground_under(pose)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(down, (oz - h0) / -dz, 0.0)
+            for _ in range(max(1, self.opt.relief_newton_iters)):  # g(s) = oz + s dz - h(o + s d) = 0
+                h, gx, gy = self.terrain.height_and_gradient(ox + s * dx, oy + s * dy)
+                g = oz + s * dz - h
+                dg = np.minimum(dz - (gx * dx + gy * dy), -0.05)  # grazing rays: bounded step
+                s = np.maximum(s - g / dg, 0.0)
+            h = self.terrain.height_m(ox + s * dx, oy + s * dy)
+            ok = down & (np.abs(oz + s * dz - h) < 0.05)
+        s = np.where(ok, s, np.inf)
+        gx, gy = ox + np.where(ok, s, 0.0) * dx, oy + np.where(ok, s, 0.0) * dy
+        shape = self._node_shape
+        axis = (float(gx[-1]), float(gy[-1])) if ok[-1] else None
+        out = (gx[:-1].reshape(shape), gy[:-1].reshape(shape), s[:-1].reshape(shape), axis)
+        self._relief_cache = (pose, out)
+        return out
 
     def footprint(self, pose: Pose) -> tuple[tuple[float, float, float, float], bool]:
         """Ground bbox (x0, y0, x1, y1) seen by the image, and whether some rays are clamped (haze)."""
+        if self.terrain.enabled:
+            gx, gy, s, _ = self.relief_nodes(pose)
+            seen = s <= self.opt.max_range_m
+            clamped = not bool(seen.all())
+            if not seen.any():
+                return (pose.x_e_m - 1.0, pose.y_n_m - 1.0, pose.x_e_m + 1.0, pose.y_n_m + 1.0), True
+            res = self.world.res_m(0) * self.opt.relief_grid_px  # interpolation may reach a node beyond
+            return (float(gx[seen].min() - res), float(gy[seen].min() - res), float(gx[seen].max() + res),
+                    float(gy[seen].max() + res)), clamped
         c = np.array([pose.x_e_m, pose.y_n_m, pose.z_u_m])
         r = rot_enu_from_cam(pose.roll_rad, pose.pitch_rad, pose.yaw_rad, self.cam)
         xy = self.cam.pixel_to_normalized(self._border)
@@ -121,6 +210,7 @@ class Renderer:
 
     def gsd_m(self, pose: Pose) -> float:
         """Finest ground sample distance at the principal point (m/px); inf if the axis misses the ground."""
+        pose = self._flat_equivalent(pose)
         uv = np.array([[self.cam.cx_px, self.cam.cy_px], [self.cam.cx_px + 1, self.cam.cy_px],
                        [self.cam.cx_px, self.cam.cy_px + 1]])
         g = pixel_to_ground(pose, self.cam, uv)
@@ -163,11 +253,17 @@ class Renderer:
         """Image displacement of the ground point at the principal point during the exposure (px)."""
         if pose_at is None or exposure_s <= 0:
             return 0.0, 0.0
-        g = pixel_to_ground(pose, self.cam, self._center)
+        dz = pose.z_u_m - self._flat_equivalent(pose).z_u_m  # relief: the ground plane at the axis' hit
+
+        def lowered(p: Pose) -> Pose:
+            p = self.clamp(p)
+            return dataclasses.replace(p, z_u_m=p.z_u_m - dz) if dz else p
+
+        g = pixel_to_ground(lowered(pose), self.cam, self._center)
         if not np.all(np.isfinite(g)):
             return 0.0, 0.0
-        pa, _ = ground_to_pixel(self.clamp(pose_at(t_s - exposure_s / 2)), self.cam, g)
-        pb, _ = ground_to_pixel(self.clamp(pose_at(t_s + exposure_s / 2)), self.cam, g)
+        pa, _ = ground_to_pixel(lowered(pose_at(t_s - exposure_s / 2)), self.cam, g)
+        pb, _ = ground_to_pixel(lowered(pose_at(t_s + exposure_s / 2)), self.cam, g)
         v = pb[0] - pa[0]
         if not np.all(np.isfinite(v)):
             return 0.0, 0.0
@@ -188,7 +284,7 @@ class Renderer:
             if w >= 0.5:
                 lvl += 1
         if clamped:
-            img[self._haze_mask(pose)] = self.opt.haze_dn if what == "gray" else int(Region.NONE)
+            img[self._relief_haze(pose) if self.terrain.enabled else self._haze_mask(pose)] = self.opt.haze_dn if what == "gray" else int(Region.NONE)
         if what == "gray":
             self.last_level = lvl
         return img, lvl
@@ -199,12 +295,21 @@ class Renderer:
         pad = 2 * res
         tr = self.world.tile_range((bbox[0] - pad, bbox[1] - pad, bbox[2] + pad, bbox[3] + pad))
         mos, x0, y1, res = self.world.mosaic(lvl, *tr, what=what)
+        interp = cv2.INTER_LINEAR if what == "gray" else cv2.INTER_NEAREST
+        border = self.opt.haze_dn if what == "gray" else int(Region.NONE)
+        if self.terrain.enabled:  # per-pixel ground point of the height field -> mosaic texel
+            gx, gy, s, _ = self.relief_nodes(pose)
+            far = -1e6  # no hit: outside the mosaic (haze border)
+            nu = np.where(np.isfinite(s), (gx - x0) / res - 0.5, far).astype(np.float32)
+            nv = np.where(np.isfinite(s), (y1 - gy) / res - 0.5, far).astype(np.float32)
+            u, v = self._node_map
+            mx = cv2.remap(nu, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            my = cv2.remap(nv, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            return cv2.remap(mos, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
         # mosaic texel (u, v) -> ground: x = x0 + (u + 0.5) res, y = y1 - (v + 0.5) res
         a = np.array([[res, 0.0, x0 + 0.5 * res], [0.0, -res, y1 - 0.5 * res], [0.0, 0.0, 1.0]])
         h_img_from_mos = homography_ground_to_image(pose, self.cam) @ a
         w, h = self.cam.width_px, self.cam.height_px
-        interp = cv2.INTER_LINEAR if what == "gray" else cv2.INTER_NEAREST
-        border = self.opt.haze_dn if what == "gray" else int(Region.NONE)
         if not self.cam.has_distortion:
             return cv2.warpPerspective(mos, h_img_from_mos, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT,
                                        borderValue=border)
@@ -214,6 +319,13 @@ class Renderer:
         mx = (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den
         my = (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
         return cv2.remap(mos, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+    def _relief_haze(self, pose: Pose) -> np.ndarray:
+        """Relief: pixels whose line of sight misses the terrain or exceeds max_range_m."""
+        s = self.relief_nodes(pose)[2]
+        far = (~(s <= self.opt.max_range_m)).astype(np.float32)
+        u, v = self._node_map
+        return cv2.remap(far, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) > 0.5
 
     def _haze_mask(self, pose: Pose) -> np.ndarray:
         """Pixels whose line of sight misses the ground or exceeds max_range_m."""
@@ -249,6 +361,6 @@ class Renderer:
             lut[:len(_TINT), 0, :] = np.clip(_TINT * 128.0, 0, 255).astype(np.uint8)
             tint = cv2.LUT(cv2.merge([cls, cls, cls]), lut)
             bgr = cv2.multiply(cv2.merge([gray, gray, gray]), tint, scale=1.0 / 128.0)
-        cg = pixel_to_ground(pose, self.cam, self._center)[0]
-        center = (float(cg[0]), float(cg[1])) if np.all(np.isfinite(cg)) else None
-        return Frame(t, gray, bgr, exposure_s, gain, blur, lvl, center)
+        hit = self.axis_ground(pose)
+        center = (hit[0], hit[1]) if hit is not None else None
+        return Frame(t, gray, bgr, exposure_s, gain, blur, lvl, center, self.ground_under(pose))

@@ -1,7 +1,8 @@
 """Seeded, lazily tiled ground texture of the synthetic world.
 
 Frame: local ENU, ``x_e_m`` east, ``y_n_m`` north, metres; ground is the plane
-z = 0. The world is unbounded (tiles are generated on demand from the seed);
+z = 0, or with ``relief_m > 0`` the height field ``World.terrain`` (sitl/terrain.py, shared
+with the fake autopilot's rangefinder; the texture is draped over it as seen from above). The world is unbounded (tiles are generated on demand from the seed);
 benchmarks normally stay within a few km of the origin.
 
 Tiles: ``tile_px`` x ``tile_px`` texels of ``res_m_px`` metres (defaults
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..terrain import Terrain
 from .layout import BLOCK_KINDS, Layout
 from .noise import mix_seed, periodic_patch
 from .raster import TileRaster
@@ -42,6 +44,8 @@ class WorldConfig:
     sun_azimuth_deg: float = 150.0   # direction *towards* the sun, clockwise from north (deg)
     sun_elevation_deg: float = 55.0  # sun elevation above the horizon (deg)
     grass_period_px: int = 64        # period of the repetitive grass pattern (texels; 8 m)
+    relief_m: float = 0.0            # terrain relief bound (m); 0 = flat ground (sitl/terrain.py)
+    terrain_seed: int | None = None  # seed of the relief (default: ``seed``)
 
 
 @dataclass
@@ -83,6 +87,7 @@ class World:
         if cfg.tile_px % (1 << (cfg.levels - 1)):
             raise ValueError("tile_px must be divisible by 2**(levels-1)")
         self.cfg = cfg
+        self.terrain = Terrain(cfg.seed if cfg.terrain_seed is None else cfg.terrain_seed, cfg.relief_m)
         self.layout = Layout(cfg.seed, cfg.block_m, sun_azimuth_deg=cfg.sun_azimuth_deg)
         self.grass_patch = periodic_patch(cfg.grass_period_px, mix_seed(cfg.seed, 0x6A55), peak_wavelength_px=9.0)
         self._tiles: OrderedDict[tuple[int, int], Tile] = OrderedDict()
