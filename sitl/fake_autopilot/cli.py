@@ -23,6 +23,7 @@ from .core import FakeAutopilot
 from .geo import LatLonAlt
 from .link import MavlinkLink, TruthSinks, check_mavlink_url, parse_host_port
 from .scenario import ScenarioError, default_scenario, load_scenario
+from .terrain_link import Rangefinder, Terrain
 
 log = logging.getLogger("fake_autopilot")
 
@@ -52,6 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send an INFO STATUSTEXT on every mode change (real autopilots do not)")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing: 64 hex digits, or a passphrase (key = its SHA-256), as the daemon reads it")
+    p.add_argument("--relief-m", type=float, default=0.0,
+                   help="terrain relief of the world (sitl/terrain.py), as the camera renderer's --relief-m")
+    p.add_argument("--terrain-seed", type=int, default=1,
+                   help="seed of the relief: the camera renderer's --terrain-seed, or its --seed (default 1)")
+    p.add_argument("--rangefinder", action="store_true",
+                   help="fit a downward rangefinder: DISTANCE_SENSOR (PITCH_270, cm) to the terrain")
+    p.add_argument("--rangefinder-range-m", default="0.2,100",
+                   help="rangefinder MIN,MAX distance in m (default %(default)s)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -82,8 +91,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     h.alt_m if args.home_alt is None else args.home_alt,
                 ),
             )
+        terrain = Terrain(args.terrain_seed, args.relief_m)
+        rangefinder = None
+        if args.rangefinder:
+            lo, hi = (float(v) for v in args.rangefinder_range_m.split(","))
+            rangefinder = Rangefinder(lo, hi)
         ap = FakeAutopilot(args.flavour, scenario, seed=args.seed, sysid=args.sysid, compid=args.compid,
-                           announce_modes=args.announce_modes)
+                           announce_modes=args.announce_modes, terrain=terrain, rangefinder=rangefinder)
     except ScenarioError as exc:
         print(f"fake_autopilot: {exc}", file=sys.stderr)
         return 2

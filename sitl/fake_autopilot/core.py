@@ -29,6 +29,7 @@ from .flavours import (
     MAV_RESULT_UNSUPPORTED,
     MSG_ATTITUDE,
     MSG_AUTOPILOT_VERSION,
+    MSG_DISTANCE_SENSOR,
     MSG_EXTENDED_SYS_STATE,
     MSG_GLOBAL_POSITION_INT,
     MSG_GPS_RAW_INT,
@@ -46,6 +47,7 @@ from .flavours import (
     make_rules,
 )
 from .geo import LatLonAlt, LocalTangentPlane, wrap_pi
+from .terrain_link import Rangefinder, Terrain
 from .gps import GpsModel, GpsSample
 from .scenario import Event, Scenario
 from .vehicle import Demand, HorizontalKind, Multicopter, WindModel, climb_towards, velocity_towards
@@ -105,8 +107,15 @@ class FakeAutopilot:
         sysid: int = 1,
         compid: int = 1,
         announce_modes: bool = False,
+        terrain: Optional[Terrain] = None,
+        rangefinder: Optional[Rangefinder] = None,
     ) -> None:
         self.sc = scenario
+        self.terrain = terrain or Terrain(1, 0.0)
+        """Ground height of the world (sitl/terrain.py, the camera renderer's too); flat by default.
+        The barometric height (``u_m``) stays relative to the home ground."""
+        self.rangefinder = rangefinder
+        """Downward rangefinder (DISTANCE_SENSOR), None: not fitted."""
         self.flavour = flavour
         self.rules: Rules = make_rules(flavour, scenario)
         for ev in scenario.events:
@@ -193,6 +202,7 @@ class FakeAutopilot:
             MSG_VFR_HUD: self._msg_vfr_hud,
             MSG_HOME_POSITION: self._msg_home_position,
             MSG_EXTENDED_SYS_STATE: self._msg_extended_sys_state,
+            MSG_DISTANCE_SENSOR: self._msg_distance_sensor,
         }
         # Prime the estimator so that t = 0 already has a position (if GPS is healthy).
         self._sample_gps()
@@ -319,6 +329,7 @@ class FakeAutopilot:
             "wind_n_m_s": round(self.wind_n_m_s, 3),
             "link_up": not self.link_down,
             "ekf_source_set": getattr(self.rules, "source_set", None),
+            "ground_u_m": round(self.terrain.height_m(s.e_m, s.n_m), 4),
         }
 
     # ================================================================ actions (also used by rules)
@@ -947,6 +958,21 @@ class FakeAutopilot:
         return mavlink.MAVLink_attitude_message(
             self._boot_ms(), s.roll_rad + n.gauss(0, 0.002), s.pitch_rad + n.gauss(0, 0.002), wrap_pi(s.yaw_rad),
             s.roll_rate_rad_s, s.pitch_rate_rad_s, s.yaw_rate_rad_s,
+        )
+
+    def _msg_distance_sensor(self) -> Any:
+        """DISTANCE_SENSOR of the downward rangefinder: the range along the body's down axis to
+        the terrain, in cm (MAVLink: readings outside [min, max] are invalid; out of range
+        high is sent as max + 1 cm, below min as what it reads)."""
+        rf = self.rangefinder
+        if rf is None:
+            return None
+        s = self.vehicle.state
+        r = rf.range_m(self.terrain, (s.e_m, s.n_m, s.u_m), s.roll_rad, s.pitch_rad, s.yaw_rad, self._noise)
+        cm = rf.max_cm + 1 if r is None else max(0, min(65535, int(round(r * 100.0))))
+        return mavlink.MAVLink_distance_sensor_message(
+            self._boot_ms(), rf.min_cm, rf.max_cm, cm, mavlink.MAV_DISTANCE_SENSOR_LASER, 0,
+            mavlink.MAV_SENSOR_ROTATION_PITCH_270, rf.covariance_cm2,
         )
 
     def _msg_vfr_hud(self) -> Any:

@@ -461,3 +461,55 @@ def test_global_int_setpoint_odometry_and_command_int() -> None:
     h.ap.gps_fail("stop")
     h.run(12.0, every=odometry, step_s=0.1)
     assert h.ap.mode.name == "GUIDED" and h.ap.ekf.aid.value == "extnav"
+
+
+# ------------------------------------------------------------------------------- terrain, rangefinder
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_rangefinder_measures_the_height_above_the_shared_terrain(flavour: str) -> None:
+    """Over a relief the DISTANCE_SENSOR (downward, cm, min/max) is the range to the same height
+    field the camera renderer draws; the barometric height stays relative to home; without
+    a rangefinder nothing is sent."""
+    from fake_autopilot.core import FakeAutopilot
+    from fake_autopilot.scenario import parse_scenario
+    from fake_autopilot.terrain_link import Rangefinder, Terrain
+
+    terrain = Terrain(1, 30.0)
+    sc = parse_scenario({"takeoff_alt_m": 40, "cruise_speed_m_s": 8, "auto": {"arm_at_s": 0.5},
+                         "mission": [{"e_m": 150.0, "n_m": 0.0}]})
+    h = Harness(flavour, None)
+    h.ap = FakeAutopilot(flavour, sc, terrain=terrain, rangefinder=Rangefinder(0.2, 100.0))
+    bare = Harness(flavour, None)
+    if flavour == "ardupilot":
+        for x in (h, bare):
+            assert x.command(SET_INTERVAL, 132, 100_000) == MAV_RESULT_ACCEPTED
+    pairs: list[tuple[float, float, float]] = []
+    seen = [0]
+
+    def watch(x: Harness) -> None:
+        # one physics step per advance: the state now is the one the last messages were made from
+        new = [m for _, m in x.sent[seen[0]:] if m.get_type() == "DISTANCE_SENSOR"]
+        seen[0] = len(x.sent)
+        st = x.ap.vehicle.state
+        if new and st.u_m > 20.0 and abs(st.roll_rad) < 0.03 and abs(st.pitch_rad) < 0.03:
+            agl = st.u_m - terrain.height_m(st.e_m, st.n_m)
+            # a tilt of a rad moves the hit agl * a sideways, where slopes reach 0.5
+            pairs.append((new[-1].current_distance / 100.0, agl, 0.08 + 0.5 * agl * max(abs(st.roll_rad), abs(st.pitch_rad))))
+
+    h.run_until(lambda x: x.ap.mission_done, 60.0, every=watch, step_s=h.ap.dt_s)
+    bare.run(3.0)
+    assert not bare.of_type("DISTANCE_SENSOR")
+    ds = h.of_type("DISTANCE_SENSOR", since=10.0)
+    assert len(ds) > 20
+    m = ds[-1]
+    assert m.orientation == mavlink.MAV_SENSOR_ROTATION_PITCH_270
+    assert (m.min_distance, m.max_distance) == (20, 10000)
+    # level and above 20 m: the reading is the true height above that terrain (not u_m)
+    assert len(pairs) >= 5
+    bad = [p for p in pairs if abs(p[0] - p[1]) >= p[2]]
+    assert not bad, (len(pairs), bad[:5])
+    assert max(abs(r - h.ap.vehicle.state.u_m) for r, _, _ in pairs[-3:]) > 1.0  # not the baro height
+    s = h.ap.vehicle.state
+    ground = terrain.height_m(s.e_m, s.n_m)
+    assert abs(ground) > 1.0  # the vehicle really is over a slope, not at the home ground height
+    assert h.ap.truth_record()["ground_u_m"] == pytest.approx(ground, abs=1e-3)
