@@ -6,6 +6,8 @@
 //! * [`detector`]: GPS-loss detection from GPS_RAW_INT.
 //! * [`fsm`]: when to take control, keep it, and give it back (pure step function).
 //! * [`vehicle`]: the vehicle's state folded from its messages (pure).
+//! * [`ground`]: the camera's height above the ground for the vision (rangefinder, learnt
+//!   ground height, home height; pure).
 //! * [`map`]: the keyframe map's geometry, persisted crash-safely.
 //! * [`estimator`]: the position-source interface for outages, and the SITL-only source.
 //! * [`executor`]: planner legs to velocity setpoints (pure).
@@ -21,6 +23,7 @@ pub mod detector;
 pub mod estimator;
 pub mod executor;
 pub mod fsm;
+pub mod ground;
 pub mod link;
 pub mod map;
 pub mod mav;

@@ -40,13 +40,15 @@ use serde_json::{Value, json};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// Messages requested from the autopilot: (id, rate or `None` for the telemetry rate, name).
-const STREAMS: [(u32, Option<f32>, &str); 6] = [
+const STREAMS: [(u32, Option<f32>, &str); 7] = [
     (24, Some(5.0), "GPS_RAW_INT"),
     (33, None, "GLOBAL_POSITION_INT"),
     (32, None, "LOCAL_POSITION_NED"),
     (30, None, "ATTITUDE"),
     (245, Some(2.0), "EXTENDED_SYS_STATE"),
     (242, Some(0.5), "HOME_POSITION"),
+    // The downward rangefinder, if one is configured: the vision's height (super::ground).
+    (132, Some(10.0), "DISTANCE_SENSOR"),
 ];
 
 fn wall_s() -> f64 {
@@ -188,6 +190,10 @@ struct Daemon {
     off_map: Option<String>,
     /// Poses for the vision thread (with the `vision` source).
     pose_feed: Option<PoseFeed>,
+    /// The ground height learnt while mapping, for the vision's height above the ground.
+    ground: super::ground::GroundHeights,
+    /// Where the vision's height came from last (reported when it changes).
+    height_source: Option<super::ground::HeightSource>,
     /// Why there is no position source although one is configured.
     no_source: Option<String>,
     /// The position source's last answer to "why can you not carry an outage?".
@@ -453,6 +459,8 @@ impl Daemon {
             fsm_queue: Vec::new(),
             off_map: None,
             pose_feed,
+            ground: Default::default(),
+            height_source: None,
             no_source,
             source_unavailable: None,
             last_source_stats_s: f64::NEG_INFINITY,
@@ -1915,20 +1923,23 @@ impl Daemon {
     }
 
     /// One pose for the vision thread, at an ATTITUDE's `time_boot_ms`: that attitude, the
-    /// height above home, and (while the GPS is confirmed and the vehicle flies) the
+    /// height above the ground ([`Self::height_above_ground_m`]), and (while the GPS is confirmed and the vehicle flies) the
     /// position, moved by the reported velocity from the GLOBAL_POSITION_INT's time to this
     /// one (at most 200 ms apart).
     fn feed_pose(&mut self, time_boot_ms: u32, t: f64) {
-        let (Some(feed), Some(a)) = (&self.pose_feed, self.vehicle.attitude) else {
+        let (true, Some(a)) = (self.pose_feed.is_some(), self.vehicle.attitude) else {
             return;
         };
         if a.time_s != t {
             return; // this ATTITUDE was refused (not finite): no pose from a stale one
         }
-        let Some(height_m) = self.height_up_m().filter(|h| *h >= MIN_VISION_HEIGHT_M) else {
+        let flying = self.vehicle.armed && self.vehicle.airborne;
+        let Some(height_m) = self.height_above_ground_m(t, flying) else {
             return;
         };
-        let flying = self.vehicle.armed && self.vehicle.airborne;
+        let Some(feed) = &self.pose_feed else {
+            return;
+        };
         let gps_m = match (self.vehicle.global, &self.vehicle.home) {
             (Some(g), Some(home)) if flying && self.gps_confirmed(t) => {
                 let dt_s = (f64::from(time_boot_ms) - f64::from(g.time_boot_ms)) / 1000.0;
@@ -1950,6 +1961,33 @@ impl Daemon {
             height_m,
             gps_m,
         });
+    }
+
+    /// The camera's height above the ground (docs/vision.md, "Height above the ground"):
+    /// the downward rangefinder, else the ground height learnt while mapping, else the
+    /// altitude above home. `None` below [`MIN_VISION_HEIGHT_M`].
+    fn height_above_ground_m(&mut self, t: f64, flying: bool) -> Option<f64> {
+        let up_m = self.height_up_m()?;
+        let a = self.vehicle.attitude?;
+        let gps = self.gps_confirmed(t);
+        let at = if gps {
+            self.vehicle.enu().map(|e| e.horizontal())
+        } else {
+            self.estimate.map(|e| e.position)
+        };
+        let range = super::ground::rangefinder_height_m(
+            self.vehicle.range.as_ref(),
+            a.roll_rad,
+            a.pitch_rad,
+            t,
+        );
+        let h = self.ground.select(up_m, at, range, gps && flying);
+        if self.height_source != Some(h.source) {
+            self.height_source = Some(h.source);
+            self.emit(json!({"event": "height_source", "source": h.source.name(),
+                "height_m": h.height_m, "up_m": up_m, "cells": self.ground.len()}));
+        }
+        Some(h.height_m).filter(|h| h.is_finite() && *h >= MIN_VISION_HEIGHT_M)
     }
 
     async fn on_global(&mut self, t: f64) {

@@ -6,7 +6,9 @@
 //! ([`LocalFrame`]) is made once HOME_POSITION is known.
 
 use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
-use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
+use mavlink::dialects::ardupilotmega::{
+    MavAutopilot, MavLandedState, MavMessage, MavModeFlag, MavSensorOrientation,
+};
 
 use super::fsm::Mode;
 
@@ -103,6 +105,23 @@ pub struct LocalFix {
     pub position: NedM,
 }
 
+/// The latest downward rangefinder reading (DISTANCE_SENSOR, orientation
+/// MAV_SENSOR_ROTATION_PITCH_270), as sent: whether it is usable is judged where it is used
+/// ([`super::ground`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RangeReading {
+    /// Receive time, daemon seconds.
+    pub time_s: f64,
+    /// Current distance along the sensor axis, metres.
+    pub distance_m: f64,
+    /// The sensor's minimum distance, metres (readings below it are invalid).
+    pub min_m: f64,
+    /// The sensor's maximum distance, metres (readings at or above it are invalid).
+    pub max_m: f64,
+    /// MAVLink signal quality: 0 unknown, 1 invalid, 100 perfect.
+    pub signal_quality: u8,
+}
+
 /// Everything the daemon tracks about the vehicle.
 #[derive(Debug, Clone, Default)]
 pub struct VehicleState {
@@ -122,6 +141,8 @@ pub struct VehicleState {
     pub local: Option<LocalFix>,
     /// The latest ATTITUDE.
     pub attitude: Option<Attitude>,
+    /// The latest downward DISTANCE_SENSOR.
+    pub range: Option<RangeReading>,
     /// Messages refused as malformed, by name (e.g. a latitude out of range).
     pub rejected: Vec<String>,
 }
@@ -261,6 +282,19 @@ impl VehicleState {
                     yaw_rad: f64::from(a.yaw),
                 });
             }
+            // Only the downward sensor measures the height; others (obstacle sensors) are not
+            // ours to use.
+            MavMessage::DISTANCE_SENSOR(d)
+                if d.orientation == MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270 =>
+            {
+                self.range = Some(RangeReading {
+                    time_s: now_s,
+                    distance_m: f64::from(d.current_distance) * 0.01,
+                    min_m: f64::from(d.min_distance) * 0.01,
+                    max_m: f64::from(d.max_distance) * 0.01,
+                    signal_quality: d.signal_quality,
+                });
+            }
             _ => {}
         }
         ch
@@ -280,6 +314,35 @@ mod tests {
         EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA,
         MavState, MavType, MavVtolState,
     };
+
+    fn distance(orientation: MavSensorOrientation, cm: u16) -> MavMessage {
+        MavMessage::DISTANCE_SENSOR(mavlink::dialects::ardupilotmega::DISTANCE_SENSOR_DATA {
+            time_boot_ms: 1000,
+            min_distance: 20,
+            max_distance: 4000,
+            current_distance: cm,
+            orientation,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn only_the_downward_distance_sensor_is_kept_in_metres() {
+        let mut v = VehicleState::default();
+        v.on_message(
+            &distance(MavSensorOrientation::MAV_SENSOR_ROTATION_NONE, 500),
+            1.0,
+        );
+        assert_eq!(v.range, None);
+        v.on_message(
+            &distance(MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270, 3125),
+            2.0,
+        );
+        let r = v.range.expect("downward reading kept");
+        assert_eq!(r.time_s, 2.0);
+        assert!((r.distance_m - 31.25).abs() < 1e-9);
+        assert!((r.min_m - 0.2).abs() < 1e-9 && (r.max_m - 40.0).abs() < 1e-9);
+    }
 
     fn heartbeat(autopilot: MavAutopilot, armed: bool, custom_mode: u32) -> MavMessage {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
