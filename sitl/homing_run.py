@@ -135,6 +135,12 @@ class Flight:
     kill_camera_at_s: Optional[float] = None
     """Kill the camera renderer at this time (a camera failure in flight)."""
     camera_seed: int = 1
+    relief_m: float = 0.0
+    """Terrain relief of the world (sitl/terrain.py, seeded with ``terrain_seed``): the renderer
+    draws it and the fake's rangefinder measures it; 0 is the flat world."""
+    terrain_seed: int = 1
+    rangefinder: bool = False
+    """Fit the fake with a downward rangefinder (DISTANCE_SENSOR to that terrain)."""
     forge_heartbeat_at_s: Optional[float] = None
     """From this time on, for 1 s, a third party sends unsigned HEARTBEATs with the
     autopilot's ids showing a pilot's mode (PX4 POSCTL, ArduPilot LOITER) at 10 Hz to the
@@ -437,7 +443,9 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         renderer = subprocess.Popen(
             [sys.executable, str(RENDERER), "--pose-udp-port", str(truth_port), "--tcp-port", str(camera_port),
              "--rate-hz", str(flight.camera_rate_hz), "--seed", str(flight.camera_seed),
-             "--truth-out", str(workdir / "camera_truth.jsonl"), "--log-level", "WARNING"],
+             "--truth-out", str(workdir / "camera_truth.jsonl"), "--log-level", "WARNING",
+             *(["--relief-m", str(flight.relief_m), "--terrain-seed", str(flight.terrain_seed)]
+               if flight.relief_m else [])],
             stdout=subprocess.DEVNULL,
             stderr=open(workdir / "camera.log", "w"),
         )
@@ -450,7 +458,9 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", fake_link,
          "--scenario", str(scenario_path), "--truth-log", str(truth_path), "--truth-log-hz", "10",
          "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "50" if flight.vision else "20",
-         "--duration-s", str(flight.duration_s), *flight.fake_args],
+         "--duration-s", str(flight.duration_s), *flight.fake_args,
+         *(["--relief-m", str(flight.relief_m), "--terrain-seed", str(flight.terrain_seed)] if flight.relief_m else []),
+         *(["--rangefinder"] if flight.rangefinder else [])],
         stdout=subprocess.DEVNULL,
         stderr=open(workdir / "fake.log", "w"),
     )

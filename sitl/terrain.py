@@ -59,8 +59,12 @@ def _fade(t: Any) -> tuple[Any, Any]:
 
 
 def _octave(x: Any, y: Any, cell_m: float, seed: int) -> tuple[Any, Any, Any]:
-    """Value noise and its gradient (per metre) at (x, y)."""
-    u, v = x / cell_m, y / cell_m
+    """Value noise and its gradient (per metre) at (x, y). The lattice is shifted by a seeded
+    fraction of a cell, so that home (0, 0) is not a lattice point (where the gradient of
+    value noise is zero: home would always sit on a flat spot)."""
+    su0 = (_mix(seed ^ 0x5BD1E995) & 0xFFFF) / 65536.0
+    sv0 = (_mix(seed ^ 0x1B873593) & 0xFFFF) / 65536.0
+    u, v = x / cell_m + su0, y / cell_m + sv0
     ix, iy = _floor(u), _floor(v)
     fu, fv = u - ix, v - iy
     su, dsu = _fade(fu)

@@ -121,6 +121,10 @@ def test_parallax_is_real_a_hill_moves_across_the_image_as_its_height_says() -> 
             continue  # too plain to match
         res = cv2.matchTemplate(ib, tpl, cv2.TM_CCOEFF_NORMED)
         _, score, _, loc = cv2.minMaxLoc(res)
+        masked = res.copy()
+        masked[max(0, loc[1] - 6):loc[1] + 7, max(0, loc[0] - 6):loc[0] + 7] = -1.0
+        if masked.max() > score - 0.1:
+            continue  # repetitive texture (crop rows, grass): the match is ambiguous
         found = np.array([loc[0] + r + (ua[0] - c0), loc[1] + r + (ua[1] - r0)])
         assert score > 0.8, score
         assert np.hypot(*(found - ub)) < 1.5, (found, ub)

@@ -1,0 +1,86 @@
+"""`homeward run` homing on vision over terrain relief (sitl/terrain.py), with and without the
+fake's downward rangefinder (DISTANCE_SENSOR). The world: relief +-RELIEF_M, terrain seed 2,
+whose ground rises about 8 m (at 20 m relief) from home to the short L's corner, so that a
+flat world at the home height overstates the height above the ground by up to 36 %.
+
+Checked on the fake's truth, as tests/sitl/test_daemon.py does.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "sitl"))
+
+import homing_run  # noqa: E402
+from homing_run import Flight, arrived, fly, short_scenario  # noqa: E402
+
+BIN = homing_run.default_binary()
+pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
+
+RELIEF_M = 20.0
+TERRAIN_SEED = 2
+
+
+def relief_flight(flavour: str, rangefinder: bool) -> homing_run.Result:
+    scn = short_scenario(30.0, takeoff_alt_m=30)
+    return fly(Flight(flavour, scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0,
+                      relief_m=RELIEF_M, terrain_seed=TERRAIN_SEED, rangefinder=rangefinder))
+
+
+def ground_under_the_l_m() -> float:
+    """The highest ground along the short L (m above home): the relief really is there."""
+    from terrain import Terrain
+
+    t = Terrain(TERRAIN_SEED, RELIEF_M)
+    pts = [(0.0, float(n)) for n in range(0, 61, 5)] + [(-float(e), 60.0) for e in range(0, 61, 5)]
+    return max(abs(t.height_m(x, y)) for x, y in pts)
+
+
+def assert_arrived_within_3_m(r: homing_run.Result) -> None:
+    """Arrived, and the touchdown (truth) within the flat world's 3 m of home."""
+    assert r.first(event="arrived"), r.first(event="homing_failed")
+    land = r.landed_record()
+    assert land is not None
+    assert math.hypot(land["x_e_m"], land["y_n_m"]) <= 3.0, land
+
+
+@pytest.mark.parametrize("flavour", [
+    "px4",
+    pytest.param("ardupilot", marks=pytest.mark.xfail(
+        reason="measured: ArduPilot's L is farther along at the cut (about 82 m out); over 20 m relief its "
+               "homing breaks the drift bound ('shortcut flown 113 m without crossing the mapped path'), "
+               "with the rangefinder and without: the fixes are 1-3 m off over slopes (plane model, issue 14 "
+               "item 3)", strict=False)),
+])
+def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
+    """The odometry's height is the rangefinder's (fresh, in range) all through the outage:
+    the flight homes within the flat world's bounds."""
+    assert ground_under_the_l_m() > 6.0
+    r = relief_flight(flavour, rangefinder=True)
+    cut = r.first(event="gps", health="lost")
+    assert cut, r.all(event="gps")
+    # The height source: the rangefinder from take-off on (brief stale gaps fall back to the
+    # learnt ground), and it differs from the altitude above home by the terrain.
+    sources = r.all(event="height_source")
+    assert any(e["source"] == "rangefinder" for e in sources), sources
+    assert_arrived_within_3_m(r)
+    flown = r.flown_m()
+    assert flown and flown[0] <= 1.8 * flown[1], flown
+
+
+@pytest.mark.xfail(reason="measured (docs/vision.md, 'Height above the ground'): without a rangefinder the "
+                          "ground is assumed at the home height; over 8 m of rising ground at 30 m the "
+                          "odometry's scale is up to 36 % off and the keyframes' too: touchdown 2.95 m from "
+                          "home at 20 m relief (the bound is 3.0 m: it passes or fails by run), 7.8 m with "
+                          "no relocalization fix at 30 m", strict=False)
+def test_homing_on_vision_over_relief_without_a_rangefinder() -> None:
+    """No rangefinder: the height is the altitude above home all through (nothing learnt)."""
+    r = relief_flight("px4", rangefinder=False)
+    assert all(e["source"] == "home" for e in r.all(event="height_source"))
+    assert_arrived_within_3_m(r)
