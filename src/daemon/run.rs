@@ -1984,8 +1984,9 @@ impl Daemon {
         let h = self.ground.select(up_m, at, range, gps && flying);
         if self.height_source != Some(h.source) {
             self.height_source = Some(h.source);
+            let why = range.err().map(|r| format!("rangefinder: {r:?}"));
             self.emit(json!({"event": "height_source", "source": h.source.name(),
-                "height_m": h.height_m, "up_m": up_m, "cells": self.ground.len()}));
+                "height_m": h.height_m, "up_m": up_m, "cells": self.ground.len(), "why": why}));
         }
         Some(h.height_m).filter(|h| h.is_finite() && *h >= MIN_VISION_HEIGHT_M)
     }

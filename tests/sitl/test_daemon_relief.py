@@ -25,10 +25,13 @@ pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scri
 
 RELIEF_M = 20.0
 TERRAIN_SEED = 2
+CUT_S = 30.0
+EST_ERROR_MEDIAN_M = 1.5
+"""Bound on the median error of the autopilot's estimate (fed by the vision) while homing."""
 
 
 def relief_flight(flavour: str, rangefinder: bool) -> homing_run.Result:
-    scn = short_scenario(30.0, takeoff_alt_m=30)
+    scn = short_scenario(CUT_S, takeoff_alt_m=30)
     return fly(Flight(flavour, scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0,
                       relief_m=RELIEF_M, terrain_seed=TERRAIN_SEED, rangefinder=rangefinder))
 
@@ -40,6 +43,17 @@ def ground_under_the_l_m() -> float:
     t = Terrain(TERRAIN_SEED, RELIEF_M)
     pts = [(0.0, float(n)) for n in range(0, 61, 5)] + [(-float(e), 60.0) for e in range(0, 61, 5)]
     return max(abs(t.height_m(x, y)) for x, y in pts)
+
+
+def homing_estimate_error_m(r: homing_run.Result) -> float:
+    """Median distance between the fake's estimate (its EKF on the daemon's vision feed) and
+    its truth, from the GPS cut to the touchdown (truth records, fake time)."""
+    land = r.landed_record()
+    assert land is not None
+    errs = sorted(math.hypot(x["est_x_e_m"] - x["x_e_m"], x["est_y_n_m"] - x["y_n_m"])
+                  for x in r.truth if CUT_S <= x["t_s"] <= land["t_s"])
+    assert len(errs) > 20, len(errs)
+    return errs[len(errs) // 2]
 
 
 def assert_arrived_within_3_m(r: homing_run.Result) -> None:
@@ -72,15 +86,19 @@ def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
     assert_arrived_within_3_m(r)
     flown = r.flown_m()
     assert flown and flown[0] <= 1.8 * flown[1], flown
+    # Measured 0.6 m at 20 m relief (0.9-1.35 m at 30 m); without the rangefinder 2.6 m.
+    assert homing_estimate_error_m(r) <= EST_ERROR_MEDIAN_M
 
 
 @pytest.mark.xfail(reason="measured (docs/vision.md, 'Height above the ground'): without a rangefinder the "
                           "ground is assumed at the home height; over 8 m of rising ground at 30 m the "
-                          "odometry's scale is up to 36 % off and the keyframes' too: touchdown 2.95 m from "
-                          "home at 20 m relief (the bound is 3.0 m: it passes or fails by run), 7.8 m with "
-                          "no relocalization fix at 30 m", strict=False)
+                          "odometry's scale is up to 36 % off: the estimate's median error while homing is "
+                          "2.6 m at 20 m relief (0.6 m with the rangefinder), 2.3-2.8 m at 30 m (0.9-1.35 m); "
+                          "the touchdown itself stays within 3 m at 20 m (2.7-2.95 m: the last fixes are near "
+                          "home, where the ground is at home height)", strict=False)
 def test_homing_on_vision_over_relief_without_a_rangefinder() -> None:
     """No rangefinder: the height is the altitude above home all through (nothing learnt)."""
     r = relief_flight("px4", rangefinder=False)
     assert all(e["source"] == "home" for e in r.all(event="height_source"))
     assert_arrived_within_3_m(r)
+    assert homing_estimate_error_m(r) <= EST_ERROR_MEDIAN_M
