@@ -69,10 +69,10 @@ def _octave(x: Any, y: Any, cell_m: float, seed: int) -> tuple[Any, Any, Any]:
     fu, fv = u - ix, v - iy
     su, dsu = _fade(fu)
     sv, dsv = _fade(fv)
-    if isinstance(ix, int):
+    if isinstance(ix, int) or ix.size == 0 or (ix.max() - ix.min() + 2) * (iy.max() - iy.min() + 2) > 65536:
         a, b = _lattice(ix, iy, seed), _lattice(ix + 1, iy, seed)
         c, d = _lattice(ix, iy + 1, seed), _lattice(ix + 1, iy + 1, seed)
-    else:  # arrays: hash the few lattice points they span once, then gather (same values)
+    else:  # arrays spanning few lattice points: hash those once, then gather (same values)
         import numpy as np
 
         x0, y0 = int(ix.min()), int(iy.min())

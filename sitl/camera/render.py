@@ -160,13 +160,14 @@ class Renderer:
         ox, oy, oz = pose.x_e_m, pose.y_n_m, pose.z_u_m
         down = dz < -1e-6
         h0 = self.ground_under(pose)
+        s_max = 2.0 * self.opt.max_range_m
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(down, (oz - h0) / -dz, 0.0)
+            s = np.minimum(np.where(down, (oz - h0) / -dz, 0.0), s_max)
             for _ in range(max(1, self.opt.relief_newton_iters)):  # g(s) = oz + s dz - h(o + s d) = 0
                 h, gx, gy = self.terrain.height_and_gradient(ox + s * dx, oy + s * dy)
                 g = oz + s * dz - h
                 dg = np.minimum(dz - (gx * dx + gy * dy), -0.05)  # grazing rays: bounded step
-                s = np.maximum(s - g / dg, 0.0)
+                s = np.clip(s - g / dg, 0.0, s_max)  # a diverging grazing ray stays bounded (then haze)
             h = self.terrain.height_m(ox + s * dx, oy + s * dy)
             ok = down & (np.abs(oz + s * dz - h) < 0.05)
         s = np.where(ok, s, np.inf)

@@ -156,3 +156,16 @@ def test_the_truth_log_records_the_ground_height_under_the_camera(tmp_path: Path
         assert rec["ground_u_m"] == pytest.approx(g, abs=1e-3)
         assert rec["height_agl_m"] == pytest.approx(rec["z_u_m"] - g, abs=1e-3)
     assert any(abs(r["ground_u_m"]) > 0.5 for r in recs)
+
+
+def test_oblique_and_upward_views_over_relief_end_in_haze_not_in_a_huge_allocation() -> None:
+    """Grazing lines of sight make Newton diverge: they stay bounded (then haze) and the lattice
+    lookup of far-flung points hashes them directly (a 1.8 GiB table before the fix)."""
+    world = World(WorldConfig(seed=1, relief_m=30.0))
+    r = Renderer(world, CameraModel(k1=-0.1, k2=0.01))
+    for pose, haze_min in [(Pose(0.0, 500.0, 500.0, 200.0, 1.2, 0.0, 0.0), 0.3),
+                           (Pose(0.0, 0.0, 0.0, 60.0, 0.0, 1.4, 0.0), 0.3),
+                           (Pose(0.0, 0.0, 0.0, 60.0, 3.0, 0.0, 0.0), 0.99)]:
+        img, _ = r.ideal(pose)
+        assert img.shape == (480, 640)
+        assert (img == 185).mean() >= haze_min
