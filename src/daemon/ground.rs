@@ -59,6 +59,32 @@ impl HeightSource {
     }
 }
 
+/// When to report the height source: on a change from the last reported source, at most
+/// once per [`REPORT_EVERY_S`] (a rangefinder refused as tilted every other ATTITUDE while
+/// the vehicle pitches around 30 deg would otherwise be a hundred events a second).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SourceReport {
+    reported: Option<HeightSource>,
+    reported_s: Option<f64>,
+}
+
+/// Least time between two height-source reports, seconds.
+pub const REPORT_EVERY_S: f64 = 1.0;
+
+impl SourceReport {
+    /// Whether `source` at time `t_s` is to be reported now (and then notes it as reported).
+    pub fn due(&mut self, source: HeightSource, t_s: f64) -> bool {
+        if self.reported == Some(source)
+            || self.reported_s.is_some_and(|r| t_s - r < REPORT_EVERY_S)
+        {
+            return false;
+        }
+        self.reported = Some(source);
+        self.reported_s = Some(t_s);
+        true
+    }
+}
+
 /// The chosen height above the ground.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HeightAboveGround {
@@ -312,6 +338,18 @@ mod tests {
         // the nearest cell is used, not the first found
         g.learn(EnuM::new(125.0, 40.0), -5.0);
         assert_eq!(g.ground_at(EnuM::new(126.0, 41.0)), Some(-5.0));
+    }
+
+    #[test]
+    fn source_changes_are_reported_at_most_once_a_second_and_the_last_one_is_not_lost() {
+        let mut r = SourceReport::default();
+        assert!(r.due(HeightSource::Home, 0.0));
+        assert!(!r.due(HeightSource::Home, 5.0));
+        assert!(r.due(HeightSource::Rangefinder, 5.0));
+        assert!(!r.due(HeightSource::Map, 5.01)); // flapping within the second: held back
+        assert!(!r.due(HeightSource::Rangefinder, 5.02));
+        assert!(!r.due(HeightSource::Map, 5.5));
+        assert!(r.due(HeightSource::Map, 6.0)); // still Map a second later: reported
     }
 
     #[test]

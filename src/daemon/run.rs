@@ -192,8 +192,8 @@ struct Daemon {
     pose_feed: Option<PoseFeed>,
     /// The ground height learnt while mapping, for the vision's height above the ground.
     ground: super::ground::GroundHeights,
-    /// Where the vision's height came from last (reported when it changes).
-    height_source: Option<super::ground::HeightSource>,
+    /// When to report where the vision's height comes from.
+    height_source: super::ground::SourceReport,
     /// Why there is no position source although one is configured.
     no_source: Option<String>,
     /// The position source's last answer to "why can you not carry an outage?".
@@ -460,7 +460,7 @@ impl Daemon {
             off_map: None,
             pose_feed,
             ground: Default::default(),
-            height_source: None,
+            height_source: Default::default(),
             no_source,
             source_unavailable: None,
             last_source_stats_s: f64::NEG_INFINITY,
@@ -1923,11 +1923,11 @@ impl Daemon {
     }
 
     /// One pose for the vision thread, at an ATTITUDE's `time_boot_ms`: that attitude, the
-    /// height above the ground ([`Self::height_above_ground_m`]), and (while the GPS is confirmed and the vehicle flies) the
-    /// position, moved by the reported velocity from the GLOBAL_POSITION_INT's time to this
-    /// one (at most 200 ms apart).
+    /// height above the ground ([`Self::height_above_ground_m`]), and (while the GPS is
+    /// confirmed and the vehicle flies) the position, moved by the reported velocity from the
+    /// GLOBAL_POSITION_INT's time to this one (at most 200 ms apart).
     fn feed_pose(&mut self, time_boot_ms: u32, t: f64) {
-        let (true, Some(a)) = (self.pose_feed.is_some(), self.vehicle.attitude) else {
+        let Some(a) = self.vehicle.attitude.filter(|_| self.pose_feed.is_some()) else {
             return;
         };
         if a.time_s != t {
@@ -1982,8 +1982,7 @@ impl Daemon {
             t,
         );
         let h = self.ground.select(up_m, at, range, gps && flying);
-        if self.height_source != Some(h.source) {
-            self.height_source = Some(h.source);
+        if self.height_source.due(h.source, t) {
             let why = range.err().map(|r| format!("rangefinder: {r:?}"));
             self.emit(json!({"event": "height_source", "source": h.source.name(),
                 "height_m": h.height_m, "up_m": up_m, "cells": self.ground.len(), "why": why}));
