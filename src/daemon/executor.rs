@@ -129,6 +129,11 @@ pub enum ActiveLeg {
         max_m: f64,
         /// A fix ends the leg only after this much flown, metres.
         leave_m: f64,
+        /// Where the line from `origin` along `direction` (no heading error) first crosses
+        /// the mapped path, metres along it; 0 when it crosses none (every fix past
+        /// `leave_m` then ends the leg). A fix farther than [`JOIN_M`] from the map ends
+        /// the leg only from [`JOIN_M`] before this on (see [`Executor::on_fix`]).
+        cross_m: f64,
     },
     /// GPS is back: straight home.
     Direct,
@@ -433,6 +438,7 @@ impl Executor {
             .filter_map(|&e| first_crossing(&self.map, at, direction.rotated(e)).map(|c| c.dist_m))
             .fold(f64::INFINITY, f64::min);
         let leave_m = self.cfg.leave_m.min(0.5 * shortest_m);
+        let cross_m = first_crossing(&self.map, at, direction).map_or(0.0, |c| c.dist_m);
         // The crossing is certain before the ray leaves the map's bounding box; beyond that
         // (with a margin for the turn onto the line), something broke the drift bound.
         let max_m = self.map.reach_from(from) + 2.0 * self.cfg.leave_m + 20.0;
@@ -443,6 +449,7 @@ impl Executor {
             flown_m: 0.0,
             max_m,
             leave_m,
+            cross_m,
         };
         out.push(Progress::Leg {
             kind: "shortcut",
@@ -454,6 +461,15 @@ impl Executor {
 
     /// A relocalization at `fix`: ends a shortcut that has left its start (and plans the
     /// next leg from the fix, snapped onto the map). Otherwise nothing to do.
+    ///
+    /// A camera relocalizes up to a footprint away from the mapped ground it recognises:
+    /// a fix farther than [`JOIN_M`] from the map, before the shortcut's line reaches its
+    /// crossing, does not end the leg (issue 15): the fix corrects the estimate and the
+    /// vehicle flies on along the committed line to the crossing the planner counted on.
+    /// Ending it there and snapping the fix onto the map flew a join leg *back* to the
+    /// snapped point (up to 19 m, often nearly reversing) before the next shortcut, which
+    /// mostly went on the way the vehicle was already flying. Except when the snapped
+    /// point is home: then the last metres straight.
     pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
         let mut out = Vec::new();
         if !fix.is_finite() {
@@ -462,8 +478,10 @@ impl Executor {
         if let ActiveLeg::Shortcut {
             origin,
             origin_seg,
+            direction,
             flown_m,
             leave_m,
+            cross_m,
             ..
         } = self.leg
             && flown_m >= leave_m
@@ -472,6 +490,14 @@ impl Executor {
             if self.left_behind(origin, origin_seg, seg) {
                 // The camera still sees the ground the leg left: the fix corrects the
                 // estimate, the leg goes on.
+                return out;
+            }
+            let along_m = (fix - origin).dot(direction.scaled(1.0));
+            if fix.dist(q) > JOIN_M
+                && along_m < cross_m - JOIN_M
+                && q.dist(self.map.goal()) > self.cfg.arrive_m
+            {
+                // Beside the path, short of the crossing: the leg goes on to it.
                 return out;
             }
             match self.map.locate_on_edge(seg, q) {
@@ -1018,7 +1044,7 @@ mod tests {
         assert!(ex.on_fix(EnuM::new(-85.0, 92.0)).is_empty());
         assert_eq!(ex.leg(), &before);
         // The other edge still ends the leg.
-        assert!(!ex.on_fix(EnuM::new(-6.0, 50.0)).is_empty());
+        assert!(!ex.on_fix(EnuM::new(-2.0, 50.0)).is_empty());
     }
 
     #[test]
@@ -1057,6 +1083,77 @@ mod tests {
             }
         }
         assert!(joins > 0, "no fix needed a join: the test does not test it");
+    }
+
+    /// Flies the executor at 8 m/s with a perfect estimate and a camera that relocalizes
+    /// every 0.25 s whenever mapped ground is within `footprint_m` of the vehicle (as the
+    /// SITL camera does from a footprint away). Returns the legs, the final position and
+    /// the executor.
+    fn fly_seeing(
+        points: Vec<EnuM>,
+        at: EnuM,
+        footprint_m: f64,
+    ) -> (Vec<Progress>, EnuM, Executor) {
+        let c = ExecutorConfig {
+            speed_m_s: 8.0,
+            strategy: Strategy::Homeward,
+            waypoint_accept_m: 4.0,
+            leave_m: 6.0,
+            ..cfg()
+        };
+        let (mut ex, mut log) = Executor::start(c, points, at).unwrap();
+        let mut pos = at;
+        let dt = 0.05;
+        for i in 0..20_000 {
+            let (sp, p) = ex.step(pos, 30.0);
+            log.extend(p);
+            if log
+                .iter()
+                .any(|p| matches!(p, Progress::Arrived | Progress::Fault(_)))
+            {
+                break;
+            }
+            pos = pos + sp.vel_m_s * dt;
+            if i % 5 == 0 && crate::planner::corridor::dist_to_map_m(ex.map(), pos) <= footprint_m {
+                log.extend(ex.on_fix(pos));
+            }
+        }
+        (log, pos, ex)
+    }
+
+    #[test]
+    fn a_fix_beside_the_path_during_a_shortcut_flies_no_join_back() {
+        // The fleet benchmark's orbit 1003 (issue 15): a 12-gon of radius 35 m, 90 m from
+        // home, flown 1.25 turns, GPS lost at its end. The camera relocalizes from 15 m
+        // beside the mapped path: the shortcut used to end there, the fix was snapped onto
+        // the path and a join leg flew back to it (nearly reversing) before the next
+        // shortcut went on the way the vehicle had been flying.
+        let centre = EnuM::new(0.0, 90.0);
+        let mut pts = vec![EnuM::new(0.0, 0.0)];
+        pts.extend((0..=15).map(|k| {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::TAU * f64::from(k) / 12.0;
+            centre + EnuM::new(35.0 * a.cos(), 35.0 * a.sin())
+        }));
+        let at = *pts.last().unwrap();
+        let straight_m = at.norm();
+        let (log, end, ex) = fly_seeing(pts.clone(), at, 15.0);
+        assert!(log.contains(&Progress::Arrived), "{log:?}");
+        assert!(end.norm() <= 1.0, "{end:?}");
+        let joins: Vec<_> = log
+            .iter()
+            .filter(|p| matches!(p, Progress::Leg { kind: "join", .. }))
+            .collect();
+        assert!(
+            joins.is_empty(),
+            "joins back onto the path: {joins:?}, flown {:.1} m for {straight_m:.1} m\n{log:?}",
+            ex.flown_m
+        );
+        let ratio = ex.flown_m / straight_m;
+        assert!(
+            ratio <= 1.25,
+            "flown {:.1} m for {straight_m:.1} m: {log:?}",
+            ex.flown_m
+        );
     }
 
     #[test]
