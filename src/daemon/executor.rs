@@ -16,7 +16,7 @@
 //! Frame: home ENU, metres; the setpoint's vertical part is "up".
 
 use super::estimator::nearest_on_map;
-use crate::planner::flight::{first_crossing, first_crossing_where};
+use crate::planner::flight::first_crossing;
 use crate::planner::geom::project_on_segment;
 use crate::planner::{
     DriftBound, EnuM, Leg, MappedPath, PathPos, PlanError, Step, Strategy, UnitDir,
@@ -130,8 +130,7 @@ pub enum ActiveLeg {
         /// A fix ends the leg only after this much flown, metres.
         leave_m: f64,
         /// Where the line from `origin` along `direction` (no heading error) first crosses
-        /// a mapped segment it does not leave ([`Executor::left_behind`]), metres along it;
-        /// 0 when it crosses none (every fix past
+        /// the mapped path, metres along it; 0 when it crosses none (every fix past
         /// `leave_m` then ends the leg). A fix farther than [`JOIN_M`] from the map ends
         /// the leg only from [`JOIN_M`] before this on (see [`Executor::on_fix`]).
         cross_m: f64,
@@ -439,12 +438,7 @@ impl Executor {
             .filter_map(|&e| first_crossing(&self.map, at, direction.rotated(e)).map(|c| c.dist_m))
             .fold(f64::INFINITY, f64::min);
         let leave_m = self.cfg.leave_m.min(0.5 * shortest_m);
-        // The crossing that can end the leg: not of ground it leaves (at a junction, where
-        // the path crosses itself, the line crosses the other branch at the start).
-        let cross_m = first_crossing_where(&self.map, at, direction, |j| {
-            !self.left_behind(from, at.seg, j)
-        })
-        .map_or(0.0, |c| c.dist_m);
+        let cross_m = first_crossing(&self.map, at, direction).map_or(0.0, |c| c.dist_m);
         // The crossing is certain before the ray leaves the map's bounding box; beyond that
         // (with a margin for the turn onto the line), something broke the drift bound.
         let max_m = self.map.reach_from(from) + 2.0 * self.cfg.leave_m + 20.0;
@@ -1160,52 +1154,6 @@ mod tests {
             "flown {:.1} m for {straight_m:.1} m: {log:?}",
             ex.flown_m
         );
-    }
-
-    #[test]
-    fn a_shortcut_leaving_along_a_doubled_edge_goes_on_past_a_fix_beside_the_path() {
-        // The fleet benchmark's orbit 1008: the path flies an edge twice (segments 1 and 3,
-        // 1 m apart, crossing at x = 30) and a shortcut leaves along it from the junction.
-        // Its line crosses segment 1 0.2 m from the start: ground it leaves, not the crossing
-        // that ends it (segment 0, 31 m on). A fix 5 m beside segment 0 comes short of that.
-        let pts = vec![
-            EnuM::new(0.0, 0.0),
-            EnuM::new(0.0, 50.0),
-            EnuM::new(80.0, 50.0),
-            EnuM::new(80.0, 51.0),
-            EnuM::new(-20.0, 49.0),
-        ];
-        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(-20.0, 49.0)).unwrap();
-        let origin = EnuM::new(31.0, 51.0 - 2.0 * 49.0 / 100.0);
-        let dir = EnuM::new(-1.0, 0.0)
-            .direction()
-            .unwrap()
-            .rotated(5f64.to_radians());
-        let mut out = Vec::new();
-        ex.start_shortcut(
-            dir,
-            &PathPos {
-                pos: origin,
-                seg: 3,
-            },
-            "test",
-            &mut out,
-        );
-        let ActiveLeg::Shortcut {
-            cross_m, flown_m, ..
-        } = &mut ex.leg
-        else {
-            panic!("{:?}", ex.leg);
-        };
-        assert!((*cross_m - 31.1).abs() < 0.5, "{cross_m}");
-        *flown_m = 26.0;
-        let before = ex.leg.clone();
-        let fix = origin + dir.scaled(26.0);
-        assert!(fix.x > 4.0 && fix.x < 6.0, "{fix:?}");
-        assert!(ex.on_fix(fix).is_empty());
-        assert_eq!(ex.leg, before);
-        // On the path, the fix ends it.
-        assert!(!ex.on_fix(EnuM::new(1.0, 47.0)).is_empty());
     }
 
     #[test]
