@@ -1157,6 +1157,53 @@ mod tests {
     }
 
     #[test]
+    fn the_crossing_a_shortcut_flies_on_to_is_its_first_even_on_ground_it_leaves() {
+        // The fleet benchmark's orbit 1008: the path flies an edge twice (segments 1 and 3,
+        // 1 m apart, crossing at x = 30) and a shortcut leaves along it from the junction.
+        // Its line crosses segment 1 0.2 m from the start: that crossing may be the very
+        // barrier that makes the leg safe, so fixes beside the path end the leg from there
+        // on. (Waiting for the next crossing instead, 31 m on, failed both runs of 1008:
+        // the shortcut flew past the ground it was sure to cross, the camera lost the map
+        // and the fault bound tripped.)
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 50.0),
+            EnuM::new(80.0, 50.0),
+            EnuM::new(80.0, 51.0),
+            EnuM::new(-20.0, 49.0),
+        ];
+        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(-20.0, 49.0)).unwrap();
+        let origin = EnuM::new(31.0, 51.0 - 2.0 * 49.0 / 100.0);
+        let dir = EnuM::new(-1.0, 0.0)
+            .direction()
+            .unwrap()
+            .rotated(20f64.to_radians());
+        let mut out = Vec::new();
+        ex.start_shortcut(
+            dir,
+            &PathPos {
+                pos: origin,
+                seg: 3,
+            },
+            "test",
+            &mut out,
+        );
+        let ActiveLeg::Shortcut {
+            cross_m, flown_m, ..
+        } = &mut ex.leg
+        else {
+            panic!("{:?}", ex.leg);
+        };
+        assert!(*cross_m < 0.5, "{cross_m}");
+        *flown_m = 26.0;
+        // 6.6 m beside segment 0 (nearer than any other), 7 m short of where the line
+        // crosses it: ends the leg.
+        let fix = origin + dir.scaled(26.0);
+        assert!(fix.x > 6.0 && fix.x < 7.0 && fix.y < 42.0, "{fix:?}");
+        assert!(!ex.on_fix(fix).is_empty());
+    }
+
+    #[test]
     fn a_committed_shortcut_next_to_home_is_flown_as_the_last_metres_straight() {
         // The fleet benchmark's polygon 1016: a follow leg ended 6 cm from home with a
         // committed shortcut, which flew 151 m away and failed. Now: straight home, arrived.
