@@ -6,8 +6,11 @@
 //!   committed launch, the planned shortcut starts at once).
 //! * A **shortcut** is flown along its direction *in the estimate's frame*: that is what the
 //!   drift bound is about (the true track is within alpha of it). It ends at the first
-//!   relocalization once the vehicle has left its start ([`ExecutorConfig::leave_m`]); the
-//!   fix is snapped onto the mapped path and the planner asked again from there.
+//!   relocalization once the vehicle has left its start ([`ExecutorConfig::leave_m`]) that
+//!   is on the mapped path (within [`JOIN_M`]) or near the line's first crossing (a camera
+//!   relocalizes from a footprint away: a fix beside the path before that only corrects the
+//!   estimate, see [`Executor::on_fix`]); the fix is snapped onto the mapped path and the
+//!   planner asked again from there.
 //! * A shortcut longer than the map's far bound without a fix means the guarantee failed
 //!   (the estimator broke its drift bound): a [`Progress::Fault`], and the daemon hands back.
 //! * With GPS back mid-homing (`on_gps_recovery = "finish"`), the vehicle is localized
@@ -134,6 +137,10 @@ pub enum ActiveLeg {
         /// `leave_m` then ends the leg). A fix farther than [`JOIN_M`] from the map ends
         /// the leg only from [`JOIN_M`] before this on (see [`Executor::on_fix`]).
         cross_m: f64,
+        /// The last fix that did not end the leg because it came beside the path short of
+        /// the crossing; flown past the crossing with no fix ending the leg, the leg ends
+        /// at it (as it would have before issue 15), planned from where the vehicle is.
+        deferred: Option<EnuM>,
     },
     /// GPS is back: straight home.
     Direct,
@@ -450,6 +457,7 @@ impl Executor {
             max_m,
             leave_m,
             cross_m,
+            deferred: None,
         };
         out.push(Progress::Leg {
             kind: "shortcut",
@@ -498,18 +506,27 @@ impl Executor {
                 && q.dist(self.map.goal()) > self.cfg.arrive_m
             {
                 // Beside the path, short of the crossing: the leg goes on to it.
+                if let ActiveLeg::Shortcut { deferred, .. } = &mut self.leg {
+                    *deferred = Some(fix);
+                }
                 return out;
             }
-            match self.map.locate_on_edge(seg, q) {
-                Ok(pos) => {
-                    if let Err(e) = self.plan(&pos, fix, &mut out) {
-                        out.push(Progress::Fault(format!("planner: {e}")));
-                    }
-                }
-                Err(e) => out.push(Progress::Fault(format!("snapping the fix: {e}"))),
-            }
+            self.end_at_fix(seg, q, fix, &mut out);
         }
         out
+    }
+
+    /// Ends a shortcut at a fix snapped to `q` on segment `seg`: the next leg planned from
+    /// there, flown from `from`.
+    fn end_at_fix(&mut self, seg: usize, q: EnuM, from: EnuM, out: &mut Vec<Progress>) {
+        match self.map.locate_on_edge(seg, q) {
+            Ok(pos) => {
+                if let Err(e) = self.plan(&pos, from, out) {
+                    out.push(Progress::Fault(format!("planner: {e}")));
+                }
+            }
+            Err(e) => out.push(Progress::Fault(format!("snapping the fix: {e}"))),
+        }
     }
 
     /// Whether mapped segment `seg` is ground a shortcut from `origin` (on segment
@@ -710,6 +727,24 @@ impl Executor {
                     }
                 }
             }
+        }
+        // Past the crossing with no fix that ended the leg, after one that was let go beside
+        // the path: the leg ends at that one (the camera may not relocalize over the
+        // crossing itself), planned from here.
+        if let ActiveLeg::Shortcut {
+            origin,
+            direction,
+            cross_m,
+            deferred: Some(fix),
+            ..
+        } = self.leg
+            && (pos - origin).dot(direction.scaled(1.0)) >= cross_m + JOIN_M
+        {
+            if let ActiveLeg::Shortcut { deferred, .. } = &mut self.leg {
+                *deferred = None;
+            }
+            let (seg, q, _) = nearest_on_map(&self.map, fix);
+            self.end_at_fix(seg, q, pos, &mut out);
         }
         // Trips on NaN too.
         if let ActiveLeg::Shortcut { flown_m, max_m, .. } = self.leg
@@ -1201,6 +1236,44 @@ mod tests {
         let fix = origin + dir.scaled(26.0);
         assert!(fix.x > 6.0 && fix.x < 7.0 && fix.y < 42.0, "{fix:?}");
         assert!(!ex.on_fix(fix).is_empty());
+    }
+
+    #[test]
+    fn a_shortcut_let_go_past_a_fix_beside_the_path_ends_past_the_crossing_without_a_fix() {
+        // The SITL vision test on ArduPilot (the L): a fix 20 m beside the home edge lets
+        // the shortcut go on, then the camera gives no fix over the crossing itself. The
+        // leg must not fly on to the fault bound: past the crossing it ends at that fix.
+        let (mut ex, mut est) = on_a_shortcut();
+        let ActiveLeg::Shortcut {
+            origin,
+            direction,
+            cross_m,
+            ..
+        } = ex.leg
+        else {
+            panic!("{:?}", ex.leg);
+        };
+        let fix = origin + direction.scaled(cross_m - 12.0);
+        let off_m = crate::planner::corridor::dist_to_map_m(ex.map(), fix);
+        assert!(off_m > JOIN_M, "{fix:?} {off_m}");
+        assert!(ex.on_fix(fix).is_empty(), "{:?}", ex.leg);
+        est = fix;
+        let mut ended = None;
+        for _ in 0..2000 {
+            let (sp, p) = ex.step(est, 30.0);
+            assert!(!p.iter().any(|p| matches!(p, Progress::Fault(_))), "{p:?}");
+            if p.iter().any(|p| matches!(p, Progress::Leg { .. })) {
+                ended = Some(est);
+                break;
+            }
+            est = est + sp.vel_m_s * 0.05;
+        }
+        let at = ended.expect("the leg never ended");
+        let along_m = (at - origin).dot(direction.scaled(1.0));
+        assert!(
+            along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
+            "{along_m} vs {cross_m}"
+        );
     }
 
     #[test]
