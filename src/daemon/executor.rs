@@ -138,8 +138,9 @@ pub enum ActiveLeg {
         /// the leg only from [`JOIN_M`] before this on (see [`Executor::on_fix`]).
         cross_m: f64,
         /// The last fix that did not end the leg because it came beside the path short of
-        /// the crossing; flown past the crossing with no fix ending the leg, the leg ends
-        /// at it (as it would have before issue 15), planned from where the vehicle is.
+        /// the crossing. Flown past the crossing with no fix ending the leg, the leg ends
+        /// there: the next leg planned from the crossing (from this fix if the line has no
+        /// crossing), flown from where the vehicle is.
         deferred: Option<EnuM>,
     },
     /// GPS is back: straight home.
@@ -733,6 +734,7 @@ impl Executor {
         // crossing itself), planned from here.
         if let ActiveLeg::Shortcut {
             origin,
+            origin_seg,
             direction,
             cross_m,
             deferred: Some(fix),
@@ -743,8 +745,23 @@ impl Executor {
             if let ActiveLeg::Shortcut { deferred, .. } = &mut self.leg {
                 *deferred = None;
             }
-            let (seg, q, _) = nearest_on_map(&self.map, fix);
-            self.end_at_fix(seg, q, pos, &mut out);
+            // Planned from the crossing (the estimate, corrected by that fix a few tens of
+            // metres back, is there); from the fix itself if the line has none.
+            let at = PathPos {
+                pos: origin,
+                seg: origin_seg,
+            };
+            match first_crossing(&self.map, &at, direction) {
+                Some(c) => {
+                    if let Err(e) = self.plan(&c.at, pos, &mut out) {
+                        out.push(Progress::Fault(format!("planner: {e}")));
+                    }
+                }
+                None => {
+                    let (seg, q, _) = nearest_on_map(&self.map, fix);
+                    self.end_at_fix(seg, q, pos, &mut out);
+                }
+            }
         }
         // Trips on NaN too.
         if let ActiveLeg::Shortcut { flown_m, max_m, .. } = self.leg
@@ -1243,7 +1260,7 @@ mod tests {
         // The SITL vision test on ArduPilot (the L): a fix 20 m beside the home edge lets
         // the shortcut go on, then the camera gives no fix over the crossing itself. The
         // leg must not fly on to the fault bound: past the crossing it ends at that fix.
-        let (mut ex, mut est) = on_a_shortcut();
+        let (mut ex, _) = on_a_shortcut();
         let ActiveLeg::Shortcut {
             origin,
             direction,
@@ -1257,7 +1274,7 @@ mod tests {
         let off_m = crate::planner::corridor::dist_to_map_m(ex.map(), fix);
         assert!(off_m > JOIN_M, "{fix:?} {off_m}");
         assert!(ex.on_fix(fix).is_empty(), "{:?}", ex.leg);
-        est = fix;
+        let mut est = fix;
         let mut ended = None;
         for _ in 0..2000 {
             let (sp, p) = ex.step(est, 30.0);
