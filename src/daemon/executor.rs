@@ -6,8 +6,11 @@
 //!   committed launch, the planned shortcut starts at once).
 //! * A **shortcut** is flown along its direction *in the estimate's frame*: that is what the
 //!   drift bound is about (the true track is within alpha of it). It ends at the first
-//!   relocalization once the vehicle has left its start ([`ExecutorConfig::leave_m`]); the
-//!   fix is snapped onto the mapped path and the planner asked again from there.
+//!   relocalization once the vehicle has left its start ([`ExecutorConfig::leave_m`]) that
+//!   is on the mapped path (within [`JOIN_M`]) or near the line's first crossing (a camera
+//!   relocalizes from a footprint away: a fix beside the path before that only corrects the
+//!   estimate, see [`Executor::on_fix`]); the fix is snapped onto the mapped path and the
+//!   planner asked again from there.
 //! * A shortcut longer than the map's far bound without a fix means the guarantee failed
 //!   (the estimator broke its drift bound): a [`Progress::Fault`], and the daemon hands back.
 //! * With GPS back mid-homing (`on_gps_recovery = "finish"`), the vehicle is localized
@@ -129,6 +132,16 @@ pub enum ActiveLeg {
         max_m: f64,
         /// A fix ends the leg only after this much flown, metres.
         leave_m: f64,
+        /// Where the line from `origin` along `direction` (no heading error) first crosses
+        /// the mapped path, metres along it; 0 when it crosses none (every fix past
+        /// `leave_m` then ends the leg). A fix farther than [`JOIN_M`] from the map ends
+        /// the leg only from [`JOIN_M`] before this on (see [`Executor::on_fix`]).
+        cross_m: f64,
+        /// The last fix that did not end the leg because it came beside the path short of
+        /// the crossing. Flown past the crossing with no fix ending the leg, the leg ends
+        /// there: the next leg planned from the crossing (from this fix if the line has no
+        /// crossing), flown from where the vehicle is.
+        deferred: Option<EnuM>,
     },
     /// GPS is back: straight home.
     Direct,
@@ -433,6 +446,7 @@ impl Executor {
             .filter_map(|&e| first_crossing(&self.map, at, direction.rotated(e)).map(|c| c.dist_m))
             .fold(f64::INFINITY, f64::min);
         let leave_m = self.cfg.leave_m.min(0.5 * shortest_m);
+        let cross_m = first_crossing(&self.map, at, direction).map_or(0.0, |c| c.dist_m);
         // The crossing is certain before the ray leaves the map's bounding box; beyond that
         // (with a margin for the turn onto the line), something broke the drift bound.
         let max_m = self.map.reach_from(from) + 2.0 * self.cfg.leave_m + 20.0;
@@ -443,6 +457,8 @@ impl Executor {
             flown_m: 0.0,
             max_m,
             leave_m,
+            cross_m,
+            deferred: None,
         };
         out.push(Progress::Leg {
             kind: "shortcut",
@@ -454,6 +470,15 @@ impl Executor {
 
     /// A relocalization at `fix`: ends a shortcut that has left its start (and plans the
     /// next leg from the fix, snapped onto the map). Otherwise nothing to do.
+    ///
+    /// A camera relocalizes up to a footprint away from the mapped ground it recognises:
+    /// a fix farther than [`JOIN_M`] from the map, before the shortcut's line reaches its
+    /// crossing, does not end the leg (issue 15): the fix corrects the estimate and the
+    /// vehicle flies on along the committed line to the crossing the planner counted on.
+    /// Ending it there and snapping the fix onto the map flew a join leg *back* to the
+    /// snapped point (up to 19 m, often nearly reversing) before the next shortcut, which
+    /// mostly went on the way the vehicle was already flying. Except when the snapped
+    /// point is home: then the last metres straight.
     pub fn on_fix(&mut self, fix: EnuM) -> Vec<Progress> {
         let mut out = Vec::new();
         if !fix.is_finite() {
@@ -462,8 +487,10 @@ impl Executor {
         if let ActiveLeg::Shortcut {
             origin,
             origin_seg,
+            direction,
             flown_m,
             leave_m,
+            cross_m,
             ..
         } = self.leg
             && flown_m >= leave_m
@@ -474,16 +501,33 @@ impl Executor {
                 // estimate, the leg goes on.
                 return out;
             }
-            match self.map.locate_on_edge(seg, q) {
-                Ok(pos) => {
-                    if let Err(e) = self.plan(&pos, fix, &mut out) {
-                        out.push(Progress::Fault(format!("planner: {e}")));
-                    }
+            let along_m = (fix - origin).dot(direction.scaled(1.0));
+            if fix.dist(q) > JOIN_M
+                && along_m < cross_m - JOIN_M
+                && q.dist(self.map.goal()) > self.cfg.arrive_m
+            {
+                // Beside the path, short of the crossing: the leg goes on to it.
+                if let ActiveLeg::Shortcut { deferred, .. } = &mut self.leg {
+                    *deferred = Some(fix);
                 }
-                Err(e) => out.push(Progress::Fault(format!("snapping the fix: {e}"))),
+                return out;
             }
+            self.end_at_fix(seg, q, fix, &mut out);
         }
         out
+    }
+
+    /// Ends a shortcut at a fix snapped to `q` on segment `seg`: the next leg planned from
+    /// there, flown from `from`.
+    fn end_at_fix(&mut self, seg: usize, q: EnuM, from: EnuM, out: &mut Vec<Progress>) {
+        match self.map.locate_on_edge(seg, q) {
+            Ok(pos) => {
+                if let Err(e) = self.plan(&pos, from, out) {
+                    out.push(Progress::Fault(format!("planner: {e}")));
+                }
+            }
+            Err(e) => out.push(Progress::Fault(format!("snapping the fix: {e}"))),
+        }
     }
 
     /// Whether mapped segment `seg` is ground a shortcut from `origin` (on segment
@@ -682,6 +726,40 @@ impl Executor {
                             out.push(Progress::Fault(format!("planner: {e}")));
                         }
                     }
+                }
+            }
+        }
+        // Past the crossing with no fix that ended the leg, after one that was let go beside
+        // the path: the leg ends at that one (the camera may not relocalize over the
+        // crossing itself), planned from here.
+        if let ActiveLeg::Shortcut {
+            origin,
+            origin_seg,
+            direction,
+            cross_m,
+            deferred: Some(fix),
+            ..
+        } = self.leg
+            && (pos - origin).dot(direction.scaled(1.0)) >= cross_m + JOIN_M
+        {
+            if let ActiveLeg::Shortcut { deferred, .. } = &mut self.leg {
+                *deferred = None;
+            }
+            // Planned from the crossing (the estimate, corrected by that fix a few tens of
+            // metres back, is there); from the fix itself if the line has none.
+            let at = PathPos {
+                pos: origin,
+                seg: origin_seg,
+            };
+            match first_crossing(&self.map, &at, direction) {
+                Some(c) => {
+                    if let Err(e) = self.plan(&c.at, pos, &mut out) {
+                        out.push(Progress::Fault(format!("planner: {e}")));
+                    }
+                }
+                None => {
+                    let (seg, q, _) = nearest_on_map(&self.map, fix);
+                    self.end_at_fix(seg, q, pos, &mut out);
                 }
             }
         }
@@ -1018,7 +1096,7 @@ mod tests {
         assert!(ex.on_fix(EnuM::new(-85.0, 92.0)).is_empty());
         assert_eq!(ex.leg(), &before);
         // The other edge still ends the leg.
-        assert!(!ex.on_fix(EnuM::new(-6.0, 50.0)).is_empty());
+        assert!(!ex.on_fix(EnuM::new(-2.0, 50.0)).is_empty());
     }
 
     #[test]
@@ -1057,6 +1135,162 @@ mod tests {
             }
         }
         assert!(joins > 0, "no fix needed a join: the test does not test it");
+    }
+
+    /// Flies the executor at 8 m/s with a perfect estimate and a camera that relocalizes
+    /// every 0.25 s whenever mapped ground is within `footprint_m` of the vehicle (as the
+    /// SITL camera does from a footprint away). Returns the legs, the final position and
+    /// the executor.
+    fn fly_seeing(
+        points: Vec<EnuM>,
+        at: EnuM,
+        footprint_m: f64,
+    ) -> (Vec<Progress>, EnuM, Executor) {
+        let c = ExecutorConfig {
+            speed_m_s: 8.0,
+            strategy: Strategy::Homeward,
+            waypoint_accept_m: 4.0,
+            leave_m: 6.0,
+            ..cfg()
+        };
+        let (mut ex, mut log) = Executor::start(c, points, at).unwrap();
+        let mut pos = at;
+        let dt = 0.05;
+        for i in 0..20_000 {
+            let (sp, p) = ex.step(pos, 30.0);
+            log.extend(p);
+            if log
+                .iter()
+                .any(|p| matches!(p, Progress::Arrived | Progress::Fault(_)))
+            {
+                break;
+            }
+            pos = pos + sp.vel_m_s * dt;
+            if i % 5 == 0 && crate::planner::corridor::dist_to_map_m(ex.map(), pos) <= footprint_m {
+                log.extend(ex.on_fix(pos));
+            }
+        }
+        (log, pos, ex)
+    }
+
+    #[test]
+    fn a_fix_beside_the_path_during_a_shortcut_flies_no_join_back() {
+        // The fleet benchmark's orbit 1003 (issue 15): a 12-gon of radius 35 m, 90 m from
+        // home, flown 1.25 turns, GPS lost at its end. The camera relocalizes from 15 m
+        // beside the mapped path: the shortcut used to end there, the fix was snapped onto
+        // the path and a join leg flew back to it (nearly reversing) before the next
+        // shortcut went on the way the vehicle had been flying.
+        let centre = EnuM::new(0.0, 90.0);
+        let mut pts = vec![EnuM::new(0.0, 0.0)];
+        pts.extend((0..=15).map(|k| {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::TAU * f64::from(k) / 12.0;
+            centre + EnuM::new(35.0 * a.cos(), 35.0 * a.sin())
+        }));
+        let at = *pts.last().unwrap();
+        let straight_m = at.norm();
+        let (log, end, ex) = fly_seeing(pts.clone(), at, 15.0);
+        assert!(log.contains(&Progress::Arrived), "{log:?}");
+        assert!(end.norm() <= 1.0, "{end:?}");
+        let joins: Vec<_> = log
+            .iter()
+            .filter(|p| matches!(p, Progress::Leg { kind: "join", .. }))
+            .collect();
+        assert!(
+            joins.is_empty(),
+            "joins back onto the path: {joins:?}, flown {:.1} m for {straight_m:.1} m\n{log:?}",
+            ex.flown_m
+        );
+        let ratio = ex.flown_m / straight_m;
+        assert!(
+            ratio <= 1.25,
+            "flown {:.1} m for {straight_m:.1} m: {log:?}",
+            ex.flown_m
+        );
+    }
+
+    #[test]
+    fn the_crossing_a_shortcut_flies_on_to_is_its_first_even_on_ground_it_leaves() {
+        // The fleet benchmark's orbit 1008: the path flies an edge twice (segments 1 and 3,
+        // 1 m apart, crossing at x = 30) and a shortcut leaves along it from the junction.
+        // Its line crosses segment 1 0.2 m from the start: that crossing may be the very
+        // barrier that makes the leg safe, so fixes beside the path end the leg from there
+        // on. (Waiting for the next crossing instead, 31 m on, failed both runs of 1008:
+        // the shortcut flew past the ground it was sure to cross, the camera lost the map
+        // and the fault bound tripped.)
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(0.0, 50.0),
+            EnuM::new(80.0, 50.0),
+            EnuM::new(80.0, 51.0),
+            EnuM::new(-20.0, 49.0),
+        ];
+        let (mut ex, _) = Executor::start(cfg(), pts, EnuM::new(-20.0, 49.0)).unwrap();
+        let origin = EnuM::new(31.0, 51.0 - 2.0 * 49.0 / 100.0);
+        let dir = EnuM::new(-1.0, 0.0)
+            .direction()
+            .unwrap()
+            .rotated(20f64.to_radians());
+        let mut out = Vec::new();
+        ex.start_shortcut(
+            dir,
+            &PathPos {
+                pos: origin,
+                seg: 3,
+            },
+            "test",
+            &mut out,
+        );
+        let ActiveLeg::Shortcut {
+            cross_m, flown_m, ..
+        } = &mut ex.leg
+        else {
+            panic!("{:?}", ex.leg);
+        };
+        assert!(*cross_m < 0.5, "{cross_m}");
+        *flown_m = 26.0;
+        // 6.6 m beside segment 0 (nearer than any other), 7 m short of where the line
+        // crosses it: ends the leg.
+        let fix = origin + dir.scaled(26.0);
+        assert!(fix.x > 6.0 && fix.x < 7.0 && fix.y < 42.0, "{fix:?}");
+        assert!(!ex.on_fix(fix).is_empty());
+    }
+
+    #[test]
+    fn a_shortcut_let_go_past_a_fix_beside_the_path_ends_past_the_crossing_without_a_fix() {
+        // The SITL vision test on ArduPilot (the L): a fix 20 m beside the home edge lets
+        // the shortcut go on, then the camera gives no fix over the crossing itself. The
+        // leg must not fly on to the fault bound: past the crossing it ends at that fix.
+        let (mut ex, _) = on_a_shortcut();
+        let ActiveLeg::Shortcut {
+            origin,
+            direction,
+            cross_m,
+            ..
+        } = ex.leg
+        else {
+            panic!("{:?}", ex.leg);
+        };
+        let fix = origin + direction.scaled(cross_m - 12.0);
+        let off_m = crate::planner::corridor::dist_to_map_m(ex.map(), fix);
+        assert!(off_m > JOIN_M, "{fix:?} {off_m}");
+        assert!(ex.on_fix(fix).is_empty(), "{:?}", ex.leg);
+        let mut est = fix;
+        let mut ended = None;
+        for _ in 0..2000 {
+            let (sp, p) = ex.step(est, 30.0);
+            assert!(!p.iter().any(|p| matches!(p, Progress::Fault(_))), "{p:?}");
+            if p.iter().any(|p| matches!(p, Progress::Leg { .. })) {
+                ended = Some(est);
+                break;
+            }
+            est = est + sp.vel_m_s * 0.05;
+        }
+        let at = ended.expect("the leg never ended");
+        let along_m = (at - origin).dot(direction.scaled(1.0));
+        assert!(
+            along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
+            "{along_m} vs {cross_m}"
+        );
     }
 
     #[test]
