@@ -1044,6 +1044,20 @@ impl Daemon {
         }
     }
 
+    /// A zero-velocity setpoint (a hold before a takeover, a brake on a quiet source), timed
+    /// and recorded as `kind`.
+    async fn send_zero_velocity(&mut self, t: f64, time_boot_ms: u32, kind: &str) {
+        let stop = Setpoint {
+            vel_m_s: EnuM::new(0.0, 0.0),
+            up_m_s: 0.0,
+        };
+        self.link
+            .send(&mav::velocity_setpoint(self.target, time_boot_ms, stop))
+            .await;
+        self.timing.setpoint_sent(t);
+        self.recorder.setpoint(t, kind, None, &stop, None);
+    }
+
     fn height_up_m(&self) -> Option<f64> {
         match self.vehicle.local {
             Some(l) => Some(-l.position.down_m),
@@ -1195,15 +1209,7 @@ impl Daemon {
         if quiet_s.is_some() {
             // No estimate for a while: stop where the vehicle is (its own velocity estimate
             // still holds for seconds on the IMU) rather than fly on blind.
-            let brake = Setpoint {
-                vel_m_s: EnuM::new(0.0, 0.0),
-                up_m_s: 0.0,
-            };
-            self.link
-                .send(&mav::velocity_setpoint(self.target, ms, brake))
-                .await;
-            self.timing.setpoint_sent(t);
-            self.recorder.setpoint(t, "brake", None, &brake, None);
+            self.send_zero_velocity(t, ms, "brake").await;
         } else if let (Some(pos), Some(ex)) = (self.position(), &mut self.executor) {
             let (sp, progress) = ex.step(pos, alt);
             let target = match ex.leg() {
@@ -1259,15 +1265,7 @@ impl Daemon {
             }
         } else if self.hold && self.hold_allowed() {
             let ms = self.time_boot_ms();
-            let hold = Setpoint {
-                vel_m_s: EnuM::new(0.0, 0.0),
-                up_m_s: 0.0,
-            };
-            self.link
-                .send(&mav::velocity_setpoint(self.target, ms, hold))
-                .await;
-            self.timing.setpoint_sent(t);
-            self.recorder.setpoint(t, "hold", None, &hold, None);
+            self.send_zero_velocity(t, ms, "hold").await;
         } else {
             self.timing.setpoints_paused();
         }
