@@ -1,9 +1,12 @@
 //! Planning-step latency on random-walk flight paths of 10 to 100 000 keyframes, from the
 //! GPS-loss point at the end of the path (the paper's strategy), plus the crossing search a
 //! flown shortcut needs, in the line model and with a 5 m footprint corridor, and the
-//! corridor's safety check. Run: `cargo bench --bench planner`.
+//! corridor's safety check, and the geometric map's culling at its default limit (50 000
+//! keyframes culled to 45 000 in the control loop). Run: `cargo bench --bench planner`.
 
 use criterion::{BenchmarkId, Criterion, black_box, criterion_group, criterion_main};
+use homeward::daemon::map::{Keyframe, cull};
+use homeward::geo::{Enu3M, LocalFrame};
 use homeward::planner::corridor;
 use homeward::planner::flight::{first_crossing, first_reloc};
 use homeward::planner::{DriftBound, Leg, MappedPath, Strategy};
@@ -72,5 +75,62 @@ fn bench_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_step);
+fn bench_cull(c: &mut Criterion) {
+    let home = homeward::geo::LatLonDeg {
+        lat_deg: 47.4,
+        lon_deg: 8.5,
+        alt_m: 500.0,
+    };
+    let frame = LocalFrame::new(home);
+    let keyframes = |pts: Vec<homeward::planner::EnuM>| -> Vec<Keyframe> {
+        pts.into_iter()
+            .map(|p| {
+                let enu = Enu3M {
+                    east_m: p.x,
+                    north_m: p.y,
+                    up_m: 30.0,
+                };
+                Keyframe {
+                    wall_s: 0.0,
+                    position: frame.to_geodetic(&enu),
+                    enu,
+                    roll_rad: 0.0,
+                    pitch_rad: 0.0,
+                    yaw_rad: 0.0,
+                }
+            })
+            .collect()
+    };
+    let mut group = c.benchmark_group("map_cull_50001_to_45000");
+    group.sample_size(10);
+    // A wandering path (0.3 rad of heading change per keyframe) and a lawnmower survey.
+    let walk = keyframes(random_walk_path(7, 50_001, 5.0, 0.3));
+    let mower = keyframes(
+        (0..50_001u32)
+            .map(|i| {
+                let (leg, j) = (i / 101, i % 101);
+                let n = 5.0 * f64::from(j);
+                homeward::planner::EnuM::new(
+                    20.0 * f64::from(leg),
+                    if leg % 2 == 0 { n } else { 500.0 - n },
+                )
+            })
+            .collect(),
+    );
+    for (name, kfs) in [("random_walk", walk), ("lawnmower", mower)] {
+        group.bench_function(name, |b| {
+            b.iter_batched(
+                || kfs.clone(),
+                |mut k| {
+                    cull(&mut k, 45_000, 5.0);
+                    k.len()
+                },
+                criterion::BatchSize::LargeInput,
+            )
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_step, bench_cull);
 criterion_main!(benches);

@@ -54,6 +54,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         cfg.reloc.ratio = r;
     }
+    if let Some(n) = std::env::var("VISION_MIN_INLIERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        cfg.reloc.min_inliers = n;
+    }
     // The bench georeferences its keyframes with the renderer's truth: no map error to add
     // to a fix's covariance (in flight, map_sigma_m stands for the autopilot's GPS error).
     cfg.reloc.map_sigma_m = 0.0;

@@ -34,9 +34,22 @@ cargo build --quiet --profile test --tests
 export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
-  # Four at a time (pytest-xdist): the SITL runs are real time and mostly wait; the
+  # The fakes four at a time (pytest-xdist): their runs are real time and mostly wait; the
   # systemd unit is checked with systemd-analyze where it is installed.
-  python3 -m pytest -q -n 4 --dist loadgroup tests/sitl
+  real=(tests/sitl/test_real_px4.py tests/sitl/test_real_ardupilot.py)
+  relief=(tests/sitl/test_daemon_relief.py)
+  python3 -m pytest -q -n 4 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}"
+  # The relief flights two at a time: their renderer is the heaviest of the fakes, and their
+  # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
+  # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
+  # is the cure; until then the load is kept to what the bound was measured with.
+  python3 -m pytest -q -n 2 "${relief[@]}"
+  # Then the real autopilots (each skips with its reason where absent), one PX4 and one
+  # ArduPilot flight at a time and nothing else: a real SITL cannot be slowed down with the
+  # machine, and among four flights on two cores the daemon's estimates reached PX4 440 ms
+  # old, past EKF2's delay horizon (CI of 2026-12-17). Same wall time: they were the longest
+  # group anyway (about 9 min against 6 for all the fakes).
+  python3 -m pytest -q -n 2 --dist loadgroup "${real[@]}"
 else
   echo "no Python tests"
 fi

@@ -120,6 +120,8 @@ class Flight:
     """Called with the state directory between the kill and the restart."""
     start_daemon: bool = True
     fake_args: list[str] = field(default_factory=list)
+    fake_delay_s: float = 0.0
+    """Start the fake this much later than the daemon (0.3 s always)."""
     transport: str = "udp"
     """udp: the fake sends to the daemon's udpin; tcp: the fake listens (tcpin), the daemon
     connects (tcpout), retrying until the fake is up; relay: the fake sends to a UDP relay
@@ -141,10 +143,23 @@ class Flight:
     terrain_seed: int = 1
     rangefinder: bool = False
     """Fit the fake with a downward rangefinder (DISTANCE_SENSOR to that terrain)."""
+    gcs: bool = False
+    """Give the fake a second, ground-station link (``--gcs-mavlink``) with a ground station
+    on it sending HEARTBEAT at 1 Hz (system 255, component 190): the fake routes it to the
+    daemon's link and the daemon's messages to the ground station, as the real autopilots do.
+    What the ground station heard is in ``Result.gcs_heard``."""
     forge_heartbeat_at_s: Optional[float] = None
     """From this time on, for 1 s, a third party sends unsigned HEARTBEATs with the
     autopilot's ids showing a pilot's mode (PX4 POSCTL, ArduPilot LOITER) at 10 Hz to the
     daemon's port: a forged mode change."""
+
+
+RECENT_RESULTS: list["EventQueries"] = []
+"""The last flight results made in this process (bounded): tests/sitl/conftest.py prints their
+``story()`` under a failing test, so that a CI log says why a flight went wrong."""
+
+_STORY_EVENTS = ("gps", "phase", "leg", "fix", "braking", "homing_failed", "arrived", "say", "yielded",
+                 "ready", "feed_stopped", "stopped", "test_daemon_killed", "test_camera_killed")
 
 
 class EventQueries:
@@ -152,6 +167,41 @@ class EventQueries:
     and of the real autopilots."""
 
     events: list[dict]
+
+    def __post_init__(self) -> None:
+        RECENT_RESULTS.append(self)
+        del RECENT_RESULTS[:-4]
+
+    def story(self, max_lines: int = 80) -> str:
+        """The flight in a few lines: the daemon's decisions (GPS verdicts, phases, legs, fixes,
+        braking, failures, arrival) with their times, then what the result adds (``_story_tail``)."""
+        lines = []
+        fixes = 0
+        for e in self.events:
+            kind = e.get("event")
+            if kind not in _STORY_EVENTS:
+                continue
+            if kind == "fix":
+                fixes += 1
+                if fixes > 3:
+                    continue
+            t = e.get("t_s")
+            keep = {k: v for k, v in e.items() if k not in ("event", "t_s", "wall_s", "timing", "timesync")}
+            text = json.dumps(keep, default=str)
+            lines.append(f"  {t:8.2f} {kind}: {text[:220]}" if isinstance(t, (int, float)) else f"  {kind}: {text[:220]}")
+        if fixes > 3:
+            lines.append(f"  ({fixes} fixes in all)")
+        stats = [e for e in self.events if e.get("event") == "position_source_stats"]
+        if stats:
+            # The vision's counters at the end: why relocalization queries gave no fix.
+            lines.append(f"  {stats[-1].get('t_s', 0.0):8.2f} last position_source_stats: "
+                         f"{json.dumps(stats[-1].get('stats'), default=str)[:300]}")
+        if len(lines) > max_lines:
+            lines = lines[: max_lines // 2] + [f"  ... {len(lines) - max_lines} lines ..."] + lines[-max_lines // 2:]
+        return "\n".join(["daemon events:", *lines, *self._story_tail()])
+
+    def _story_tail(self) -> list[str]:
+        return []
 
     def first(self, **match: Any) -> Optional[dict]:
         return next((e for e in self.events if all(e.get(k) == v for k, v in match.items())), None)
@@ -174,6 +224,10 @@ class Result(EventQueries):
     daemon_max_private_kib: int
     daemon_exit_codes: list[int]
     workdir: Path
+    gcs_heard: dict[str, int] = field(default_factory=dict)
+    """With ``Flight.gcs``: what the ground station received, "TYPE system/component" -> count."""
+    routed: list[str] = field(default_factory=list)
+    """The fake's log lines about what it routed between its links (first of each kind)."""
 
     def control_truth_s(self) -> Optional[float]:
         mode = CONTROL_MODES[self.flavour]
@@ -232,6 +286,15 @@ class Result(EventQueries):
             p = self.truth_at(t) if t is not None else None
             if p is not None:
                 out.append((math.hypot(e["position"][0] - p[0], e["position"][1] - p[1]), e["sigma_m"]))
+        return out
+
+    def _story_tail(self) -> list[str]:
+        out = [f"summary: {json.dumps(self.summary(), default=str)}",
+               f"daemon exit codes {self.daemon_exit_codes}, cpu {self.daemon_cpu_s:.1f} s in {self.daemon_wall_s:.1f} s"]
+        if self.truth:
+            last = self.truth[-1]
+            out.append("last truth: " + json.dumps({k: last.get(k) for k in (
+                "t_s", "mode", "armed", "landed_state", "x_e_m", "y_n_m", "z_u_m")}, default=str))
         return out
 
     def summary(self) -> dict:
@@ -372,6 +435,43 @@ class _UdpRelay:
         self.daemon_side.close()
 
 
+class _GroundStation:
+    """A ground station on the fake's second link: HEARTBEAT at 1 Hz as system 255 component
+    190 (MAV_TYPE_GCS), and a count of what it hears by type and sender."""
+
+    def __init__(self) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
+                                               dialect="ardupilotmega")
+        self.port = self.conn.port.getsockname()[1]
+        self.heard: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:  # udpin sends to every address heard from (none yet: nothing)
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, active
+                next_hb = now + 1.0
+            try:
+                m = self.conn.recv_match(blocking=True, timeout=0.1)
+            except OSError:
+                return
+            if m is not None and m.get_type() != "BAD_DATA":
+                key = f"{m.get_type()} {m.get_srcSystem()}/{m.get_srcComponent()}"
+                self.heard[key] = self.heard.get(key, 0) + 1
+
+    def close(self) -> dict[str, int]:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.conn.close()
+        return dict(self.heard)
+
+
 def _forge_heartbeats(flavour: str, port: int) -> None:
     from pymavlink import mavutil
 
@@ -449,16 +549,18 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
             stdout=subprocess.DEVNULL,
             stderr=open(workdir / "camera.log", "w"),
         )
+    gcs = _GroundStation() if flight.gcs else None
     daemons: list[_Daemon] = []
     if flight.start_daemon:
         daemons.append(_Daemon(flight.binary, config_path, events, lock, check))
-        time.sleep(0.3)
+        time.sleep(0.3 + flight.fake_delay_s)
     spawn = time.monotonic()
     fake = subprocess.Popen(
         [sys.executable, str(FAKE), "--flavour", flight.flavour, "--mavlink", fake_link,
          "--scenario", str(scenario_path), "--truth-log", str(truth_path), "--truth-log-hz", "10",
          "--truth-udp", f"127.0.0.1:{truth_port}", "--truth-udp-hz", "50" if flight.vision else "20",
          "--duration-s", str(flight.duration_s), *flight.fake_args,
+         *(["--gcs-mavlink", f"udpout:127.0.0.1:{gcs.port}"] if gcs is not None else []),
          *(["--relief-m", str(flight.relief_m), "--terrain-seed", str(flight.terrain_seed)] if flight.relief_m else []),
          *(["--rangefinder"] if flight.rangefinder else [])],
         stdout=subprocess.DEVNULL,
@@ -504,6 +606,7 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         codes += [d.stop() for d in daemons[len(codes):]]
         if relay is not None:
             relay.close()
+        gcs_heard = gcs.close() if gcs is not None else {}
         if renderer is not None:
             renderer.terminate()
             try:
@@ -511,6 +614,10 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
             except subprocess.TimeoutExpired:
                 renderer.kill()
     truth = read_jsonl(truth_path)
+    try:
+        fake_log = (workdir / "fake.log").read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        fake_log = []
     result = Result(
         flavour=flight.flavour,
         events=events,
@@ -523,6 +630,8 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         daemon_max_private_kib=max((d.max_private_kib for d in daemons), default=0),
         daemon_exit_codes=codes,
         workdir=workdir,
+        gcs_heard=gcs_heard,
+        routed=[ln.split("fake_autopilot: ", 1)[-1] for ln in fake_log if "fake_autopilot: routing " in ln],
     )
     if own and os.environ.get("HOMEWARD_KEEP_SITL") is None:
         shutil.rmtree(workdir, ignore_errors=True)

@@ -62,6 +62,23 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         kml: Option<PathBuf>,
     },
+    /// Calibrate a camera from chessboard images (OpenCV): prints the `[vision.camera]`
+    /// section (docs/vision.md, "Calibrating a real camera").
+    Calibrate {
+        /// Images of the board taken with the camera as mounted (10-20, tilted every way).
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+        /// Inner corners of the board, COLSxROWS (a board of 10 x 7 squares is 9x6).
+        #[arg(long, default_value = "9x6")]
+        board: String,
+        /// Side of a square, millimetres.
+        #[arg(long)]
+        square_mm: f64,
+        /// Estimate the radial term k3 too (wide-angle lenses; views must reach the image
+        /// corners). Default: k3 = 0.
+        #[arg(long)]
+        free_k3: bool,
+    },
     /// Check a configuration file: every problem is listed with its key and value.
     CheckConfig {
         /// The file (TOML).
@@ -196,6 +213,12 @@ fn main() -> Result<()> {
         Command::BenchStep(args) => cmd_bench_step(args),
         Command::Compare(args) => cmd_compare(args),
         Command::CheckConfig { path } => cmd_check_config(&path),
+        Command::Calibrate {
+            images,
+            board,
+            square_mm,
+            free_k3,
+        } => cmd_calibrate(&images, &board, square_mm, free_k3),
         Command::Inspect {
             paths,
             json,
@@ -216,6 +239,20 @@ fn main() -> Result<()> {
         Command::Plan => homeward::plan_service::serve(io::stdin().lock(), io::stdout().lock())
             .context("plan: stdin/stdout"),
     }
+}
+
+fn cmd_calibrate(images: &[PathBuf], board: &str, square_mm: f64, free_k3: bool) -> Result<()> {
+    use homeward::vision::calibrate;
+    let mut board = calibrate::Board::parse(board, square_mm).map_err(anyhow::Error::msg)?;
+    board.free_k3 = free_k3;
+    let cal = calibrate::calibrate_files(images, board).context("calibrate")?;
+    for (name, why) in &cal.skipped {
+        eprintln!("skipped {name}: {why}");
+    }
+    let mut out = io::stdout().lock();
+    out.write_all(cal.to_toml().as_bytes())
+        .and_then(|()| out.flush())
+        .context("stdout")
 }
 
 fn config(c: &CommonStudyArgs, vertices: usize, side_m: f64) -> Result<StudyConfig> {

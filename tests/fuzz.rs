@@ -292,8 +292,9 @@ proptest! {
         }
     }
 
-    /// Random values in numeric keys (NaN, infinities, huge) are refused by name or accepted
-    /// within range, never a panic.
+    /// Random values in numeric keys: NaN, infinities, absurdly large and negative ones are
+    /// refused, by the key's name; what is accepted is finite and not negative; never a
+    /// panic.
     #[test]
     fn config_numbers_are_checked(
         key in prop::sample::select(vec![
@@ -307,9 +308,22 @@ proptest! {
         ],
     ) {
         let text = format!("[{}]\n{} = {}\n", key.0, key.1, value);
+        let dotted = format!("{}.{}", key.0, key.1);
+        let must_refuse = ["nan", "inf", "-inf", "1e308", "-1"].contains(&value.as_str());
         match config::parse(&text) {
-            Ok(cfg) => { let _ = cfg.validate(); }
-            Err(errors) => prop_assert!(!errors.is_empty()),
+            Ok(_) => {
+                prop_assert!(!must_refuse, "{dotted} = {value} accepted");
+                let v: f64 = value.parse().unwrap_or(f64::NAN);
+                prop_assert!(v.is_finite() && v >= 0.0, "{dotted} = {value} accepted");
+            }
+            Err(errors) => {
+                // Named by its dotted key, or (a type error from the TOML reader) in the text.
+                prop_assert!(
+                    errors.iter().any(|e| e.key == dotted
+                        || (e.key == "(file)" && e.problem.contains(key.1))),
+                    "{dotted} = {value}: {errors:?}"
+                );
+            }
         }
     }
 }

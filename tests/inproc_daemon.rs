@@ -120,6 +120,13 @@ struct Script {
     link_down: Option<(f64, f64)>,
     /// Stop the daemon here (SIGTERM).
     stop_s: f64,
+    /// The autopilot lands by itself here (its own LAND, as at a mission's end).
+    land_s: Option<f64>,
+    /// Stays armed on the ground after a touchdown (no auto-disarm).
+    stay_armed: bool,
+    /// Kill the daemon at the first time (its future dropped mid-flight, as `kill -9`: no
+    /// hand-back) and start a new one on the same state directory at the second.
+    kill_restart_s: Option<(f64, f64)>,
 }
 
 /// What the simulated PX4 saw, for the assertions.
@@ -417,6 +424,10 @@ impl Px4Sim {
             self.script.pilot_posctl_s = None;
             self.set_mode(Phase::Pilot, "pilot");
         }
+        if self.script.land_s.is_some_and(|l| t >= l) {
+            self.script.land_s = None;
+            self.set_mode(Phase::Land, "scripted land");
+        }
         if self.script.ap == Ap::Px4
             && self.mode == Phase::Control
             && self.setpoint.is_none_or(|(ts, _)| t - ts > OFFBOARD_LOSS_S)
@@ -486,7 +497,7 @@ impl Px4Sim {
             self.landed_at_s = Some(t);
             self.log.touchdown = Some((t, self.east_m, self.north_m));
         }
-        if self.landed && self.landed_at_s.is_some_and(|l| t - l > 2.0) {
+        if self.landed && !self.script.stay_armed && self.landed_at_s.is_some_and(|l| t - l > 2.0) {
             self.armed = false;
         }
     }
@@ -616,25 +627,32 @@ async fn fly(name: &str, script: Script) -> Log {
     };
     let (link, mut peer) = Link::in_memory(header, (1, 1));
     let shared = Arc::new(Mutex::new(Shared::default()));
-    let source = ScriptedSource {
-        inner: SitlOdometry::new(SitlOdometryConfig {
-            heading_error_rad: 2.0_f64.to_radians(),
-            scale_error: 0.01,
-            reloc_radius_m: 5.0,
-            fix_noise_m: 0.3,
-            fix_interval_s: 1.0,
-            seed: 7,
-        }),
-        shared: shared.clone(),
+    let source = |shared: &Arc<Mutex<Shared>>| -> Box<dyn PositionSource> {
+        Box::new(ScriptedSource {
+            inner: SitlOdometry::new(SitlOdometryConfig {
+                heading_error_rad: 2.0_f64.to_radians(),
+                scale_error: 0.01,
+                reloc_radius_m: 5.0,
+                fix_noise_m: 0.3,
+                fix_interval_s: 1.0,
+                seed: 7,
+            }),
+            shared: shared.clone(),
+        })
     };
+    let first_source = source(&shared);
+    let second_source = source(&shared);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let (peer_tx, mut peer_rx) = tokio::sync::mpsc::unbounded_channel::<MemoryPeer>();
     let stop_s = script.stop_s;
     let quiet_s = script.source_quiet_s;
+    let kill_restart_s = script.kill_restart_s;
     let vehicle = async move {
         let mut sim = Px4Sim::new(script);
         let mut tick = tokio::time::interval(Duration::from_millis(20));
         let mut n: u64 = 0;
         let mut stop = Some(stop_tx);
+        let mut gone = false;
         loop {
             tokio::select! {
                 _ = tick.tick() => {
@@ -655,16 +673,43 @@ async fn fly(name: &str, script: Script) -> Log {
                         return sim.log;
                     }
                 }
-                m = peer.from_daemon.recv() => match m {
+                m = peer.from_daemon.recv(), if !gone => match m {
                     Some((_, msg)) => sim.on_daemon(&peer, msg),
-                    None => return sim.log,
+                    // The daemon is gone; the flight goes on (a restarted one connects anew).
+                    None => gone = true,
                 },
+                Some(p) = peer_rx.recv() => {
+                    peer = p;
+                    gone = false;
+                }
             }
         }
     };
-    let daemon = run_with(cfg, link, Some(Box::new(source)), async move {
+    let stop = async move {
         let _ = stop_rx.await;
-    });
+    };
+    let daemon = async move {
+        let Some((kill_s, restart_s)) = kill_restart_s else {
+            drop(peer_tx);
+            return run_with(cfg, link, Some(first_source), stop).await;
+        };
+        let start = Instant::now();
+        let first = run_with(
+            cfg.clone(),
+            link,
+            Some(first_source),
+            std::future::pending(),
+        );
+        tokio::select! {
+            r = first => return r,
+            () = tokio::time::sleep_until(start + Duration::from_secs_f64(kill_s)) => {}
+        }
+        tokio::time::sleep_until(start + Duration::from_secs_f64(restart_s)).await;
+        let (link, peer) = Link::in_memory(header, (1, 1));
+        let _ = peer_tx.send(peer);
+        drop(peer_tx);
+        run_with(cfg, link, Some(second_source), stop).await
+    };
     let (result, log) = tokio::join!(daemon, vehicle);
     if let Err(e) = result {
         panic!("daemon: {e:#}");
@@ -752,7 +797,7 @@ async fn takes_control_within_the_debounce_streams_setpoints_and_lands_home(ap: 
     );
 }
 
-async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds(ap: Ap) {
+async fn a_quiet_position_source_flies_on_a_second_brakes_and_lands_after_two(ap: Ap) {
     let mut script = mission_script(ap);
     let quiet = 50.0;
     script.source_quiet_s = Some(quiet);
@@ -763,16 +808,22 @@ async fn a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds(ap: 
         "{:?}",
         log.modes
     );
-    // Cruise before the silence, brake setpoints (zero velocity) from 0.5 s after it.
+    // Cruise before the silence and on through its first second (the last estimate carried
+    // forward by the autopilot's local position), brake setpoints (zero velocity) from 1 s.
     assert!(
         log.speed_at(quiet - 0.1) > 3.0,
         "{:.1} m/s before",
         log.speed_at(quiet - 0.1)
     );
+    assert!(
+        log.speed_at(quiet + 0.7) > 3.0,
+        "{:.1} m/s 0.7 s into the silence",
+        log.speed_at(quiet + 0.7)
+    );
     let late: Vec<_> = log
         .setpoints
         .iter()
-        .filter(|s| s.0 > quiet + 0.6 && s.1 == Phase::Control)
+        .filter(|s| s.0 > quiet + 1.1 && s.1 == Phase::Control)
         .collect();
     assert!(!late.is_empty(), "no setpoints after the silence");
     assert!(
@@ -874,6 +925,72 @@ async fn a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits(ap: 
     );
 }
 
+/// `kill -9` 2.5 s into the homing, restarted 2 s later (systemd's restart), GPS still lost,
+/// the vehicle still near the map. PX4 has left OFFBOARD by then (offboard loss: its own
+/// LAND); ArduCopter still holds in GUIDED. The restarted daemon must never take control
+/// back: on PX4 it sends no mode command at all, on ArduPilot it hands back (source set 1,
+/// LAND), since nobody flies the vehicle otherwise. Both land and disarm.
+async fn a_daemon_killed_in_control_never_takes_control_back_after_its_restart(ap: Ap) {
+    let mut script = mission_script(ap);
+    let (kill_s, restart_s) = (43.0, 45.0);
+    script.kill_restart_s = Some((kill_s, restart_s));
+    script.stop_s = 100.0;
+    let log = fly(&format!("restart-{ap:?}"), script).await;
+    assert!(
+        log.first_mode(Phase::Control, 40.0)
+            .is_some_and(|t| t < kill_s),
+        "not in control before the kill: {:?}",
+        log.modes
+    );
+    assert_eq!(
+        log.offboard_requests_after(restart_s),
+        0,
+        "control requested after the restart: {:?}",
+        log.set_mode
+    );
+    assert!(
+        !log.setpoints
+            .iter()
+            .any(|s| s.0 > restart_s && s.1 == Phase::Control),
+        "setpoints in the control mode after the restart"
+    );
+    match ap {
+        Ap::Px4 => {
+            let loss = log.modes.iter().find(|m| m.2.starts_with("offboard loss"));
+            assert!(
+                loss.is_some_and(|m| (kill_s..restart_s).contains(&m.0)),
+                "PX4's offboard loss: {:?}",
+                log.modes
+            );
+            assert!(
+                !log.set_mode.iter().any(|r| r.0 > restart_s),
+                "mode commands into PX4's failsafe: {:?}",
+                log.set_mode
+            );
+        }
+        Ap::ArduPilot => {
+            let land = log.land_request_after(restart_s);
+            assert!(
+                land.is_some_and(|t| t - restart_s <= 2.0),
+                "LAND after the restart: {:?}",
+                log.set_mode
+            );
+            let set1 = log.source_sets.iter().find(|s| s.0 >= restart_s);
+            assert!(
+                set1.is_some_and(|s| s.1 == 1 && land.is_some_and(|l| s.0 <= l)),
+                "source set 1 before LAND: {:?}",
+                log.source_sets
+            );
+        }
+    }
+    let touchdown = log.touchdown.map(|t| t.0);
+    assert!(
+        touchdown.is_some_and(|t| t > kill_s),
+        "no touchdown after the kill: {touchdown:?}, modes {:?}",
+        log.modes
+    );
+}
+
 async fn a_gps_loss_on_the_ground_never_takes_control(ap: Ap) {
     let script = Script {
         ap,
@@ -890,6 +1007,43 @@ async fn a_gps_loss_on_the_ground_never_takes_control(ap: Ap) {
         log.first_mode(Phase::Control, 0.0).is_none(),
         "{:?}",
         log.modes
+    );
+}
+
+/// Flown out 150 m and landed there by the autopilot, still armed on the ground when the
+/// GPS goes: the daemon is ready (it mapped the way home) and armed, but not airborne, so it
+/// must not take control (the "never armed" flight above is never ready at all, so it
+/// cannot show that the daemon passes "on the ground" to its state machine).
+async fn a_gps_loss_after_a_landing_while_still_armed_never_takes_control(ap: Ap) {
+    let script = Script {
+        ap,
+        mission: vec![[0.0, 150.0]],
+        take_off: true,
+        land_s: Some(48.0),
+        stay_armed: true,
+        gps_cut_s: Some(85.0),
+        stop_s: 100.0,
+        ..Script::default()
+    };
+    let log = fly(&format!("landed-{ap:?}"), script).await;
+    let touchdown = log.touchdown.map(|t| t.0);
+    assert!(
+        touchdown.is_some_and(|t| t < 83.0),
+        "touchdown {touchdown:?}: not on the ground before the cut"
+    );
+    assert!(
+        log.track.iter().any(|p| p.2 > 140.0 && p.3 > 20.0),
+        "the mission was not flown"
+    );
+    assert!(log.set_mode.is_empty(), "{:?}", log.set_mode);
+    assert!(
+        !log.source_sets.iter().any(|s| s.1 == 2),
+        "{:?}",
+        log.source_sets
+    );
+    assert!(
+        !log.setpoints.iter().any(|s| s.0 > 85.0 && s.2.is_some()),
+        "velocity setpoints after the cut on the ground"
     );
 }
 
@@ -917,10 +1071,12 @@ macro_rules! both_flavours {
 
 both_flavours!(
     takes_control_within_the_debounce_streams_setpoints_and_lands_home,
-    a_quiet_position_source_brakes_at_once_and_lands_after_two_seconds,
+    a_quiet_position_source_flies_on_a_second_brakes_and_lands_after_two,
     a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good,
     a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits,
     a_gps_loss_on_the_ground_never_takes_control,
+    a_daemon_killed_in_control_never_takes_control_back_after_its_restart,
+    a_gps_loss_after_a_landing_while_still_armed_never_takes_control,
 );
 
 #[tokio::test(flavor = "current_thread", start_paused = true)]

@@ -116,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--benchmark", type=int, default=0, metavar="N", help="measure render rate over N frames and exit")
     g.add_argument("--describe-world", metavar="X0,Y0,X1,Y1", help="print the land-use blocks in a bbox and exit")
     g.add_argument("--region-at", metavar="X,Y", help="print the region class under a ground point and exit")
+    g.add_argument("--prefetch-tilt-deg", type=float, default=40.0,
+                   help="live: also prefetch the ground seen at any tilt up to this (0 = off; default 40)")
+    g.add_argument("--max-new-tiles", type=int, default=1,
+                   help="live: tiles generated at most for one frame, the rest shown as haze (0 = no limit)")
     g.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1)")
     g.add_argument("--log-level", default="INFO")
     return p
@@ -234,11 +238,19 @@ class App:
         m = 0.25 * self.world.tile_m
         bb = (min(bb[0], bb[0] + vx * look) - m, min(bb[1], bb[1] + vy * look) - m,
               max(bb[2], bb[2] + vx * look) + m, max(bb[3], bb[3] + vy * look) + m)
+        t_end = time.monotonic() + budget_s
         self.world.prefetch(bb, budget_s)
+        # then the ground a sudden tilt would show (a velocity reversal at a takeover)
+        if self.a.prefetch_tilt_deg > 0:
+            self.world.prefetch(self.renderer.tilt_envelope(pose, self.a.prefetch_tilt_deg),
+                                t_end - time.monotonic())
 
     # ---- modes ---------------------------------------------------------------------
     def run_live(self) -> int:
         a = self.a
+        # A real camera never stalls: a sudden tilt that needs many tiles shows the far ones
+        # as haze for a frame or two instead of freezing the stream for a second.
+        self.world.max_new_tiles = a.max_new_tiles if a.max_new_tiles > 0 else None
         port = DEFAULT_POSE_UDP_PORT if a.pose_udp_port is None else a.pose_udp_port
         buf = PoseBuffer()
         rx = UdpPoseReceiver(buf, port).start()

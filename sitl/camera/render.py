@@ -189,12 +189,33 @@ class Renderer:
             res = self.world.res_m(0) * self.opt.relief_grid_px  # interpolation may reach a node beyond
             return (float(gx[seen].min() - res), float(gy[seen].min() - res), float(gx[seen].max() + res),
                     float(gy[seen].max() + res)), clamped
+        return self._flat_footprint(pose, max(pose.z_u_m, 1e-3))
+
+    def tilt_envelope(self, pose: Pose, tilt_deg: float) -> tuple[float, float, float, float]:
+        """Ground bbox seen from ``pose``'s position at any attitude tilted up to ``tilt_deg``.
+
+        A multicopter reversing its velocity tilts 30-40 deg within half a second (PX4 SIH at a
+        takeover: pitch -18 -> +33 deg, roll -28 deg in 0.4 s), so the camera suddenly sees
+        ground far to one side. The live loop prefetches this envelope so that such a view finds
+        its tiles generated instead of stalling for a second. Flat-ground approximation at the
+        height above the terrain under the vehicle (enough for a prefetch).
+        """
+        ground = float(self.terrain.height_m(pose.x_e_m, pose.y_n_m)) if self.terrain.enabled else 0.0
+        h = max(pose.z_u_m - ground, 1.0)
+        t = math.radians(tilt_deg)
+        boxes = [self._flat_footprint(Pose(pose.t_s, pose.x_e_m, pose.y_n_m, pose.z_u_m,
+                                           t * math.cos(a), t * math.sin(a), pose.yaw_rad), h)[0]
+                 for a in np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)]
+        return (min(b[0] for b in boxes), min(b[1] for b in boxes), max(b[2] for b in boxes),
+                max(b[3] for b in boxes))
+
+    def _flat_footprint(self, pose: Pose, h: float) -> tuple[tuple[float, float, float, float], bool]:
+        """Footprint on a flat ground ``h`` metres below the camera (see :meth:`footprint`)."""
         c = np.array([pose.x_e_m, pose.y_n_m, pose.z_u_m])
         r = rot_enu_from_cam(pose.roll_rad, pose.pitch_rad, pose.yaw_rad, self.cam)
         xy = self.cam.pixel_to_normalized(self._border)
         d = np.column_stack([xy, np.ones(len(xy))]) @ r.T
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        h = max(pose.z_u_m, 1e-3)
         with np.errstate(divide="ignore", invalid="ignore"):
             slant = np.where(d[:, 2] < -1e-9, h / -d[:, 2], np.inf)
         clamped = bool(np.any(slant > self.opt.max_range_m))

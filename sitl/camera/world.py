@@ -75,6 +75,10 @@ class Tile:
         return sum(g.nbytes for g in self.gray) + self.cls.nbytes + sum(a.nbytes for a in self._cls_levels.values())
 
 
+HAZE_GRAY = 150
+"""Grey of a tile shown as haze because it was not generated in time (live mode)."""
+
+
 class World:
     """Lazily generated ground texture + region map, with mosaics for rendering."""
 
@@ -94,6 +98,10 @@ class World:
         self.tiles_generated = 0
         self.gen_time_s = 0.0
         self._mosaics: dict[tuple[str, int], tuple[tuple, tuple[np.ndarray, float, float, float]]] = {}
+        # Live mode: at most this many tiles are generated for one mosaic; the others show as
+        # flat haze for that frame and are left to the prefetch (None: all, deterministic).
+        self.max_new_tiles: int | None = None
+        self.tiles_hazed = 0
 
     # ---- geometry --------------------------------------------------------------
     @property
@@ -166,17 +174,35 @@ class World:
             return hit[1]
         tp = self.cfg.tile_px >> level
         out = np.empty(((ty1 - ty0 + 1) * tp, (tx1 - tx0 + 1) * tp), np.uint8)
+        hazed = self._hazed(tx0, ty0, tx1, ty1)
         for ty in range(ty1, ty0 - 1, -1):
             r = (ty1 - ty) * tp
             for tx in range(tx0, tx1 + 1):
-                t = self.tile(tx, ty)
                 c = (tx - tx0) * tp
+                if (tx, ty) in hazed:
+                    out[r:r + tp, c:c + tp] = HAZE_GRAY if what == "gray" else 0
+                    continue
+                t = self.tile(tx, ty)
                 out[r:r + tp, c:c + tp] = t.gray[level] if what == "gray" else t.cls_level(level)
         res = (out, tx0 * self.tile_m, (ty1 + 1) * self.tile_m, self.res_m(level))
         for k in [k for k in self._mosaics if k[0] == what and abs(k[1] - level) > 1]:
             del self._mosaics[k]  # keep at most two neighbouring levels per kind
-        self._mosaics[(what, level)] = (key, res)
+        if not hazed:  # a mosaic with haze in it is built again next frame
+            self._mosaics[(what, level)] = (key, res)
         return res
+
+    def _hazed(self, tx0: int, ty0: int, tx1: int, ty1: int) -> set[tuple[int, int]]:
+        """Missing tiles of a mosaic beyond ``max_new_tiles`` (the farthest from its centre)."""
+        if self.max_new_tiles is None:
+            return set()
+        missing = [(tx, ty) for tx in range(tx0, tx1 + 1) for ty in range(ty0, ty1 + 1) if (tx, ty) not in self._tiles]
+        if len(missing) <= self.max_new_tiles:
+            return set()
+        cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
+        missing.sort(key=lambda k: (k[0] - cx) ** 2 + (k[1] - cy) ** 2)
+        far = set(missing[self.max_new_tiles:])
+        self.tiles_hazed += len(far)
+        return far
 
     def prefetch(self, bbox_m: tuple[float, float, float, float], budget_s: float) -> int:
         """Generate missing tiles in ``bbox_m`` (nearest to its centre first) within ``budget_s``.
@@ -194,7 +220,7 @@ class World:
         n = 0
         mean = self.gen_time_s / max(1, self.tiles_generated) if self.tiles_generated else 0.03
         for k in missing[: max(0, self.cfg.max_cached_tiles // 2)]:
-            if time.perf_counter() + mean > t_end:
+            if time.perf_counter() + 0.5 * mean > t_end:  # on a loaded machine a tile may outgrow the idle time
                 break
             self.tile(*k)
             n += 1
@@ -268,6 +294,7 @@ class World:
     def stats(self) -> dict:
         """Cache statistics."""
         return {"tiles_cached": len(self._tiles), "tiles_generated": self.tiles_generated,
+                "tiles_hazed": self.tiles_hazed,
                 "tile_gen_ms_mean": 1e3 * self.gen_time_s / max(1, self.tiles_generated),
                 "cache_bytes": sum(t.nbytes for t in self._tiles.values()),
                 "cache_budget_bytes": self.cache_budget_bytes()}

@@ -19,7 +19,7 @@ from pathlib import Path
 from dataclasses import replace
 from typing import Optional, Sequence
 
-from .core import FakeAutopilot
+from .core import LINK_COMPANION, LINK_GCS, FakeAutopilot
 from .geo import LatLonAlt
 from .link import MavlinkLink, TruthSinks, check_mavlink_url, parse_host_port
 from .scenario import ScenarioError, default_scenario, load_scenario
@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", default="udpout:127.0.0.1:14540",
                    help="pymavlink connection string (udpout:HOST:PORT, udpin:HOST:PORT, tcp:...); "
                         "default %(default)s")
+    p.add_argument("--gcs-mavlink", metavar="URL",
+                   help="a second, ground-station link (pymavlink connection string): messages are routed "
+                        "between it and --mavlink as ArduPilot and PX4 route them; HEARTBEAT and STATUSTEXT "
+                        "are sent on both")
     p.add_argument("--scenario", metavar="FILE.json", help="scenario file (default: built-in scenario)")
     p.add_argument("--truth-log", metavar="FILE.jsonl", help="write ground truth as JSON lines")
     p.add_argument("--truth-log-hz", type=float, default=20.0, help="truth log rate (default %(default)s)")
@@ -74,6 +78,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     )
     try:
         check_mavlink_url(args.mavlink)
+        if args.gcs_mavlink:
+            check_mavlink_url(args.gcs_mavlink)
         udp_addr = parse_host_port(args.truth_udp) if args.truth_udp else None
         for name in ("truth_log_hz", "truth_udp_hz"):
             if getattr(args, name) <= 0:
@@ -124,11 +130,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except OSError as exc:
         print(f"fake_autopilot: --mavlink {args.mavlink}: {exc}", file=sys.stderr)
         return 1
+    gcs = None
+    if args.gcs_mavlink:
+        try:
+            gcs = MavlinkLink(args.gcs_mavlink, args.sysid, args.compid, signing_key=key)
+        except OSError as exc:
+            print(f"fake_autopilot: --gcs-mavlink {args.gcs_mavlink}: {exc}", file=sys.stderr)
+            link.close()
+            return 1
+        ap.gcs_link = True
     try:
         sinks = TruthSinks(args.truth_log, args.truth_log_hz, udp_addr, args.truth_udp_hz)
     except OSError as exc:
         print(f"fake_autopilot: --truth-log {args.truth_log}: {exc}", file=sys.stderr)
         link.close()
+        if gcs is not None:
+            gcs.close()
         return 2
     log.info(
         "fake %s autopilot: mavlink=%s sysid=%d compid=%d scenario=%s home=%.7f,%.7f,%.1f",
@@ -137,25 +154,34 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     )
     rc = 0
     try:
-        rc = _run(ap, link, sinks, args.duration_s, stop)
+        rc = _run(ap, link, sinks, args.duration_s, stop, gcs)
     finally:
         sinks.close()
         link.close()
+        if gcs is not None:
+            gcs.close()
     log.info("fake autopilot stopped (rc=%d)", rc)
     return rc
 
 
-def _run(ap: FakeAutopilot, link: MavlinkLink, sinks: TruthSinks, duration_s: Optional[float], stop: dict) -> int:
+def _run(ap: FakeAutopilot, link: MavlinkLink, sinks: TruthSinks, duration_s: Optional[float], stop: dict,
+         gcs: Optional[MavlinkLink] = None) -> int:
     t0 = time.monotonic()
-    fd = link.fileno()
+    fds = [f for f in (link.fileno(), gcs.fileno() if gcs is not None else None) if f is not None]
+    fd = fds[0] if fds else None
     while not stop["flag"]:
         now_s = time.monotonic() - t0
         if duration_s is not None and now_s >= duration_s:
             break
         try:
             for msg in link.receive():
-                ap.handle(msg)
+                ap.handle(msg, LINK_COMPANION)
+            if gcs is not None:
+                for msg in gcs.receive():
+                    ap.handle(msg, LINK_GCS)
             link.send(ap.advance(now_s))
+            if gcs is not None:
+                gcs.send(ap.take_gcs())
         except OSError as exc:
             log.error("MAVLink link failed: %s", exc)
             return 1
@@ -164,7 +190,7 @@ def _run(ap: FakeAutopilot, link: MavlinkLink, sinks: TruthSinks, duration_s: Op
         wait_s = max(0.0, min(ap.dt_s, (ap.t_s + ap.dt_s) - (time.monotonic() - t0)))
         if fd is not None:
             try:
-                select.select([fd], [], [], wait_s)
+                select.select(fds, [], [], wait_s)
             except (OSError, ValueError):
                 time.sleep(wait_s)
         else:

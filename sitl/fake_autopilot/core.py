@@ -66,6 +66,29 @@ FORCE_DISARM_MAGIC = 21196
 
 CMD_SET_EKF_SOURCE_SET = 42007
 
+LINK_COMPANION = 0
+"""The link the companion (the daemon) is on: ``--mavlink``."""
+LINK_GCS = 1
+"""A second link, a ground station's (``--gcs-mavlink``); messages are routed between the two."""
+
+
+@dataclass
+class Routed:
+    """A message received on one link and forwarded as it came (its bytes: the sender's ids,
+    sequence and signature kept) to another, as both autopilots route MAVLink."""
+
+    msg: Any
+    buf: bytes
+
+    def get_type(self) -> str:
+        return self.msg.get_type()
+
+    def get_srcSystem(self) -> int:  # noqa: N802 (pymavlink's name)
+        return self.msg.get_srcSystem()
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self.msg.get_srcComponent()
+
 
 @dataclass
 class Setpoint:
@@ -136,7 +159,8 @@ class FakeAutopilot:
         self.wind = WindModel(copy.copy(scenario.wind), random.Random(root.getrandbits(64)))
         self.vehicle = Multicopter(params=scenario.vehicle)
         fix_ok = scenario.gps.fix_type_ok or self.rules.default_fix_type
-        self.gps = GpsModel(scenario.gps, random.Random(root.getrandbits(64)), fix_type_ok=fix_ok)
+        self.gps = GpsModel(scenario.gps, random.Random(root.getrandbits(64)), fix_type_ok=fix_ok,
+                            first_fix_s=self.rules.first_fix_s)
         self.ekf = Estimator(scenario.estimator, random.Random(root.getrandbits(64)))
         self._noise = random.Random(root.getrandbits(64))
         self.dt_s = 1.0 / scenario.physics_hz
@@ -183,6 +207,13 @@ class FakeAutopilot:
         """Streamed message id -> interval in seconds (None: off)."""
         self._next_due: dict[int, float] = {}
         self._outbox: list[Any] = []
+        self.gcs_link = False
+        """A second (ground-station) link exists: ``advance`` also fills ``take_gcs``."""
+        self._gcs_outbox: list[Any] = []
+        self._routes: dict[tuple[int, int], int] = {}
+        """(system, component) -> the link it was last heard on (ArduPilot MAVLink_routing)."""
+        self.routed_count: dict[tuple[str, int, int, int], int] = {}
+        """(type, src system, src component, to link) -> how many were forwarded."""
         self._events: list[Event] = list(scenario.events)
         self._event_idx = 0
         self.link_down_until_s = -1.0
@@ -211,21 +242,62 @@ class FakeAutopilot:
 
     # ================================================================ public interface
     def advance(self, now_s: float) -> list[Any]:
-        """Run physics steps up to ``now_s``; return the MAVLink messages to send (none while
-        the link is dropped)."""
+        """Run physics steps up to ``now_s``; return the MAVLink messages to send on the
+        companion link (none while the link is dropped). With ``gcs_link``, HEARTBEAT and
+        STATUSTEXT go to the ground-station link too (``take_gcs``); the streams stay on the
+        companion link (per-link stream rates are not modelled)."""
         while self.t_s + self.dt_s <= now_s + 1e-9:
             self._step()
             self._emit_streams()
         out, self._outbox = self._outbox, []
+        if self.gcs_link:
+            self._gcs_outbox.extend(
+                m for m in out if not isinstance(m, Routed) and m.get_type() in ("HEARTBEAT", "STATUSTEXT"))
         return [] if self.link_down else out
+
+    def take_gcs(self) -> list[Any]:
+        """Messages for the ground-station link since the last call (none while dropped)."""
+        out, self._gcs_outbox = self._gcs_outbox, []
+        return [] if self.link_down else out
+
+    def _route(self, msg: Any, src: tuple[int, int], link: int) -> None:
+        """Forward ``msg`` from ``link`` to the other link as ArduPilot's MAVLink_routing does
+        (and PX4's forwarding, measured): no target or target system 0, to every other link;
+        a target elsewhere, to the link that target was heard on. Learns the sender's link."""
+        self._routes[src] = link
+        if not self.gcs_link:
+            return
+        other = LINK_GCS if link == LINK_COMPANION else LINK_COMPANION
+        ts = getattr(msg, "target_system", None)
+        tc = getattr(msg, "target_component", None)
+        if ts is None or ts == 0:
+            forward = True
+        elif ts != self.sysid:
+            forward = any(s == ts and lk == other for (s, _), lk in self._routes.items())
+        else:
+            forward = tc is not None and tc not in (0, self.compid) and self._routes.get((ts, tc)) == other
+        if not forward:
+            return
+        try:
+            buf = bytes(msg.get_msgbuf())
+        except Exception:  # a message built in a test without a header
+            return
+        (self._gcs_outbox if other == LINK_GCS else self._outbox).append(Routed(msg, buf))
+        key = (msg.get_type(), src[0], src[1], other)
+        if key not in self.routed_count:
+            log.info("routing %s from %d/%d to the %s link", key[0], src[0], src[1],
+                     "ground-station" if other == LINK_GCS else "companion")
+        self.routed_count[key] = self.routed_count.get(key, 0) + 1
 
     @property
     def link_down(self) -> bool:
         """True during a scenario ``link_drop``: nothing is sent or received."""
         return self.t_s < self.link_down_until_s
 
-    def handle(self, msg: Any) -> None:
-        """Process one received MAVLink message (at the current simulation time)."""
+    def handle(self, msg: Any, link: int = LINK_COMPANION) -> None:
+        """Process one received MAVLink message (at the current simulation time) from the
+        companion link or (``LINK_GCS``) the ground-station link: route it, then act on it if
+        it is for us. What it makes us answer goes back on the link it came from."""
         if self.link_down:
             return
         try:
@@ -234,6 +306,20 @@ class FakeAutopilot:
             src = (255, 190)
         if src == (self.sysid, self.compid):
             return  # our own echo
+        self._route(msg, src, link)
+        if link == LINK_GCS:
+            mark = len(self._outbox)
+            self._handle(msg, src)
+            answers = self._outbox[mark:]
+            del self._outbox[mark:]
+            # STATUSTEXTs a command causes go to every link (``advance`` copies them to this
+            # one), as the autopilot's own texts; the rest answers the ground station only.
+            self._gcs_outbox.extend(m for m in answers if m.get_type() != "STATUSTEXT")
+            self._outbox.extend(m for m in answers if m.get_type() == "STATUSTEXT")
+            return
+        self._handle(msg, src)
+
+    def _handle(self, msg: Any, src: tuple[int, int]) -> None:
         kind = msg.get_type()
         if kind == "COMMAND_LONG":
             if self._for_me(msg.target_system, msg.target_component):
@@ -413,9 +499,14 @@ class FakeAutopilot:
     def landed_state(self) -> int:
         """MAV_LANDED_STATE as EXTENDED_SYS_STATE reports it."""
         s = self.vehicle.state
-        if s.on_ground:
-            return LANDED_ON_GROUND
         b = self.mode.behaviour
+        if s.on_ground and (not self.armed or self.rules.land_detector_ok(self)):
+            return LANDED_ON_GROUND
+        if s.on_ground:
+            # ArduCopter reports ON_GROUND only once its land detector fired (land_complete;
+            # GCS_MAVLINK_Copter::landed_state), else LANDING in a landing mode, else IN_AIR.
+            landing = b is Behaviour.LAND or (b is Behaviour.RTL and self.rtl_phase == "land")
+            return LANDED_LANDING if landing else LANDED_IN_AIR
         if self.armed and (
             b is Behaviour.TAKEOFF
             or self.user_takeoff_u_m is not None
@@ -500,7 +591,9 @@ class FakeAutopilot:
             if a.arm_at_s is None or t < a.arm_at_s or t < self._auto_retry_t_s:
                 return
             if self.flavour == "ardupilot" and self.mode.name != "GUIDED" and a.takeoff:
-                self.request_mode(self.rules.mode("GUIDED"), source="scenario")
+                if self.request_mode(self.rules.mode("GUIDED"), source="scenario") != MAV_RESULT_ACCEPTED:
+                    self._auto_retry_t_s = t + 1.0  # no position yet (before the first fix)
+                    return
             if self.arm(source="scenario") != MAV_RESULT_ACCEPTED:
                 self._auto_retry_t_s = t + 1.0
                 return
@@ -529,7 +622,9 @@ class FakeAutopilot:
 
     def _ground_bookkeeping(self, dt: float) -> None:
         s = self.vehicle.state
-        if self.armed and s.on_ground:
+        if self.armed and s.on_ground and not self.rules.land_detector_ok(self):
+            self.landed_for_s = 0.0  # touched down, but the land detector does not say so
+        elif self.armed and s.on_ground:
             self.landed_for_s += dt
             b = self.mode.behaviour
             landing = b is Behaviour.LAND or (b is Behaviour.RTL and self.rtl_phase == "land")
@@ -933,6 +1028,11 @@ class FakeAutopilot:
         )
 
     def _msg_global_position_int(self) -> Any:
+        if not self.home_set and self.rules.zero_global_before_origin:
+            # Measured on ArduCopter SITL: lat = lon = 0 until the first fix (alt, velocities 0:
+            # assumed, the unset location).
+            return mavlink.MAVLink_global_position_int_message(
+                self._boot_ms(), 0, 0, 0, 0, 0, 0, 0, _cdeg(self.vehicle.state.yaw_rad))
         if not self.home_set or not self.rules.global_position_visible(self):
             return None
         ekf = self.ekf
@@ -955,9 +1055,14 @@ class FakeAutopilot:
     def _msg_attitude(self) -> Any:
         s = self.vehicle.state
         n = self._noise
+        # ATTITUDE's rollspeed/pitchspeed/yawspeed are body rates (the gyros: ArduPilot sends
+        # ahrs.get_gyro(), PX4 vehicle_angular_velocity), not Euler angle rates.
+        phi, theta = s.roll_rad, s.pitch_rad
+        p_b = s.roll_rate_rad_s - s.yaw_rate_rad_s * math.sin(theta)
+        q_b = s.pitch_rate_rad_s * math.cos(phi) + s.yaw_rate_rad_s * math.sin(phi) * math.cos(theta)
+        r_b = -s.pitch_rate_rad_s * math.sin(phi) + s.yaw_rate_rad_s * math.cos(phi) * math.cos(theta)
         return mavlink.MAVLink_attitude_message(
-            self._boot_ms(), s.roll_rad + n.gauss(0, 0.002), s.pitch_rad + n.gauss(0, 0.002), wrap_pi(s.yaw_rad),
-            s.roll_rate_rad_s, s.pitch_rate_rad_s, s.yaw_rate_rad_s,
+            self._boot_ms(), phi + n.gauss(0, 0.002), theta + n.gauss(0, 0.002), wrap_pi(s.yaw_rad), p_b, q_b, r_b,
         )
 
     def _msg_distance_sensor(self) -> Any:

@@ -14,6 +14,9 @@ makes the model exact about what matters and free of lag artefacts:
   (``dr_accel_bias_m_s2``) plus a velocity random walk; ``eph_m`` grows at ``dr_eph_growth_m_s``.
 - A change of aiding source resets the estimate onto the new source.
 - ``freeze`` models ArduPilot's constant-position mode (position held, velocity zero).
+- ``runoff`` (set by the flavour each step) models ArduPilot on an ExtNav source set once the
+  vision data stops: unaided, the velocity error grows at a set rate to a set speed along a
+  random direction, so a controller holding the estimate runs the vehicle off at that speed.
 - Height comes from a "baro": truth plus slow noise, always available.
 
 Pure: time and truth come in as arguments; randomness from the RNG given.
@@ -97,6 +100,10 @@ class Estimator:
         """Constant-position mode: the held (east, north); None when not frozen."""
         self.gps_rejecting_since_s: Optional[float] = None
         """Start of the current run of gated-out GPS fixes."""
+        self.runoff: Optional[tuple[float, float]] = None
+        """(growth m/s^2, cap m/s) of the velocity error while unaided; None: the ordinary
+        dead-reckoning drift. Set by the flavour (ArduPilot ExtNav set without vision)."""
+        self._runoff_dir = (1.0, 0.0)
         self._bias_e = 0.0
         self._bias_n = 0.0
         self._gps: Optional[tuple[float, float, float, float, float, float, bool]] = None
@@ -167,6 +174,7 @@ class Estimator:
                 ang = self._rng.uniform(0.0, 2.0 * math.pi)
                 self._bias_e = p.dr_accel_bias_m_s2 * math.cos(ang)
                 self._bias_n = p.dr_accel_bias_m_s2 * math.sin(ang)
+                self._runoff_dir = (math.cos(ang), math.sin(ang))
                 if not math.isfinite(self.eph_m):
                     self.eph_m = 10.0
             else:
@@ -210,6 +218,17 @@ class Estimator:
             self.err_vn_m_s += k2 * in_ * dt_s
             self.last_aid_t_s = t_s
             self.eph_m = max(p.eph_floor_m, p.extnav_h_acc_m)
+        elif self.runoff is not None and self.frozen_en_m is None:
+            growth, cap = self.runoff
+            de, dn = self._runoff_dir
+            along = self.err_ve_m_s * de + self.err_vn_m_s * dn
+            if along < cap:
+                step = min(growth * dt_s, cap - along)
+                self.err_ve_m_s += step * de
+                self.err_vn_m_s += step * dn
+            self.err_e_m += self.err_ve_m_s * dt_s
+            self.err_n_m += self.err_vn_m_s * dt_s
+            self.eph_m += p.dr_eph_growth_m_s * dt_s
         else:
             walk = p.dr_vel_walk_m_s_sqrt_s * math.sqrt(max(dt_s, 0.0))
             self.err_ve_m_s += self._bias_e * dt_s + walk * self._rng.gauss(0.0, 1.0)

@@ -329,6 +329,17 @@ class Rules:
         """Whether GLOBAL_POSITION_INT is published now."""
         return True
 
+    zero_global_before_origin = False
+    """Before the EKF origin (first fix), GLOBAL_POSITION_INT is sent with lat = lon = 0
+    (ArduPilot) instead of not at all (PX4)."""
+
+    first_fix_s = 0.0
+    """The GPS receiver's first fix comes this long after boot."""
+
+    def land_detector_ok(self, core: "FakeAutopilot") -> bool:
+        """Whether the land detector can say "landed" (LAND disarms, ON_GROUND is reported)."""
+        return True
+
     def parameters(self) -> dict[str, float]:
         """Parameters answered to PARAM_REQUEST_READ (by name); none by default."""
         return {}
@@ -576,7 +587,14 @@ class ArduPilotRules(Rules):
         """Active EKF source set (MAV_CMD_SET_EKF_SOURCE_SET)."""
         self.ekf_failsafe = False
         """EKF failsafe active."""
-        self._announced_aid: Optional[AidSource] = None
+        self.first_fix_s = params.first_fix_s
+        self._aiding = False
+        """EKF3 announced that aiding started (and has not printed "stopped aiding" since)."""
+        self._extnav_used_on_set = False
+        """External nav aided the EKF since the current source set was selected."""
+        self._texts: list[tuple[float, int, str]] = []
+        """Scheduled STATUSTEXTs (time, severity, text): the lane-switch pairs."""
+        self._next_lane_pair_s: Optional[float] = None
 
     def decode_set_mode(self, base_mode, p2, p3):
         if not int(base_mode) & 1:
@@ -661,11 +679,40 @@ class ArduPilotRules(Rules):
         core.start_user_takeoff(alt)
         return MAV_RESULT_ACCEPTED, None
 
+    zero_global_before_origin = True  # measured: lat = lon = 0 until the first fix
+
     def ekf_source_set(self, core, source_set):
         if source_set not in (1, 2, 3):
             return MAV_RESULT_DENIED
-        self.source_set = source_set
+        if source_set != self.source_set:
+            self.source_set = source_set
+            self._extnav_used_on_set = False
+            self._next_lane_pair_s = None
+            if self._source() == "extnav" and self.p.lane_switch_texts:
+                self._lane_switch_pair(core.t_s)
         return MAV_RESULT_ACCEPTED
+
+    def _lane_switch_pair(self, t_s: float) -> None:
+        """Measured on ArduCopter 4.7-dev SITL after SET_EKF_SOURCE_SET 2: lane 1 60 ms after
+        the switch, back to lane 0 0.2 s later; the pair again 14 s later."""
+        for dt, lane in ((0.06, 1), (0.26, 0)):
+            self._texts.append((t_s + dt, SEV_CRITICAL, f"EKF3 lane switch {lane}"))
+            self._texts.append((t_s + dt, SEV_WARNING, f"EKF primary changed:{lane}"))
+        self._next_lane_pair_s = t_s + self.p.lane_switch_period_s
+
+    def runoff_active(self, core: "FakeAutopilot") -> bool:
+        """On an ExtNav source set, the vision data it used has stopped: the EKF's velocity
+        diverges and the vehicle runs off (measured: 10-13 m/s in LAND, no disarm)."""
+        return (self.p.extnav_runoff_m_s > 0 and self._source() == "extnav" and self._extnav_used_on_set
+                and core.ekf.aid is AidSource.NONE)
+
+    def horizontal_control_possible(self, core):
+        # Running off: the position controller still flies the (diverging) estimate.
+        return self.runoff_active(core) or super().horizontal_control_possible(core)
+
+    def land_detector_ok(self, core):
+        # The real one touched down running off and did not disarm within 4-5 minutes.
+        return not self.runoff_active(core)
 
     def failsafe_active(self):
         return self.ekf_failsafe
@@ -675,20 +722,36 @@ class ArduPilotRules(Rules):
 
     def tick(self, core):
         aid = core.ekf.aid
-        if aid is not self._announced_aid:
-            if aid is AidSource.EXTNAV:
-                core.statustext(SEV_INFO, "EKF3 IMU0 is using external nav data")
-            elif aid is AidSource.GPS:
-                core.statustext(SEV_INFO, "EKF3 IMU0 is using GPS")
-            if aid is not AidSource.NONE:
-                self._announced_aid = aid
+        t = core.t_s
+        # EKF3 announces its aiding mode when aiding *starts* (AP_NavEKF3_Control.cpp), not on
+        # a source change while it aids: "using external nav data" was never printed after
+        # SET_EKF_SOURCE_SET 2 on the real SITL, and "stopped aiding" came 15 s after a GPS cut.
+        if aid is AidSource.EXTNAV:
+            self._extnav_used_on_set = True
+        if aid is not AidSource.NONE and not self._aiding:
+            self._aiding = True
+            core.statustext(SEV_INFO, "EKF3 IMU0 is using external nav data" if aid is AidSource.EXTNAV
+                            else "EKF3 IMU0 is using GPS")
+        elif (aid is AidSource.NONE and self._aiding
+              and core.ekf.seconds_unaided(t) >= self.p.stopped_aiding_s):
+            self._aiding = False
+            core.statustext(SEV_INFO, "EKF3 IMU0 stopped aiding")
+            core.statustext(SEV_INFO, "EKF3 IMU1 stopped aiding")
+        if self._next_lane_pair_s is not None and t + 1e-9 >= self._next_lane_pair_s:
+            self._lane_switch_pair(self._next_lane_pair_s)
+        while self._texts and self._texts[0][0] <= t + 1e-9:
+            _, sev, text = self._texts.pop(0)
+            core.statustext(sev, text)
+        runoff = self.runoff_active(core)
+        core.ekf.runoff = (self.p.extnav_runoff_accel_m_s2, self.p.extnav_runoff_m_s) if runoff else None
         if not core.armed:
             self.ekf_failsafe = False  # ekf_check only runs when armed
             return
         bad = aid is AidSource.NONE and core.ekf.seconds_unaided(core.t_s) >= self.p.ekf_failsafe_delay_s
         if bad and not self.ekf_failsafe:
             self.ekf_failsafe = True
-            core.ekf.freeze(core.vehicle.state)  # EKF falls back to constant-position mode
+            if not runoff:  # running off, the estimate goes on diverging (measured)
+                core.ekf.freeze(core.vehicle.state)  # EKF falls back to constant-position mode
             core.statustext(SEV_CRITICAL, "EKF variance")
             act = self.p.fs_ekf_action
             if act == 3 or (core.mode.needs_position and act == 1):

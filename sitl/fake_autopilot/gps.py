@@ -111,6 +111,9 @@ class GpsModel:
     rng: random.Random
     fix_type_ok: int = FIX_3D
     failure: Optional[GpsFailure] = None
+    first_fix_s: float = 0.0
+    """No fix before this time (a receiver acquiring satellites after boot): NO_FIX reports
+    with no satellites and lat = lon = 0."""
     err_e_m: float = 0.0
     err_n_m: float = 0.0
     err_u_m: float = 0.0
@@ -181,6 +184,8 @@ class GpsModel:
         p = self.params
         f = self.failure
         vn_noise = p.vel_noise_m_s
+        if f is None and t_s < self.first_fix_s - 1e-9:
+            return self._no_fix(t_s, satellites=0)
         if f is None or f.kind == "spoof":
             self._advance_noise(t_s)
             oe, on, ou = self.spoof_offset(t_s)

@@ -72,9 +72,14 @@ class MavlinkLink:
         return out
 
     def send(self, messages: list[Any]) -> None:
-        """Send messages in order."""
+        """Send messages in order; a routed one (``core.Routed``) goes out as the bytes it came
+        in with (the sender's ids and signature), as an autopilot forwards it."""
         for m in messages:
-            self.conn.mav.send(m)
+            buf = getattr(m, "buf", None)
+            if isinstance(buf, bytes):
+                self.conn.write(buf)
+            else:
+                self.conn.mav.send(m)
 
     def close(self) -> None:
         try:

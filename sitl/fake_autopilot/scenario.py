@@ -103,6 +103,29 @@ class ArduPilotParams:
     """LAND_ALT_LOW: height under which LAND_SPEED applies."""
     disarm_delay_s: float = 10.0
     """DISARM_DELAY: disarm when armed and landed this long (LAND disarms at touch-down)."""
+    first_fix_s: float = 0.8
+    """The GPS receiver's first fix comes this long after boot; until then GPS_RAW_INT has no
+    fix and GLOBAL_POSITION_INT carries lat = lon = 0 (measured on ArduCopter 4.7-dev SITL:
+    first fix at 10.0 s; the default is shorter to keep test flights short, 0 = at boot)."""
+    extnav_runoff_m_s: float = 11.5
+    """On a source set whose horizontal position is ExtNav, once the vision data that was in
+    use stops, the EKF's velocity error grows to this speed and the position controller, holding
+    the diverging estimate, runs the vehicle off at it; the land detector never fires, so a
+    touchdown does not disarm (measured on ArduCopter 4.7-dev SITL: 10-13 m/s while descending
+    in LAND, no disarm within 4-5 minutes). 0 turns it off (the pre-2026-12-17 fake)."""
+    extnav_runoff_accel_m_s2: float = 1.0
+    """Growth rate of that velocity error (not measured: chosen so that the top speed is
+    reached about 10 s after the vision stopped)."""
+    lane_switch_texts: bool = True
+    """After MAV_CMD_SET_EKF_SOURCE_SET to an ExtNav set: "EKF3 lane switch 1" (CRITICAL) and
+    "EKF primary changed:1" (WARNING) 60 ms later, back to lane 0 0.2 s after that, and the
+    pair again every ``lane_switch_period_s`` on that set (measured on ArduCopter 4.7-dev SITL)."""
+    lane_switch_period_s: float = 14.0
+    """Period of the repeated lane-switch pair (measured: 14 s)."""
+    stopped_aiding_s: float = 15.0
+    """Unaided this long: "EKF3 IMU0 stopped aiding", "EKF3 IMU1 stopped aiding" (measured: 7 s
+    after the EKF failsafe, 15 s after a GPS cut). Only after it does a new source print "EKF3
+    IMU0 is using ..." (EKF3 prints it when aiding starts, not on a source change)."""
 
 
 @dataclass
@@ -328,6 +351,10 @@ def parse_scenario(data: Any, source: str = "scenario") -> Scenario:
     if sc.gps.fix_type_ok is not None and sc.gps.fix_type_ok < 3:
         errors.append(f"gps.fix_type_ok: a healthy fix must be 3 or more, got {sc.gps.fix_type_ok}")
     _positive(errors, "gps.rate_hz", sc.gps.rate_hz)
+    for name in ("first_fix_s", "extnav_runoff_m_s", "extnav_runoff_accel_m_s2"):
+        _positive(errors, f"ardupilot.{name}", getattr(sc.ardupilot, name), allow_zero=True)
+    for name in ("lane_switch_period_s", "stopped_aiding_s"):
+        _positive(errors, f"ardupilot.{name}", getattr(sc.ardupilot, name))
     if sc.auto.arm_at_s is not None:
         _positive(errors, "auto.arm_at_s", sc.auto.arm_at_s, allow_zero=True)
 

@@ -48,6 +48,8 @@ from typing import Any, Callable, Iterator, Optional
 
 os.environ.setdefault("MAVLINK20", "1")
 REPO = Path(__file__).resolve().parents[2]
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+"""Linux: a received datagram carries the kernel's receive time (struct timespec)."""
 SITL = REPO / "sitl"
 if str(SITL) not in sys.path:
     sys.path.insert(0, str(SITL))
@@ -315,9 +317,33 @@ class Px4Gcs:
         self.thread.start()
 
     # ---- IO thread
+    @staticmethod
+    def _stamped(conn: Any, limit: int) -> Iterator[tuple[float, Any]]:
+        """Up to `limit` datagrams waiting on `conn`'s socket, parsed, each message with the
+        time the kernel received its datagram (SO_TIMESTAMPNS) on the monotonic clock. Not the
+        time this thread got round to it: under load that came 100-140 ms late in windows of a
+        flight (`truth_time_error`), and the truth poses, which HIL_STATE_QUATERNION does not
+        stamp, were put that much late on PX4's time base: the camera rendered a pose at the
+        wrong time and the daemon paired it with the wrong attitude."""
+        for _ in range(limit):
+            try:
+                data, anc, _flags, _addr = conn.port.recvmsg(65535, 256)
+            except (BlockingIOError, InterruptedError):
+                return
+            arrival = time.monotonic()
+            for level, kind, cdata in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= 16:
+                    sec, nsec = struct.unpack("qq", cdata[:16])
+                    arrival -= max(0.0, time.time() - (sec + nsec * 1e-9))
+            for m in conn.mav.parse_buffer(data) or []:
+                yield arrival, m
+
     def _run(self) -> None:
         import select
         socks = [self.gcs.port, self.sih.port]
+        for sock in socks:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         while not self._stop.is_set():
             now = time.monotonic()
             if now - self._last_hb >= 1.0:
@@ -329,16 +355,10 @@ class Px4Gcs:
             except (OSError, ValueError):
                 return
             try:
-                for _ in range(2000):
-                    m = self.gcs.recv_msg()
-                    if m is None:
-                        break
-                    self._on_gcs(m, time.monotonic())
-                for _ in range(500):
-                    m = self.sih.recv_msg()
-                    if m is None:
-                        break
-                    self._on_sih(m, time.monotonic())
+                for arrival, m in self._stamped(self.gcs, 2000):
+                    self._on_gcs(m, arrival)
+                for arrival, m in self._stamped(self.sih, 500):
+                    self._on_sih(m, arrival)
             except OSError:
                 if self._stop.is_set():
                     return

@@ -191,6 +191,10 @@ pub struct MappingConfig {
     pub keep_archives: usize,
     /// Write a flight record folder per flight (`docs/flight-record.md`).
     pub record_flights: bool,
+    /// Keyframes of the geometric map kept in memory at most (0 = no limit); beyond it the
+    /// map is culled to 90 % keeping the way home (`src/daemon/map.rs`, "Culling"). The
+    /// default, 50,000 (250 km of path at 5 m), keeps the planner's network near 15 MiB.
+    pub max_keyframes: usize,
 }
 
 impl Default for MappingConfig {
@@ -200,6 +204,7 @@ impl Default for MappingConfig {
             state_dir: PathBuf::from("/var/lib/homeward"),
             keep_archives: 20,
             record_flights: true,
+            max_keyframes: 50_000,
         }
     }
 }
@@ -295,6 +300,9 @@ pub struct VisionSection {
     /// planner's bound, `2 sin(homing.alpha_deg / 2)`, when smaller: a gate tighter than the
     /// drift the planner allows would refuse the very fixes its shortcuts count on.
     pub reloc: RelocConfig,
+    /// The vision thread's nice value (-20..=19, default -5: ahead of ordinary processes, so
+    /// that a busy companion computer does not starve the position source).
+    pub thread_nice: i32,
 }
 
 impl Default for VisionSection {
@@ -305,6 +313,7 @@ impl Default for VisionSection {
             vo: VoConfig::default(),
             map: MapConfig::default(),
             reloc: RelocConfig::default(),
+            thread_nice: crate::vision::config::DEFAULT_THREAD_NICE,
         }
     }
 }
@@ -349,6 +358,7 @@ impl Config {
             vo: v.vo.clone(),
             map: v.map.clone(),
             reloc,
+            thread_nice: v.thread_nice,
         }
     }
 }
@@ -531,6 +541,12 @@ impl Config {
             "mapping.keyframe_spacing_m",
             m.keyframe_spacing_m.to_string(),
             "must be within 0.1-500 m",
+        );
+        check(
+            m.max_keyframes == 0 || (100..=10_000_000).contains(&m.max_keyframes),
+            "mapping.max_keyframes",
+            m.max_keyframes.to_string(),
+            "must be 0 (no limit) or 100-10,000,000",
         );
         check(
             m.keep_archives <= 1000,

@@ -7,6 +7,13 @@
 //! glitches). No sample for `timeout_s` is bad too (the messages stopped). Bad for
 //! `debounce_s` without interruption means **lost**; once lost, only `recovery_s` of good
 //! samples without interruption means healthy again (hysteresis).
+//!
+//! A GPS that has not had a good sample yet (a receiver still acquiring after boot, or one
+//! that never gets a fix) is *acquiring*, not lost: there is nothing GPS-corrected to lose,
+//! no home and no map to fly back on, and calling it lost would announce an outage on the
+//! ground at every boot. Its first good sample makes it healthy. A daemon restarted in flight
+//! (the autopilot already armed) calls [`Detector::assume_had_fix`]: the flight had a GPS,
+//! so bad samples from its first one on count towards *lost* as usual.
 
 use crate::geo::{LatLonDeg, LocalFrame};
 use mavlink::dialects::ardupilotmega::{GPS_RAW_INT_DATA, GpsFixType};
@@ -121,6 +128,8 @@ impl std::fmt::Display for BadReason {
 /// The detector's verdict.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum GpsHealth {
+    /// No good sample yet: neither trusted nor lost (see the module docs).
+    Acquiring,
     /// Good.
     Healthy,
     /// Bad since `since_s`, not yet for the debounce time.
@@ -162,11 +171,11 @@ pub struct Detector {
 }
 
 impl Detector {
-    /// A detector that starts healthy, waiting for its first sample.
+    /// A detector that waits for its first good sample ([`GpsHealth::Acquiring`]).
     pub fn new(cfg: DetectorConfig) -> Self {
         Self {
             cfg,
-            health: GpsHealth::Healthy,
+            health: GpsHealth::Acquiring,
             last_sample_s: None,
             last_good: None,
         }
@@ -203,8 +212,19 @@ impl Detector {
         None
     }
 
+    /// The flight had a GPS before this detector existed (a daemon restarted while armed): an
+    /// acquiring detector judges its samples from now on as a healthy one would, so a GPS
+    /// that is bad at the restart becomes lost after the debounce.
+    pub fn assume_had_fix(&mut self) {
+        if self.health == GpsHealth::Acquiring {
+            self.health = GpsHealth::Healthy;
+        }
+    }
+
     fn apply(&mut self, now_s: f64, bad: Option<BadReason>) {
         self.health = match (self.health, bad) {
+            (GpsHealth::Acquiring, None) => GpsHealth::Healthy,
+            (GpsHealth::Acquiring, Some(_)) => GpsHealth::Acquiring,
             (GpsHealth::Healthy, None) => GpsHealth::Healthy,
             (GpsHealth::Healthy, Some(reason)) => GpsHealth::Suspect {
                 since_s: now_s,
@@ -301,6 +321,47 @@ mod tests {
     }
 
     #[test]
+    fn a_gps_that_never_had_a_fix_is_acquiring_never_lost() {
+        let mut d = Detector::new(DetectorConfig::default());
+        assert_eq!(d.health(), GpsHealth::Acquiring);
+        // A minute of no fix (ArduPilot sends lat/lon 0, fix 1 before its first fix), then
+        // silence: still acquiring, never lost.
+        let mut s = good(0.0, 0.0);
+        s.fix_type = 1;
+        s.position = Some(LatLonDeg {
+            lat_deg: 0.0,
+            lon_deg: 0.0,
+            alt_m: 0.0,
+        });
+        for i in 0..300 {
+            s.time_s = i as f64 * 0.2;
+            assert_eq!(d.on_sample(&s), GpsHealth::Acquiring);
+            assert_eq!(d.on_tick(s.time_s + 0.1), GpsHealth::Acquiring);
+        }
+        assert_eq!(d.on_tick(120.0), GpsHealth::Acquiring);
+        // The first good sample: healthy at once; a drop after it is lost as usual.
+        assert_eq!(d.on_sample(&good(121.0, 0.0)), GpsHealth::Healthy);
+        let mut bad = good(121.2, 0.0);
+        bad.fix_type = 1;
+        d.on_sample(&bad);
+        assert!(matches!(d.on_tick(121.8), GpsHealth::Lost { .. }));
+    }
+
+    #[test]
+    fn a_restarted_daemon_calls_a_bad_gps_lost_after_the_debounce() {
+        let mut d = Detector::new(DetectorConfig::default());
+        d.assume_had_fix();
+        let mut s = good(0.0, 0.0);
+        s.fix_type = 0;
+        assert!(matches!(d.on_sample(&s), GpsHealth::Suspect { .. }));
+        s.time_s = 0.6;
+        assert!(matches!(d.on_sample(&s), GpsHealth::Lost { .. }));
+        // Once the detector has judged, the call changes nothing.
+        d.assume_had_fix();
+        assert!(matches!(d.health(), GpsHealth::Lost { .. }));
+    }
+
+    #[test]
     fn a_fix_drop_is_lost_after_the_debounce_and_not_before() {
         let mut d = Detector::new(DetectorConfig::default());
         run(&mut d, (0..20).map(|i| good(i as f64 * 0.2, i as f64)));
@@ -330,7 +391,10 @@ mod tests {
         d.on_sample(&good(0.0, 0.0));
         let mut s = good(0.2, 1.0);
         s.satellites = Some(3);
-        d.on_sample(&s);
+        assert!(
+            matches!(d.on_sample(&s), GpsHealth::Suspect { .. }),
+            "3 satellites (minimum 6) is suspect"
+        );
         assert_eq!(d.on_sample(&good(0.4, 2.0)), GpsHealth::Healthy);
     }
 

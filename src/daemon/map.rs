@@ -18,6 +18,18 @@
 //! line of about 300 bytes on disk (full-precision JSON plus its checksum; ~57 KB per km was
 //! measured at 5 m spacing, 200 keyframes per km): 100 km of flight is 1.6 MB in memory and
 //! about 6 MB on disk.
+//!
+//! # Culling
+//! The planner's network costs about 300 bytes a point (1e6 points took 330 MiB in
+//! `homeward plan`), more than the unit's `MemoryMax`, so the map in memory holds at most
+//! `mapping.max_keyframes` ([`KeyframeMap::set_max_keyframes`]; 0 = no limit). Beyond it the
+//! map is culled to 90 % of it by a rule that keeps the way home ([`cull`]): the first
+//! keyframe (at home) and the most recent tenth stay as they are; the older path is
+//! simplified (Ramer-Douglas-Peucker, the tolerance doubled from 0.5 m until the count
+//! fits), which removes keyframes along straight runs and keeps corners, junctions and the
+//! shape within the tolerance; only past a tolerance of twice the spacing is the older path
+//! thinned evenly (every other keyframe). The file is not rewritten: a culled keyframe stays
+//! on disk, and a map loaded from disk is culled the same way.
 
 use super::writer::{AppendWriter, Push, Sink, Status};
 use crate::geo::{Enu3M, LatLonDeg, LocalFrame};
@@ -28,6 +40,91 @@ use std::fs::{File, OpenOptions};
 use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+
+/// Culls `kfs` (flight order) to at most `target` keyframes, keeping the way home (see the
+/// module docs): the first one and the newest tenth of `target` untouched, the older path
+/// simplified with a tolerance doubled from 0.5 m, then thinned evenly once the tolerance
+/// would pass `2 x spacing_m`. A map of `target` or fewer is left as it is.
+pub fn cull(kfs: &mut Vec<Keyframe>, target: usize, spacing_m: f64) {
+    let tail = (target / 10).max(1);
+    if kfs.len() <= target || target < tail + 2 {
+        return;
+    }
+    let max_tol_m = (2.0 * spacing_m).max(1.0);
+    let mut tol_m: f64 = 0.5;
+    while kfs.len() > target {
+        // The older part: from the first keyframe to the first of the tail (both kept).
+        let end = kfs.len() - tail;
+        let keep = if tol_m <= max_tol_m {
+            // In pieces of SIMPLIFY_PIECE (their ends kept): the simplification costs the
+            // piece's length per split, and a lawnmower's corners split it unevenly (one
+            // piece of 50 000 took 220 ms, in the control loop).
+            let mut keep = Vec::with_capacity(end);
+            let mut a = 0;
+            while a + 1 < end {
+                let b = (a + SIMPLIFY_PIECE).min(end - 1);
+                let piece = simplify(&kfs[a..=b], tol_m);
+                keep.extend_from_slice(&piece[..piece.len() - 1]);
+                a = b;
+            }
+            keep.push(true);
+            keep
+        } else {
+            (0..end).map(|i| i % 2 == 0 || i == end - 1).collect()
+        };
+        let mut i = 0;
+        kfs.retain(|_| {
+            let k = i >= end || keep[i];
+            i += 1;
+            k
+        });
+        tol_m *= 2.0;
+    }
+}
+
+/// Keyframes simplified at a time by [`cull`].
+const SIMPLIFY_PIECE: usize = 128;
+
+/// Ramer-Douglas-Peucker on the horizontal positions: which keyframes to keep so that every
+/// removed one lies within `tol_m` of the simplified line (first and last kept). Iterative
+/// (an explicit stack: a 1e6-keyframe straight run must not overflow the thread's stack).
+fn simplify(kfs: &[Keyframe], tol_m: f64) -> Vec<bool> {
+    let n = kfs.len();
+    let mut keep = vec![false; n];
+    if n == 0 {
+        return keep;
+    }
+    keep[0] = true;
+    keep[n - 1] = true;
+    let p = |i: usize| kfs[i].enu.horizontal();
+    let mut stack = vec![(0, n - 1)];
+    while let Some((a, b)) = stack.pop() {
+        if b <= a + 1 {
+            continue;
+        }
+        let (pa, pb) = (p(a), p(b));
+        let (far, far_m) = (a + 1..b)
+            .map(|i| (i, dist_to_segment_m(p(i), pa, pb)))
+            .fold((a, -1.0), |m, x| if x.1 > m.1 { x } else { m });
+        if far_m > tol_m {
+            keep[far] = true;
+            stack.push((a, far));
+            stack.push((far, b));
+        }
+    }
+    keep
+}
+
+fn dist_to_segment_m(q: EnuM, a: EnuM, b: EnuM) -> f64 {
+    let (dx, dy) = (b.x - a.x, b.y - a.y);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 {
+        (((q.x - a.x) * dx + (q.y - a.y) * dy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (q.x - (a.x + t * dx)).hypot(q.y - (a.y + t * dy))
+}
 
 /// Keyframe lines the writer thread may hold queued.
 const WRITER_QUEUE: usize = 4096;
@@ -113,6 +210,13 @@ pub struct KeyframeMap {
     frame: LocalFrame,
     spacing_m: f64,
     keyframes: Vec<Keyframe>,
+    /// At most this many in memory (0 = no limit; [`cull`]).
+    max_keyframes: usize,
+    /// Keyframes culled from memory so far.
+    culled: usize,
+    /// Keyframes numbered so far: those loaded, then one more for each made (the flight
+    /// record's keyframe number, unique whatever the culling).
+    numbered: usize,
     dir: PathBuf,
     writer: AppendWriter,
     /// Lines the writer's queue could not take yet, oldest first.
@@ -248,6 +352,7 @@ impl KeyframeMap {
                 }
             }
         }
+        let loaded = keyframes.len();
         let writer = AppendWriter::spawn(
             "map.jsonl",
             Sink::File {
@@ -261,6 +366,9 @@ impl KeyframeMap {
                 frame,
                 spacing_m,
                 keyframes,
+                max_keyframes: 0,
+                culled: 0,
+                numbered: loaded,
                 dir: dir.to_path_buf(),
                 writer,
                 unsaved: VecDeque::new(),
@@ -305,7 +413,8 @@ impl KeyframeMap {
         // Lines still queued land in the archived file (the writer holds its handle).
         self.pump();
         let archived = archive(&dir, wall_s)?;
-        let (fresh, mut report) = Self::open(&dir, home, self.spacing_m, wall_s)?;
+        let (mut fresh, mut report) = Self::open(&dir, home, self.spacing_m, wall_s)?;
+        fresh.max_keyframes = self.max_keyframes;
         *self = fresh;
         report.archived = Some(archived);
         report.archived_why = Some(if moved {
@@ -344,9 +453,38 @@ impl KeyframeMap {
         };
         let line = keyframe_line(&k)?;
         self.keyframes.push(k);
+        self.numbered += 1;
         self.unsaved.push_back(line);
         self.pump();
+        self.cull_if_full();
         Ok(Some(k))
+    }
+
+    /// Holds at most `n` keyframes in memory (0 = no limit), culling at once if there are
+    /// more (a map loaded from disk).
+    pub fn set_max_keyframes(&mut self, n: usize) {
+        self.max_keyframes = n;
+        self.cull_if_full();
+    }
+
+    fn cull_if_full(&mut self) {
+        let max = self.max_keyframes;
+        if max > 0 && self.keyframes.len() > max {
+            let before = self.keyframes.len();
+            cull(&mut self.keyframes, max - max / 10, self.spacing_m);
+            self.culled += before - self.keyframes.len();
+        }
+    }
+
+    /// Keyframes culled from memory so far.
+    pub fn culled(&self) -> usize {
+        self.culled
+    }
+
+    /// The number of the newest keyframe (1 = the first loaded or made; unique whatever
+    /// the culling, as the flight record numbers them).
+    pub fn numbered(&self) -> usize {
+        self.numbered
     }
 
     /// Hands waiting lines to the writer, in order, as far as its queue takes them.
@@ -458,6 +596,119 @@ mod tests {
         let d = std::env::temp_dir().join(format!("homeward-map-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         d
+    }
+
+    fn kf(east_m: f64, north_m: f64) -> Keyframe {
+        let enu = Enu3M {
+            east_m,
+            north_m,
+            up_m: 30.0,
+        };
+        Keyframe {
+            wall_s: 0.0,
+            position: LocalFrame::new(HOME).to_geodetic(&enu),
+            enu,
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            yaw_rad: 0.0,
+        }
+    }
+
+    /// A lawnmower from home: `legs` legs of `leg_m` north/south, 20 m apart, a keyframe
+    /// every 5 m; returns the keyframes and the corners.
+    fn lawnmower(legs: usize, leg_m: f64) -> (Vec<Keyframe>, Vec<EnuM>) {
+        let (mut kfs, mut corners) = (Vec::new(), vec![EnuM::new(0.0, 0.0)]);
+        let steps = (leg_m / 5.0) as usize;
+        for leg in 0..legs {
+            let e = 20.0 * leg as f64;
+            for j in 0..=steps {
+                let n = 5.0 * j as f64;
+                kfs.push(kf(e, if leg % 2 == 0 { n } else { leg_m - n }));
+            }
+            corners.push(kfs[kfs.len() - 1].enu.horizontal());
+        }
+        (kfs, corners)
+    }
+
+    fn dist_to_path_m(q: EnuM, path: &[Keyframe]) -> f64 {
+        path.windows(2)
+            .map(|w| dist_to_segment_m(q, w[0].enu.horizontal(), w[1].enu.horizontal()))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn culling_keeps_home_the_recent_ground_and_the_shape() {
+        // 30 legs of 500 m: 3030 keyframes, culled to 900.
+        let (all, corners) = lawnmower(30, 500.0);
+        let mut kfs = all.clone();
+        cull(&mut kfs, 900, 5.0);
+        assert!(kfs.len() <= 900 && kfs.len() > 30, "{}", kfs.len());
+        assert_eq!(kfs[0], all[0], "the keyframe at home stays");
+        assert_eq!(
+            kfs[kfs.len() - 90..],
+            all[all.len() - 90..],
+            "the newest tenth stays"
+        );
+        // Straight runs were thinned, not the shape: every corner is still a keyframe and
+        // every keyframe removed lies on the culled path (within the 0.5 m tolerance).
+        for c in &corners[1..] {
+            assert!(
+                kfs.iter().any(|k| k.enu.horizontal().dist(*c) < 1e-9),
+                "{c:?} lost"
+            );
+        }
+        for k in &all {
+            assert!(dist_to_path_m(k.enu.horizontal(), &kfs) <= 0.5, "{k:?}");
+        }
+    }
+
+    #[test]
+    fn a_path_that_cannot_be_simplified_is_thinned_evenly_and_keeps_its_ends() {
+        // A zigzag of 10 m teeth every 5 m: no keyframe lies within 10 m of its neighbours'
+        // line, so simplifying removes nothing; the older part is thinned instead.
+        let all: Vec<_> = (0..2000)
+            .map(|i| kf(if i % 2 == 0 { 0.0 } else { 10.0 }, 5.0 * f64::from(i)))
+            .collect();
+        let mut kfs = all.clone();
+        cull(&mut kfs, 450, 5.0);
+        assert!(kfs.len() <= 450 && kfs.len() >= 200, "{}", kfs.len());
+        assert_eq!(kfs[0], all[0]);
+        assert_eq!(kfs[kfs.len() - 45..], all[all.len() - 45..]);
+        // Still in flight order.
+        assert!(kfs.windows(2).all(|w| w[0].enu.north_m < w[1].enu.north_m));
+        // A map within the limit is left alone.
+        let mut small = all[..100].to_vec();
+        cull(&mut small, 450, 5.0);
+        assert_eq!(small, all[..100]);
+    }
+
+    #[test]
+    fn a_map_over_the_limit_is_culled_as_it_grows_and_when_loaded() {
+        let dir = tmp("cull");
+        let (mut m, _) = KeyframeMap::open(&dir, HOME, 5.0, 100.0).unwrap();
+        m.set_max_keyframes(100);
+        for i in 0..=1000 {
+            m.offer(north_of_home(5.0 * f64::from(i)), [0.0; 3], 100.0)
+                .unwrap();
+            assert!(m.keyframes().len() <= 100);
+        }
+        // A straight line: culled down to its ends and the recent ground.
+        assert_eq!(m.numbered(), 1001);
+        assert_eq!(m.culled() + m.keyframes().len(), 1001);
+        assert!(m.keyframes()[0].enu.north_m.abs() < 0.01);
+        assert!((m.keyframes().last().unwrap().enu.north_m - 5000.0).abs() < 0.01);
+        assert!(m.has_way_home());
+        assert!(m.flush(Duration::from_secs(10)));
+        drop(m);
+        // The file kept every keyframe; loading it under the limit culls again.
+        let (mut m2, r) = KeyframeMap::open(&dir, HOME, 5.0, 200.0).unwrap();
+        assert_eq!(r.loaded, 1001);
+        m2.set_max_keyframes(100);
+        assert!(m2.keyframes().len() <= 100);
+        assert_eq!(m2.culled(), 1001 - m2.keyframes().len());
+        m2.offer(north_of_home(5010.0), [0.0; 3], 200.0).unwrap();
+        assert_eq!(m2.numbered(), 1002, "numbers go on from the loaded ones");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -94,6 +94,63 @@ pub struct Attitude {
     pub pitch_rad: f64,
     /// Yaw, radians.
     pub yaw_rad: f64,
+    /// Rate of the yaw (Euler, clockwise), radians per second, from the body rates
+    /// (`(q sin(roll) + r cos(roll)) / cos(pitch)`); NaN when the rates are not finite.
+    pub yaw_rate_rad_s: f64,
+}
+
+/// The heading the vision pipeline works with: the autopilot's yaw while GPS is good; during
+/// an outage that yaw plus a walk correction, learnt from the autopilot's yaw rate. Without
+/// GPS an EKF pulls its yaw towards its compass (PX4 SIH: 14 deg in 20 s) while its rates
+/// stay right; but a rate sampled at the ATTITUDE rate (4-15 Hz on a companion link) does
+/// not integrate a fast turn exactly. So the yaw follows the autopilot's own yaw changes,
+/// and over every interval where the vehicle turns slower than [`GYRO_SLOW_RATE_RAD_S`]
+/// the difference between the integrated rate (trapezoid on `time_boot_ms`) and the
+/// autopilot's yaw change is added to the correction: the walk is taken out where the
+/// rates are exact, and a fast turn is the autopilot's. Docs: docs/vision.md, "Heading
+/// during an outage".
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GyroYaw {
+    /// Last sample: `time_boot_ms`, the autopilot's yaw (radians), yaw rate (rad/s).
+    last: Option<(u32, f64, f64)>,
+    /// Correction added to the autopilot's yaw during this outage, radians.
+    walk_rad: f64,
+}
+
+/// Intervals longer than this (a gap in ATTITUDE) teach the correction nothing, seconds.
+const GYRO_MAX_GAP_S: f64 = 0.5;
+
+/// Below this turn rate the integrated rate is trusted over the autopilot's yaw change,
+/// radians per second (20 deg/s).
+const GYRO_SLOW_RATE_RAD_S: f64 = 0.35;
+
+impl GyroYaw {
+    /// The yaw for attitude `a` at `time_boot_ms`; `integrate`: an outage, flying (else the
+    /// autopilot's own yaw, and the correction starts again from 0).
+    pub fn next(&mut self, a: &Attitude, time_boot_ms: u32, integrate: bool) -> f64 {
+        use crate::planner::geom::wrap_pi;
+        if !integrate {
+            self.walk_rad = 0.0;
+        } else if let Some((ms, yaw, rate)) = self.last {
+            let dt_s = f64::from(time_boot_ms.wrapping_sub(ms)) / 1000.0;
+            let r = a.yaw_rate_rad_s;
+            if time_boot_ms >= ms
+                && dt_s <= GYRO_MAX_GAP_S
+                && r.is_finite()
+                && rate.abs().max(r.abs()) < GYRO_SLOW_RATE_RAD_S
+            {
+                let gyro = 0.5 * (rate + r) * dt_s;
+                self.walk_rad = wrap_pi(self.walk_rad + gyro - wrap_pi(a.yaw_rad - yaw));
+            }
+        }
+        let rate = if a.yaw_rate_rad_s.is_finite() {
+            a.yaw_rate_rad_s
+        } else {
+            f64::INFINITY // not a slow interval
+        };
+        self.last = Some((time_boot_ms, a.yaw_rad, rate));
+        wrap_pi(a.yaw_rad + self.walk_rad)
+    }
 }
 
 /// The latest LOCAL_POSITION_NED.
@@ -103,6 +160,69 @@ pub struct LocalFix {
     pub time_s: f64,
     /// Position in the autopilot's local frame.
     pub position: NedM,
+}
+
+/// The autopilot's recent local positions (LOCAL_POSITION_NED, receive time), to carry an
+/// estimate forward by what the autopilot's own inertial navigation says the vehicle moved
+/// since the estimate's frame ([`LocalTrack::moved_since`]). Bounded: [`LocalTrack::KEEP_S`]
+/// and [`LocalTrack::MAX`] samples.
+#[derive(Debug, Clone, Default)]
+pub struct LocalTrack {
+    samples: std::collections::VecDeque<(f64, NedM)>,
+}
+
+impl LocalTrack {
+    /// Samples older than this (seconds, behind the newest) are forgotten.
+    pub const KEEP_S: f64 = 3.0;
+    /// Samples kept at most.
+    pub const MAX: usize = 512;
+
+    /// A LOCAL_POSITION_NED received at `time_s` (daemon seconds); out-of-order or
+    /// non-finite samples are ignored.
+    pub fn push(&mut self, time_s: f64, p: NedM) {
+        let finite = [time_s, p.north_m, p.east_m, p.down_m]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || self.samples.back().is_some_and(|(t, _)| *t > time_s) {
+            return;
+        }
+        self.samples.push_back((time_s, p));
+        while self.samples.len() > Self::MAX
+            || self
+                .samples
+                .front()
+                .is_some_and(|(t, _)| *t < time_s - Self::KEEP_S)
+        {
+            self.samples.pop_front();
+        }
+    }
+
+    /// The position at `time_s`, linear between the samples around it; `None` outside them.
+    pub fn at(&self, time_s: f64) -> Option<NedM> {
+        let i = self.samples.partition_point(|(t, _)| *t < time_s);
+        let (tb, b) = *self.samples.get(i)?;
+        if tb == time_s || i == 0 {
+            return (tb == time_s).then_some(b);
+        }
+        let (ta, a) = self.samples[i - 1];
+        let w = (time_s - ta) / (tb - ta);
+        Some(NedM {
+            north_m: a.north_m + w * (b.north_m - a.north_m),
+            east_m: a.east_m + w * (b.east_m - a.east_m),
+            down_m: a.down_m + w * (b.down_m - a.down_m),
+        })
+    }
+
+    /// Horizontal displacement (east, north), metres, from `time_s` to the newest sample;
+    /// `None` when `time_s` is not covered.
+    pub fn moved_since(&self, time_s: f64) -> Option<crate::planner::EnuM> {
+        let then = self.at(time_s)?;
+        let (_, now) = *self.samples.back()?;
+        Some(crate::planner::EnuM::new(
+            now.east_m - then.east_m,
+            now.north_m - then.north_m,
+        ))
+    }
 }
 
 /// The latest downward rangefinder reading (DISTANCE_SENSOR, orientation
@@ -275,11 +395,19 @@ impl VehicleState {
                     self.reject("ATTITUDE: roll/pitch/yaw not finite");
                     return ch;
                 }
+                let (roll, pitch) = (f64::from(a.roll), f64::from(a.pitch));
+                let (q, r) = (f64::from(a.pitchspeed), f64::from(a.yawspeed));
+                let yaw_rate_rad_s = (q * roll.sin() + r * roll.cos()) / pitch.cos();
                 self.attitude = Some(Attitude {
                     time_s: now_s,
-                    roll_rad: f64::from(a.roll),
-                    pitch_rad: f64::from(a.pitch),
+                    roll_rad: roll,
+                    pitch_rad: pitch,
                     yaw_rad: f64::from(a.yaw),
+                    yaw_rate_rad_s: if yaw_rate_rad_s.is_finite() {
+                        yaw_rate_rad_s
+                    } else {
+                        f64::NAN
+                    },
                 });
             }
             // Only the downward sensor measures the height; others (obstacle sensors) are not
@@ -310,6 +438,43 @@ impl VehicleState {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn ned(north_m: f64, east_m: f64) -> NedM {
+        NedM {
+            north_m,
+            east_m,
+            down_m: -30.0,
+        }
+    }
+
+    #[test]
+    fn the_local_track_carries_an_estimate_by_what_the_autopilot_moved_since() {
+        let mut tr = LocalTrack::default();
+        assert!(tr.moved_since(1.0).is_none());
+        // 8 m/s east, a sample every 0.1 s for 5 s.
+        for i in 0..=50 {
+            let t = f64::from(i) * 0.1;
+            tr.push(t, ned(1.0, 8.0 * t));
+        }
+        // Kept: the last 3 s only.
+        assert!(tr.at(1.5).is_none());
+        let d = tr.moved_since(4.25).unwrap();
+        assert!((d.x - 6.0).abs() < 1e-9 && d.y.abs() < 1e-9, "{d:?}");
+        assert!(tr.moved_since(5.0).unwrap().norm() < 1e-12);
+        // Past the newest sample, or a non-finite time: nothing.
+        assert!(tr.moved_since(5.1).is_none());
+        assert!(tr.moved_since(f64::NAN).is_none());
+        // Out of order and non-finite samples are ignored.
+        tr.push(4.0, ned(100.0, 100.0));
+        tr.push(f64::NAN, ned(0.0, 0.0));
+        tr.push(5.1, ned(f64::INFINITY, 0.0));
+        assert!(tr.moved_since(4.25).unwrap().x < 6.1);
+        // Bounded in count whatever the rate.
+        for i in 0..2000 {
+            tr.push(5.0 + f64::from(i) * 1e-4, ned(1.0, 40.0));
+        }
+        assert!(tr.samples.len() <= LocalTrack::MAX);
+    }
     use mavlink::dialects::ardupilotmega::{
         EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA,
         MavState, MavType, MavVtolState,
@@ -342,6 +507,59 @@ mod tests {
         assert_eq!(r.time_s, 2.0);
         assert!((r.distance_m - 31.25).abs() < 1e-9);
         assert!((r.min_m - 0.2).abs() < 1e-9 && (r.max_m - 40.0).abs() < 1e-9);
+    }
+
+    fn attitude(ms: u32, yaw_deg: f32, yawspeed_deg_s: f32) -> MavMessage {
+        MavMessage::ATTITUDE(mavlink::dialects::ardupilotmega::ATTITUDE_DATA {
+            time_boot_ms: ms,
+            roll: 0.1,
+            pitch: -0.35,
+            yaw: yaw_deg.to_radians(),
+            yawspeed: yawspeed_deg_s.to_radians(),
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn the_gyro_heading_holds_while_the_autopilots_yaw_walks_off() {
+        let mut v = VehicleState::default();
+        let mut g = GyroYaw::default();
+        let mut yaw_at = |v: &mut VehicleState, ms: u32, yaw_deg: f32, rate: f32, gyro: bool| {
+            v.on_message(&attitude(ms, yaw_deg, rate), f64::from(ms) / 1000.0);
+            g.next(&v.attitude.expect("attitude"), ms, gyro)
+                .to_degrees()
+        };
+        // GPS good: the autopilot's yaw.
+        assert!((yaw_at(&mut v, 1000, 30.0, 0.0, false) - 30.0).abs() < 1e-4);
+        // Outage, 20 s of ATTITUDE at 15 Hz: the autopilot's yaw walks 14 deg off (its EKF
+        // pulled to the compass) while the body turns 90 deg at 10 deg/s (body rate r = yaw
+        // rate x cos(pitch) / cos(roll), pitch -0.35, roll 0.1, q = 0), then slews 90 deg
+        // back at 90 deg/s (a rate sampled at 15 Hz does not integrate that exactly).
+        let body = |yaw_rate_deg_s: f64| (yaw_rate_deg_s * (-0.35f64).cos() / 0.1f64.cos()) as f32;
+        let (mut truth, mut y) = (30.0f64, 0.0);
+        for k in 1..=300u32 {
+            let rate_deg_s = match k {
+                30..=164 => 10.0,
+                200..=214 => -90.0,
+                _ => 0.0,
+            };
+            truth += rate_deg_s / 15.0;
+            let walk = -14.0 * f64::from(k) / 300.0;
+            y = yaw_at(
+                &mut v,
+                1000 + 1000 * k / 15,
+                (truth + walk) as f32,
+                body(rate_deg_s),
+                true,
+            );
+        }
+        // The walk during the fast slew (1 s, 0.7 deg) is the autopilot's.
+        assert!((y - truth).abs() < 1.0, "{y} vs the true {truth}");
+        assert!((truth - 30.0).abs() < 1e-6);
+        // GPS back: the autopilot's yaw again.
+        assert!((yaw_at(&mut v, 22_000, 3.0, 0.0, false) - 3.0).abs() < 1e-4);
+        assert!((yaw_at(&mut v, 22_066, 4.0, f32::NAN, true) - 4.0).abs() < 1e-4);
+        assert!(v.attitude.expect("attitude").yaw_rate_rad_s.is_nan());
     }
 
     fn heartbeat(autopilot: MavAutopilot, armed: bool, custom_mode: u32) -> MavMessage {
@@ -436,6 +654,45 @@ mod tests {
         );
         assert!(v.home.is_none());
         assert!(v.rejected[1].contains("HOME_POSITION"));
+    }
+
+    /// ArduPilot sends GLOBAL_POSITION_INT with lat = lon = 0 before its first GPS fix
+    /// (measured on ArduCopter 4.7-dev SITL, for its first 10 s): never a position, and the
+    /// first real one after it is taken.
+    #[test]
+    fn lat_lon_0_before_the_first_fix_is_not_a_position() {
+        let gpi = |lat: i32, lon: i32| {
+            MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                lat,
+                lon,
+                alt: 488_000,
+                ..Default::default()
+            })
+        };
+        let mut v = VehicleState::default();
+        for i in 0..20 {
+            let ch = v.on_message(&gpi(0, 0), 0.05 * f64::from(i));
+            assert!(
+                !ch.global && v.global.is_none(),
+                "(0, 0) taken as a position"
+            );
+        }
+        assert!(v.enu().is_none());
+        assert!(
+            v.rejected.iter().all(|r| r.contains("unset")),
+            "{:?}",
+            v.rejected
+        );
+        // A position on the equator or the prime meridian alone is a position.
+        assert!(v.on_message(&gpi(0, 85_455_940), 1.0).global);
+        assert!(v.on_message(&gpi(473_977_420, 0), 1.1).global);
+        let ch = v.on_message(&gpi(473_977_420, 85_455_940), 1.2);
+        assert!(ch.global);
+        let g = v
+            .global
+            .as_ref()
+            .map(|g| (g.position.lat_deg, g.position.lon_deg));
+        assert_eq!(g, Some((47.397_742, 8.545_594)));
     }
 
     #[test]

@@ -12,7 +12,10 @@
 //! * following that route to a later *launch point* (one of its first nodes) and leaving the
 //!   path there (the paper's own suggested fix for long direct connections);
 //! * shortcuts aimed at *interim goals*: points of the goal's edge near the goal and the nodes
-//!   nearest home along the network, from the current position and from each launch point.
+//!   nearest home along the network, from the current position and from each launch point;
+//!   from the current position also the points nearest the goal of the [`SEGMENT_AIMS`]
+//!   segments nearest it (a linear scan of the segments per step that is not accepted at once);
+//! * the closed drift areas of the paper's rotation list (the one-step lookahead, issue 13).
 //!
 //! Each shortcut candidate is scored by its **expected** total distance over the heading
 //! error, uniform in [-alpha, alpha], sampled at [`SAMPLES`] evenly spaced errors: the
@@ -58,8 +61,12 @@ pub const SAMPLES: usize = 7;
 pub const ACCEPT_RATIO: f64 = 1.02;
 
 /// Share of the straight distance to the goal every shortcut must win, at every sampled
-/// heading error (see the progress rule in [`step_with`]).
-pub const PROGRESS_FRACTION: f64 = 0.001;
+/// heading error (see the progress rule in [`step_with`]). It was 1e-3 until issue 13: on
+/// dense maps that margin rejected the cheapest candidates, whose drifted rays cross a
+/// neighbouring edge within a few tenths of a metre at one sampled error (set 3, 200 graphs
+/// x 10 runs, seed 777: p99 1.080 with 1e-3, 1.061 with 1e-4, 1.061 with 1e-5; 1e-5 let the
+/// orbit of `orbit_junction_creep_regression` creep beyond its 100 legs).
+pub const PROGRESS_FRACTION: f64 = 1e-4;
 
 /// Launch points considered along the route home (its first nodes).
 pub const LAUNCH_POINTS: usize = 4;
@@ -84,6 +91,13 @@ pub const PAPER_MAX_CONES: usize = 256;
 /// runs, seeds 777 and 3, 32 and 256 gave the same ratios to the fourth decimal.
 pub const LOOKAHEAD_CONES: usize = 32;
 
+/// Segments whose points nearest the goal are interim goals from the current position (the
+/// nearest such segments closer to the goal than the vehicle; issue 13). On sparse maps the
+/// goal's own edges can run along the line home, so that no shortcut towards them lands
+/// closer to the goal at every heading error; a segment beside the goal is a stepping stone
+/// (set 2, seed 2, graph 534: 8.05 -> 1.7).
+pub const SEGMENT_AIMS: usize = 4;
+
 /// Cost-to-go factor on the straight distance from a crossing point.
 const SHORTCUT_RATIO_ESTIMATE: f64 = 1.01;
 
@@ -107,6 +121,24 @@ pub struct Params {
     /// position (a one-step lookahead, the first [`LOOKAHEAD_CONES`]), not only the paper's
     /// first valid one.
     pub lookahead: bool,
+    /// Drift areas of the rotation list the lookahead costs (see [`LOOKAHEAD_CONES`]).
+    pub lookahead_cones: usize,
+    /// Cost-to-go from a crossing point.
+    pub cost_to_go: CostToGo,
+    /// Extra interim goals from the current position: the points nearest the goal of this
+    /// many segments (the nearest ones, except those through the goal and the current one;
+    /// see [`SEGMENT_AIMS`]).
+    pub segment_aims: usize,
+}
+
+/// What a shortcut candidate is charged from its crossing point home.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CostToGo {
+    /// `min(U, r d)`: the route distance home `U` or the straight distance `d` scaled by
+    /// [`Params::shortcut_ratio_estimate`], whichever is smaller.
+    RouteOrStraight,
+    /// `r d` only (the issue-13 reference lookahead, with r = 1).
+    Straight,
 }
 
 impl Default for Params {
@@ -118,6 +150,9 @@ impl Default for Params {
             aim_nodes: AIM_NODES,
             samples: SAMPLES,
             lookahead: true,
+            lookahead_cones: LOOKAHEAD_CONES,
+            cost_to_go: CostToGo::RouteOrStraight,
+            segment_aims: SEGMENT_AIMS,
         }
     }
 }
@@ -130,8 +165,11 @@ struct Candidate {
 
 /// Expected cost-to-go from a map position, metres.
 fn cost_to_go(map: &MappedPath, at: &PathPos, p: &Params) -> f64 {
-    let route = map.network().dist_home_m(map, at);
-    route.min(p.shortcut_ratio_estimate * at.pos.dist(map.goal()))
+    let straight_m = p.shortcut_ratio_estimate * at.pos.dist(map.goal());
+    match p.cost_to_go {
+        CostToGo::RouteOrStraight => map.network().dist_home_m(map, at).min(straight_m),
+        CostToGo::Straight => straight_m,
+    }
 }
 
 /// Scores a shortcut from `launch` along `dir`: `None` unless its drift area is closed, by a
@@ -267,6 +305,31 @@ fn aims(map: &MappedPath, p: &Params) -> Vec<EnuM> {
             .map(|&u| net.node_at(u).pos),
     );
     aims
+}
+
+/// The points nearest the goal of the `k` segments nearest it that are closer than
+/// `direct_m`, other than `at`'s own segment and the segments through the goal.
+fn segment_aims(map: &MappedPath, at: &PathPos, direct_m: f64, k: usize) -> Vec<EnuM> {
+    if k == 0 {
+        return Vec::new();
+    }
+    let goal = map.goal();
+    let pts = map.points();
+    let mut near: Vec<(f64, EnuM)> = pts
+        .windows(2)
+        .enumerate()
+        .filter(|&(i, w)| i != at.seg && w[0] != goal && w[1] != goal)
+        .map(|(_, w)| {
+            let (q, _) = super::geom::project_on_segment(goal, w[0], w[1]);
+            (q.dist(goal), q)
+        })
+        .filter(|&(d, _)| d < direct_m)
+        .collect();
+    if near.len() > k {
+        near.select_nth_unstable_by(k, |a, b| a.0.total_cmp(&b.0));
+        near.truncate(k);
+    }
+    near.into_iter().map(|(_, q)| q).collect()
 }
 
 /// One planning step after a corridor relocalization at `seen_at`, off the map within w of
@@ -417,61 +480,23 @@ fn plan(
         return Ok(best);
     }
     if p.lookahead
-        && let Some(axis0) = goal_dir
+        && let Some((cost_m, step)) = cheapest_rotation(
+            map,
+            at,
+            drift,
+            fp,
+            p,
+            progress_m,
+            best.cost_m,
+            &mut cones_tried,
+        )
     {
-        // One-step lookahead (issue 13): every drift area of the paper's rotation list (the
-        // unrotated one first) that a piece of path closes, valid by eq. 6 or not, costed
-        // like any shortcut; the paper takes the first valid one, which on dense maps is
-        // often not the cheapest.
-        let half_rad = drift.planning_half_angle_rad();
-        let table = AngleTable::new(map.points(), s, axis0, map.snap_eps_m());
-        let far_m = map.far_m(s);
-        let list = std::iter::once(paper::Rotation {
-            beta_rad: 0.0,
-            pins: Default::default(),
-        })
-        .chain(paper::rotations(
-            map.points(),
-            &table.phi,
-            s,
-            axis0,
-            half_rad,
-        ))
-        .take(LOOKAHEAD_CONES);
-        for rot in list {
-            let filter = ConeFilter::new(&table, rot.beta_rad, half_rad);
-            let axis = axis0.rotated(rot.beta_rad);
-            let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(rot.pins);
-            cones_tried += 1;
-            let ConeVerdict::RayToRay(b) = scan(map, at, &cone, false, Some(&filter)) else {
-                continue;
-            };
-            if let Some(cost_m) = expected_m(map, at, axis, drift, fp, p, progress_m, best.cost_m)
-                && cost_m < best.cost_m
-            {
-                best = Candidate {
-                    cost_m,
-                    step: Step {
-                        leg: Leg::Shortcut { direction: axis },
-                        case: Case::RayToRay,
-                        rotation_rad: rot.beta_rad,
-                        cones_tried: 0,
-                        barrier: Some(BarrierInfo {
-                            from_t: b.from_t.min(b.to_t),
-                            to_t: b.from_t.max(b.to_t),
-                            close: b.close,
-                            goal_connected: b.goal_connected,
-                        }),
-                        then: None,
-                        origin: None,
-                    },
-                };
-            }
-        }
+        best = Candidate { cost_m, step };
     }
 
     // Interim goals: the goal, points of its first edge, the nodes nearest home.
     let aims = aims(map, p);
+    let seg_aims = segment_aims(map, at, direct_m, p.segment_aims);
 
     // One candidate list of launch points, in this order: here; the first nodes of the route
     // home; points between nodes, a short way along the route, where leaving it may cross the
@@ -527,8 +552,13 @@ fn plan(
         // would answer again, forever), and must not take it farther from the goal than it
         // is when it decides: the straight distance never grows from one answer to the next.
         let launch_m = launch.pos.dist(goal);
+        // "Move" is up to a millionth of the map's extent: a position reported on an edge
+        // is accepted that far off it (`MappedPath::locate_on_edge`), so a client cannot tell
+        // a shorter follow leg from none (a creep towards a junction ended in a launch
+        // 1.2e-9 m long, found by `a_client_ignoring_then_direction_arrives`).
+        let min_follow_m = map.snap_eps_m().max(1e-6 * map.extent_m());
         if spec != LaunchPoint::Here
-            && (launch.pos.dist(s) <= map.snap_eps_m() || follow_m <= map.snap_eps_m())
+            && (launch.pos.dist(s) <= min_follow_m || follow_m <= min_follow_m)
         {
             continue;
         }
@@ -566,7 +596,12 @@ fn plan(
                 }
             }
         }
-        for &aim in &aims {
+        let extra: &[EnuM] = if spec == LaunchPoint::Here {
+            &seg_aims
+        } else {
+            &[]
+        };
+        for &aim in aims.iter().chain(extra) {
             let Some(dir) = (aim - launch.pos).direction() else {
                 continue;
             };
@@ -653,4 +688,126 @@ impl LaunchPoint {
             LaunchPoint::Along(_) => 2,
         }
     }
+}
+
+/// The cheapest closed drift area of the paper's rotation list from `from` (the unrotated
+/// one first, at most [`Params::lookahead_cones`]), valid by eq. 6 or not, costed like any
+/// shortcut and subject to the same progress threshold `progress_m`; `None` unless one costs
+/// less than `bound_m`. A one-step lookahead (issue 13): the paper takes the first *valid*
+/// one, which on dense maps is often not the cheapest.
+#[allow(clippy::too_many_arguments)]
+fn cheapest_rotation(
+    map: &MappedPath,
+    from: &PathPos,
+    drift: DriftBound,
+    fp: Footprint,
+    p: &Params,
+    progress_m: f64,
+    bound_m: f64,
+    cones_tried: &mut usize,
+) -> Option<(f64, Step)> {
+    let s = from.pos;
+    let axis0 = (map.goal() - s).direction()?;
+    let half_rad = drift.planning_half_angle_rad();
+    let table = AngleTable::new(map.points(), s, axis0, map.snap_eps_m());
+    let far_m = map.far_m(s);
+    let list = std::iter::once(paper::Rotation {
+        beta_rad: 0.0,
+        pins: Default::default(),
+    })
+    .chain(paper::rotations(
+        map.points(),
+        &table.phi,
+        s,
+        axis0,
+        half_rad,
+    ))
+    .take(p.lookahead_cones);
+    let mut best: Option<(f64, Step)> = None;
+    for rot in list {
+        let filter = ConeFilter::new(&table, rot.beta_rad, half_rad);
+        let axis = axis0.rotated(rot.beta_rad);
+        let cone = Cone::new(s, axis, half_rad, far_m, map.snap_eps_m()).with_pins(rot.pins);
+        *cones_tried += 1;
+        let ConeVerdict::RayToRay(b) = scan(map, from, &cone, false, Some(&filter)) else {
+            continue;
+        };
+        let bound = best.as_ref().map_or(bound_m, |b| b.0);
+        if let Some(cost_m) = expected_m(map, from, axis, drift, fp, p, progress_m, bound)
+            && cost_m < bound
+        {
+            best = Some((
+                cost_m,
+                Step {
+                    leg: Leg::Shortcut { direction: axis },
+                    case: Case::RayToRay,
+                    rotation_rad: rot.beta_rad,
+                    cones_tried: 0,
+                    barrier: Some(BarrierInfo {
+                        from_t: b.from_t.min(b.to_t),
+                        to_t: b.from_t.max(b.to_t),
+                        close: b.close,
+                        goal_connected: b.goal_connected,
+                    }),
+                    then: None,
+                    origin: None,
+                },
+            ));
+        }
+    }
+    best
+}
+
+/// The one-step lookahead of issue 13, the yardstick the default is measured against (not
+/// for flight: it has no progress rule, so nothing bounds its number of legs): every drift
+/// area of the paper's rotation list that a piece of path closes, and the paper's own leg,
+/// costed by the mean over [`SAMPLES`] heading errors of the flight to the first crossing
+/// plus the straight line home from there; the cheapest is flown. When none is closed, the
+/// paper's answer (its way home).
+pub fn reference_step(
+    map: &MappedPath,
+    at: &PathPos,
+    drift: DriftBound,
+) -> Result<Step, PlanError> {
+    let paper_step = paper::step(map, at, drift)?;
+    let p = Params {
+        shortcut_ratio_estimate: 1.0,
+        cost_to_go: CostToGo::Straight,
+        lookahead_cones: usize::MAX,
+        samples: SAMPLES,
+        ..Params::default()
+    };
+    let fp = Footprint::LINE;
+    let mut cones_tried = paper_step.cones_tried;
+    let mut best = match paper_step.leg {
+        Leg::Arrived => return Ok(paper_step),
+        Leg::Shortcut { direction } => expected_m(
+            map,
+            at,
+            direction,
+            drift,
+            fp,
+            &p,
+            f64::INFINITY,
+            f64::INFINITY,
+        )
+        .map(|c| (c, paper_step.clone())),
+        Leg::Follow { .. } => None,
+    };
+    let bound_m = best.as_ref().map_or(f64::INFINITY, |b| b.0);
+    if let Some(c) = cheapest_rotation(
+        map,
+        at,
+        drift,
+        fp,
+        &p,
+        f64::INFINITY,
+        bound_m,
+        &mut cones_tried,
+    ) {
+        best = Some(c);
+    }
+    let mut step = best.map_or(paper_step, |b| b.1);
+    step.cones_tried = cones_tried;
+    Ok(step)
 }

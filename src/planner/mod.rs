@@ -302,11 +302,20 @@ pub enum Strategy {
     /// Fly the shortest localized route back over the junction network (loops pruned where
     /// the path crosses itself, as ArduPilot's SmartRTL prunes loops).
     RetracePruned,
+    /// The one-step lookahead of issue 13 ([`costed::reference_step`]): a yardstick for
+    /// the study (safe, but with no progress rule), not for flight.
+    Lookahead,
 }
 
 impl Strategy {
     /// Names accepted by [`FromStr`].
-    pub const NAMES: [&'static str; 4] = ["homeward", "paper", "retrace", "retrace-pruned"];
+    pub const NAMES: [&'static str; 5] = [
+        "homeward",
+        "paper",
+        "retrace",
+        "retrace-pruned",
+        "lookahead",
+    ];
 
     /// The project's default strategy.
     pub const DEFAULT: Strategy = Strategy::Homeward;
@@ -318,6 +327,7 @@ impl Strategy {
             Strategy::Paper => "paper",
             Strategy::Retrace => "retrace",
             Strategy::RetracePruned => "retrace-pruned",
+            Strategy::Lookahead => "lookahead",
         }
     }
 
@@ -350,6 +360,7 @@ impl Strategy {
             Strategy::Paper => paper::step(map, at, drift),
             Strategy::Retrace => Ok(retrace(map, at)),
             Strategy::RetracePruned => Ok(retrace_pruned(map, at)),
+            Strategy::Lookahead => costed::reference_step(map, at, drift),
         }
     }
 }
@@ -396,6 +407,7 @@ impl FromStr for Strategy {
             "paper" => Ok(Strategy::Paper),
             "retrace" => Ok(Strategy::Retrace),
             "retrace-pruned" => Ok(Strategy::RetracePruned),
+            "lookahead" => Ok(Strategy::Lookahead),
             other => Err(PlanError::UnknownStrategy(other.to_string())),
         }
     }

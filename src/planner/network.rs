@@ -19,11 +19,17 @@ pub struct Network {
     /// A keyframe at the position of an earlier one is that earlier node (its own node is
     /// unused, at an infinite distance).
     node_pos: Vec<EnuM>,
-    /// Per segment `j`, the nodes on it sorted by parameter, with their parameter in [0, 1],
-    /// the segment's two keyframes included: `seg_list[seg_start[j]..seg_start[j + 1]]`.
+    /// Per representative segment `j`, the nodes on it sorted by parameter, with their
+    /// parameter in [0, 1], the segment's two keyframes included:
+    /// `seg_list[seg_start[j]..seg_start[j + 1]]`.
     seg_start: Vec<usize>,
-    /// See `seg_start`.
+    /// See `seg_start`. Only representatives have a list of their own (see `twin`).
     seg_list: Vec<(f64, usize)>,
+    /// Per segment, the representative whose list it shares (segments joining the same two
+    /// points), empty when every segment is its own; segment numbers fit 32 bits.
+    twin: Vec<u32>,
+    /// Per segment (with `twin`), whether it runs opposite to its representative.
+    flipped: Vec<bool>,
     /// Shortest localized distance from each node to the goal, metres (infinite if none).
     dist_m: Vec<f64>,
     /// Next node towards the goal on a shortest route (`usize::MAX` at the goal).
@@ -32,8 +38,10 @@ pub struct Network {
     node_seg: Vec<usize>,
     /// The segment of the piece from each node to its `next` node.
     next_seg: Vec<usize>,
-    /// The nodes other than the goal, by distance home (stable order for ties).
-    by_dist: Vec<usize>,
+    /// The nodes other than the goal, by distance home (stable order for ties), sorted at
+    /// the first call of [`Network::nodes_by_dist`] (a million-node sort most answers do not
+    /// need).
+    by_dist: std::sync::OnceLock<Vec<usize>>,
 }
 
 /// Min-heap entry for Dijkstra.
@@ -49,6 +57,44 @@ impl Ord for Item {
     fn cmp(&self, o: &Self) -> Ordering {
         o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
     }
+}
+
+/// The sort key of an interior node `node` at parameter `t` of segment `seg` (both numbers
+/// fit 32 bits): the integer order is (segment, `t` by `f64::total_cmp`, node).
+fn extra_key(seg: usize, t: f64, node: usize) -> u128 {
+    let b = t.to_bits();
+    // `total_cmp`'s order as unsigned integers: negatives flipped, positives above them.
+    let ordered = if b >> 63 == 1 { !b } else { b | (1 << 63) };
+    ((seg as u128) << 96) | (u128::from(ordered) << 32) | (node as u128 & 0xFFFF_FFFF)
+}
+
+/// The (parameter, node) of an [`extra_key`].
+fn extra_entry(key: u128) -> (f64, usize) {
+    let ordered = (key >> 32) as u64;
+    let b = if ordered >> 63 == 1 {
+        ordered & !(1 << 63)
+    } else {
+        !ordered
+    };
+    (f64::from_bits(b), (key & 0xFFFF_FFFF) as usize)
+}
+
+/// A keyframe at the point with bit pattern `key`, if any: `by_point` holds
+/// `hash << 32 | index` per keyframe, sorted.
+fn keyframe_at(by_point: &[u64], pts: &[EnuM], key: (u64, u64)) -> Option<usize> {
+    let h = u64::from(point_hash(key));
+    let from = by_point.partition_point(|&e| e >> 32 < h);
+    by_point[from..]
+        .iter()
+        .take_while(|&&e| e >> 32 == h)
+        .map(|&e| (e & 0xFFFF_FFFF) as usize)
+        .find(|&i| point_key(pts[i]) == key)
+}
+
+/// A 32-bit hash of a point's bit pattern.
+fn point_hash(key: (u64, u64)) -> u32 {
+    let h = key.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ key.1.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    (h.wrapping_mul(0xD6E8_FEB8_6659_FD93) >> 32) as u32
 }
 
 /// Bit pattern of a point (`-0.0` as `0.0`): equal points, equal keys.
@@ -72,20 +118,35 @@ impl Network {
         let mut node_seg: Vec<usize> = (0..n).map(|i| i.saturating_sub(1)).collect();
         let eps = map.snap_eps_m();
         // One node per point: `canon[i]` is the first keyframe at keyframe i's position.
-        let mut by_point: Vec<((u64, u64), usize)> = pts
-            .iter()
-            .enumerate()
-            .map(|(i, &p)| (point_key(p), i))
-            .collect();
-        by_point.sort_unstable();
+        // Keyframes sorted by a 32-bit hash of their point (then by index), one 64-bit word
+        // each (faster than sorting (point, index) tuples: a million-keyframe walk's nodes
+        // and twins 96 -> 65 ms); equal points share a hash, and a run of equal hashes is
+        // resolved by comparing the points (keyframe indices fit 32 bits, as in
+        // `candidate_pairs`).
+        let by_point: Vec<u64> = {
+            let mut v: Vec<u64> = pts
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| (u64::from(point_hash(point_key(p))) << 32) | i as u64)
+                .collect();
+            v.sort_unstable();
+            v
+        };
+        let idx_of = |e: u64| (e & 0xFFFF_FFFF) as usize;
         let mut canon: Vec<usize> = (0..n).collect();
         let mut repeated = vec![false; n];
-        for run in by_point.chunk_by(|a, b| a.0 == b.0) {
+        for run in by_point.chunk_by(|a, b| a >> 32 == b >> 32) {
             if run.len() > 1 {
-                let first = run[0].1; // sorted by index within a run
-                for &(_, i) in run {
-                    canon[i] = first;
-                    repeated[i] = true;
+                // In index order within a run: the first with the same point is canonical.
+                for (r, &e) in run.iter().enumerate() {
+                    let i = idx_of(e);
+                    let key = point_key(pts[i]);
+                    if let Some(&f) = run[..r].iter().find(|&&f| point_key(pts[idx_of(f)]) == key) {
+                        let first = canon[idx_of(f)];
+                        canon[i] = first;
+                        repeated[i] = true;
+                        repeated[first] = true;
+                    }
                 }
             }
         }
@@ -112,11 +173,14 @@ impl Network {
         }
         let reps: Vec<usize> = (0..segs).filter(|&j| rep[j] == j).collect();
         let pairs = candidate_pairs(pts, &reps, 2.0 * eps);
+        drop((reps, repeated));
         // The node at a point: a keyframe's (binary search), else a junction made earlier.
         let mut junction_at: HashMap<(u64, u64), usize> = HashMap::new();
         // Interior nodes of the representative segments: (segment, parameter, node).
-        let mut extra: Vec<(usize, f64, usize)> = Vec::new();
-        for (j, k) in pairs {
+        // Each as one 128-bit key ordered as (segment, parameter by `total_cmp`, node):
+        // a million-keyframe lattice has 1.1 M, sorted faster as integers than as tuples.
+        let mut extra: Vec<u128> = Vec::new();
+        for (j, k) in pairs.into_iter().map(|(j, k)| (j as usize, k as usize)) {
             let (cj, ck) = ([canon[j], canon[j + 1]], [canon[k], canon[k + 1]]);
             let (p, q) = (pts[j], pts[j + 1]);
             if let Some(shared) = cj.iter().position(|c| ck.contains(c)) {
@@ -131,16 +195,16 @@ impl Network {
                 }
             }
             let ends = [(p, cj[0]), (q, cj[1]), (pts[k], ck[0]), (pts[k + 1], ck[1])];
-            for x in contacts(p, q, pts[k], pts[k + 1]) {
+            for &x in contacts(p, q, pts[k], pts[k + 1]).as_slice() {
                 // Most contacts are an end point of one of the two (touches, the ends of
                 // collinear overlaps): its node without a search.
                 let xk = point_key(x);
                 let end = ends.iter().find(|e| point_key(e.0) == xk).map(|e| e.1);
                 let id = match end {
                     Some(id) => id,
-                    None => match by_point.binary_search_by(|e| e.0.cmp(&xk)) {
-                        Ok(at) => canon[by_point[at].1],
-                        Err(_) => *junction_at.entry(xk).or_insert_with(|| {
+                    None => match keyframe_at(&by_point, pts, xk) {
+                        Some(i) => canon[i],
+                        None => *junction_at.entry(xk).or_insert_with(|| {
                             node_pos.push(x);
                             node_seg.push(j);
                             node_pos.len() - 1
@@ -148,14 +212,17 @@ impl Network {
                     },
                 };
                 if !cj.contains(&id) {
-                    extra.push((j, param(p, q, x), id));
+                    extra.push(extra_key(j, param(p, q, x), id));
                 }
                 if !ck.contains(&id) {
-                    extra.push((k, param(pts[k], pts[k + 1], x), id));
+                    extra.push(extra_key(k, param(pts[k], pts[k + 1], x), id));
                 }
             }
         }
-        extra.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        // Freed before the lists and the adjacency are built: the allocator hands the pages
+        // on instead of faulting in fresh ones (a million-keyframe map: ~40 MB).
+        drop((by_point, junction_at));
+        extra.sort_unstable();
         // The node lists of the representatives, end points included.
         let mut rep_start = vec![0usize; segs + 1];
         let mut rep_list: Vec<(f64, usize)> = Vec::with_capacity(2 * segs + extra.len());
@@ -167,13 +234,18 @@ impl Network {
             }
             let from = rep_list.len();
             rep_list.push((0.0, canon[j]));
-            while e < extra.len() && extra[e].0 == j {
-                rep_list.push((extra[e].1, extra[e].2));
+            while e < extra.len() && (extra[e] >> 96) as usize == j {
+                rep_list.push(extra_entry(extra[e]));
                 e += 1;
             }
             rep_list.push((1.0, canon[j + 1]));
             // Sorted by parameter (then node), one entry per node in a row.
-            rep_list[from..].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            // Nearly always sorted already (the interior nodes come sorted): check first.
+            let order =
+                |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+            if !rep_list[from..].is_sorted_by(|a, b| order(a, b).is_le()) {
+                rep_list[from..].sort_by(order);
+            }
             let mut w = from;
             for r in from..rep_list.len() {
                 if w == from || rep_list[w - 1].1 != rep_list[r].1 {
@@ -201,7 +273,9 @@ impl Network {
         for u in 0..nodes {
             adj_start[u + 1] = adj_start[u] + degree[u];
         }
-        let mut fill = adj_start.clone();
+        // The degrees are no longer needed: their table becomes the fill pointers.
+        let mut fill = degree;
+        fill.copy_from_slice(&adj_start);
         let mut adj: Vec<(usize, f64, usize)> = vec![(0, 0.0, 0); adj_start[nodes]];
         for j in (0..segs).filter(|&j| rep[j] == j) {
             for w in rep_list[rep_start[j]..rep_start[j + 1]].windows(2) {
@@ -213,25 +287,14 @@ impl Network {
                 fill[b] += 1;
             }
         }
-        // Every segment's list: its representative's, reversed for a twin flown the other way.
-        let (seg_start, seg_list) = if rep.iter().enumerate().all(|(j, &r)| r == j) {
-            (rep_start, rep_list)
+        // Every segment's list is its representative's, read backwards for a twin flown the
+        // other way ([`Network::around`]); no copies (a million-keyframe lattice: ~50 MB).
+        let (twin, flipped) = if rep.iter().enumerate().all(|(j, &r)| r == j) {
+            (Vec::new(), Vec::new())
         } else {
-            let mut seg_start = Vec::with_capacity(segs + 1);
-            let mut seg_list = Vec::with_capacity(rep_list.len());
-            for j in 0..segs {
-                seg_start.push(seg_list.len());
-                let r = rep[j];
-                let list = &rep_list[rep_start[r]..rep_start[r + 1]];
-                if r == j || !flipped[j] {
-                    seg_list.extend_from_slice(list);
-                } else {
-                    seg_list.extend(list.iter().rev().map(|&(t, u)| (1.0 - t, u)));
-                }
-            }
-            seg_start.push(seg_list.len());
-            (seg_start, seg_list)
+            (rep.iter().map(|&r| r as u32).collect(), flipped)
         };
+        let (seg_start, seg_list) = (rep_start, rep_list);
         let mut dist_m = vec![f64::INFINITY; nodes];
         let mut next = vec![usize::MAX; nodes];
         let mut next_seg = vec![0usize; nodes];
@@ -253,18 +316,17 @@ impl Network {
             }
         }
         drop(adj);
-        let mut keyed: Vec<(f64, usize)> = (1..nodes).map(|u| (dist_m[u], u)).collect();
-        keyed.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let by_dist = keyed.into_iter().map(|(_, u)| u).collect();
         Self {
             node_pos,
             seg_start,
             seg_list,
+            twin,
+            flipped,
             dist_m,
             next,
             node_seg,
             next_seg,
-            by_dist,
+            by_dist: std::sync::OnceLock::new(),
         }
     }
 
@@ -279,12 +341,25 @@ impl Network {
         if at.seg + 1 >= pts.len() {
             return ((0.0, 0), (0.0, 0));
         }
-        let list = &self.seg_list[self.seg_start[at.seg]..self.seg_start[at.seg + 1]];
+        let (r, flip) = if self.twin.is_empty() {
+            (at.seg, false)
+        } else {
+            (self.twin[at.seg] as usize, self.flipped[at.seg])
+        };
+        let list = &self.seg_list[self.seg_start[r]..self.seg_start[r + 1]];
         let t = param(pts[at.seg], pts[at.seg + 1], at.pos);
-        let i = list
-            .partition_point(|&(u, _)| u <= t)
-            .clamp(1, list.len() - 1);
-        (list[i - 1], list[i])
+        if !flip {
+            let i = list
+                .partition_point(|&(u, _)| u <= t)
+                .clamp(1, list.len() - 1);
+            return (list[i - 1], list[i]);
+        }
+        // The representative's list backwards, parameters `1 - u`: entry k of the reversed
+        // list is entry `len - 1 - k` (the same search and rounding as a reversed copy).
+        let len = list.len();
+        let i = (len - list.partition_point(|&(u, _)| 1.0 - u > t)).clamp(1, len - 1);
+        let (x, y) = (list[len - i], list[len - 1 - i]);
+        ((1.0 - x.0, x.1), (1.0 - y.0, y.1))
     }
 
     /// Shortest localized distance from `at` to the goal along the network, metres.
@@ -374,7 +449,13 @@ impl Network {
 
     /// The nodes other than the goal, nearest home (by [`Network::node_dist_m`]) first.
     pub fn nodes_by_dist(&self) -> &[usize] {
-        &self.by_dist
+        self.by_dist.get_or_init(|| {
+            let mut keyed: Vec<(f64, usize)> = (1..self.dist_m.len())
+                .map(|u| (self.dist_m[u], u))
+                .collect();
+            keyed.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            keyed.into_iter().map(|(_, u)| u).collect()
+        })
     }
 
     /// Number of nodes.
@@ -383,14 +464,14 @@ impl Network {
     }
 }
 
-/// Candidate pairs `(a, b)`, `a + 1 < b`, sorted, each once, of the segments `segs` (segment
+/// Candidate pairs `(a, b)` of segment numbers, `a + 1 < b`, sorted, each once, of the segments `segs` (segment
 /// `j` joins `pts[j]` and `pts[j + 1]`): every two of them that come within `pad` of each
 /// other are a pair (and others may be). Each segment is cut into pieces no longer than a
 /// cell (the mean segment's side) and each piece's box, widened by `pad`, is entered in the
 /// cells it covers; cells are hashed into buckets, and segments sharing a bucket are a pair.
 /// Linear in the number of segments plus pairs (a million-keyframe walk: ~0.1 s), where an
 /// R-tree's bulk load alone took ~0.5 s.
-fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)> {
+fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(u32, u32)> {
     // Cell side in mean segment sides: larger cells, fewer entries (each a random write)
     // but more pairs to test in a bucket (mostly consecutive segments, cheap).
     const CELL_SIDES: f64 = 4.0;
@@ -416,19 +497,18 @@ fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)
         .max(pad)
         .max(f64::MIN_POSITIVE);
     let index = |v: f64, origin: f64| ((v - origin) / cell).floor().max(0.0) as u64;
-    // Widened boxes, and the number of cell entries (the bucket table is sized to them).
-    // Indexed by segment (not by position in `segs`): one indirection less per pair.
-    let boxes: Vec<[f64; 4]> = (0..segs.last().map_or(0, |&j| j + 1))
-        .map(|j| {
-            let (p, q) = (pts[j], pts[j + 1]);
-            [
-                p.x.min(q.x) - pad,
-                p.y.min(q.y) - pad,
-                p.x.max(q.x) + pad,
-                p.y.max(q.y) + pad,
-            ]
-        })
-        .collect();
+    // Widened boxes, computed where needed (a stored box per segment was 32 MB of fresh
+    // pages on a million-keyframe map, more than the tests it saves).
+    let bbox = |j: usize| -> [f64; 4] {
+        let (p, q) = (pts[j], pts[j + 1]);
+        [
+            p.x.min(q.x) - pad,
+            p.y.min(q.y) - pad,
+            p.x.max(q.x) + pad,
+            p.y.max(q.y) + pad,
+        ]
+    };
+    // The number of cell entries (the bucket table is sized to them).
     let pieces_of = |j: usize| ((side(j) / cell).ceil() as usize).clamp(1, 1 << 20);
     let estimate: usize = segs.iter().map(|&j| 2 * pieces_of(j)).sum();
     let bits = (estimate.max(2) as u64)
@@ -479,34 +559,66 @@ fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)
     for b in 0..buckets {
         start[b + 1] += start[b];
     }
+    // Counting sort into `members`; `start[b]` walks to the start of bucket b + 1, then is
+    // shifted back (no second table).
     let mut members = vec![0u32; entries.len()];
-    {
-        let mut fill = start.clone();
-        for &(b, i) in &entries {
-            members[fill[b as usize] as usize] = i;
-            fill[b as usize] += 1;
-        }
+    for &(b, i) in &entries {
+        members[start[b as usize] as usize] = i;
+        start[b as usize] += 1;
     }
     drop(entries);
+    for b in (1..=buckets).rev() {
+        start[b] = start[b - 1];
+    }
+    start[0] = 0;
     let overlap =
         |a: &[f64; 4], b: &[f64; 4]| a[0] <= b[2] && b[0] <= a[2] && a[1] <= b[3] && b[1] <= a[3];
-    let mut pairs: Vec<(usize, usize)> = Vec::new();
+    // Buckets longer than this are swept along x (boxes sorted by their west side) instead
+    // of testing every two members: a million-keyframe lattice walk puts ~60 segments in a
+    // bucket (46 M box tests, all pairs).
+    const SWEEP_MIN: usize = 24;
+    // Each pair as one key `a << 32 | b` (segment numbers fit 32 bits, as in `members`):
+    // sorting a few million integers is several times faster than sorting pairs.
+    let key = |a: usize, b: usize| ((a as u64) << 32) | b as u64;
+    let mut pairs: Vec<u64> = Vec::new();
+    let mut sweep: Vec<([f64; 4], u32)> = Vec::new();
     for b in 0..buckets {
         let list = &members[start[b] as usize..start[b + 1] as usize];
         // In segment order (entered in that order); a segment may be in a bucket more than
-        // once (other cells hashed there too).
+        // once (other cells hashed there too), its entries next to each other.
+        if list.len() > SWEEP_MIN {
+            sweep.clear();
+            for (k, &a) in list.iter().enumerate() {
+                if k == 0 || list[k - 1] != a {
+                    sweep.push((bbox(a as usize), a));
+                }
+            }
+            sweep.sort_unstable_by(|x, y| x.0[0].total_cmp(&y.0[0]));
+            for (i, &(ba, a)) in sweep.iter().enumerate() {
+                for &(bc, c) in &sweep[i + 1..] {
+                    if bc[0] > ba[2] {
+                        break; // every later box starts east of this one's end
+                    }
+                    let (lo, hi) = (a.min(c) as usize, a.max(c) as usize);
+                    if hi > lo + 1 && ba[1] <= bc[3] && bc[1] <= ba[3] {
+                        pairs.push(key(lo, hi));
+                    }
+                }
+            }
+            continue;
+        }
         for (k, &a) in list.iter().enumerate() {
             if k > 0 && list[k - 1] == a {
                 continue;
             }
-            let (ja, ba) = (a as usize, &boxes[a as usize]);
+            let (ja, ba) = (a as usize, bbox(a as usize));
             for (m, &c) in list.iter().enumerate().skip(k + 1) {
                 let jc = c as usize;
                 if list[m - 1] == c || jc <= ja + 1 {
                     continue;
                 }
-                if overlap(ba, &boxes[jc]) {
-                    pairs.push((ja, jc));
+                if overlap(&ba, &bbox(jc)) {
+                    pairs.push(key(ja, jc));
                 }
             }
         }
@@ -514,6 +626,9 @@ fn candidate_pairs(pts: &[EnuM], segs: &[usize], pad: f64) -> Vec<(usize, usize)
     pairs.sort_unstable();
     pairs.dedup();
     pairs
+        .into_iter()
+        .map(|k| ((k >> 32) as u32, k as u32))
+        .collect()
 }
 
 /// Parameter of `x` along `p..q` (0 at `p`, 1 at `q`).
@@ -529,18 +644,19 @@ fn param(p: EnuM, q: EnuM, x: EnuM) -> f64 {
 
 /// Where segments `a..b` and `c..d` meet: nothing, one point, or (collinear overlap) the two
 /// ends of the overlap. Decided with exact orientations.
-fn contacts(a: EnuM, b: EnuM, c: EnuM, d: EnuM) -> Vec<EnuM> {
+fn contacts(a: EnuM, b: EnuM, c: EnuM, d: EnuM) -> Contacts {
     let o1 = orient(a, b, c);
     let o2 = orient(a, b, d);
     let o3 = orient(c, d, a);
     let o4 = orient(c, d, b);
     if o1 == 0.0 && o2 == 0.0 {
-        // Collinear: the overlap's ends that lie on both segments.
-        let mut out: Vec<EnuM> = Vec::new();
+        // Collinear: the overlap's ends that lie on both segments (at most two distinct
+        // points: the overlap's two ends).
+        let mut out = Contacts::default();
         for x in [a, b, c, d] {
             let on_ab = project_on_segment(x, a, b).0 == x;
             let on_cd = project_on_segment(x, c, d).0 == x;
-            if on_ab && on_cd && !out.contains(&x) {
+            if on_ab && on_cd && !out.as_slice().contains(&x) {
                 out.push(x);
             }
         }
@@ -548,7 +664,7 @@ fn contacts(a: EnuM, b: EnuM, c: EnuM, d: EnuM) -> Vec<EnuM> {
     }
     let straddle = |u: f64, v: f64| (u <= 0.0 && v >= 0.0) || (u >= 0.0 && v <= 0.0);
     if !(straddle(o1, o2) && straddle(o3, o4)) {
-        return Vec::new();
+        return Contacts::default();
     }
     let x = if o1 == 0.0 {
         c
@@ -562,7 +678,37 @@ fn contacts(a: EnuM, b: EnuM, c: EnuM, d: EnuM) -> Vec<EnuM> {
         let t = o1 / (o1 - o2);
         c + (d - c) * t
     };
-    vec![x]
+    let mut out = Contacts::default();
+    out.push(x);
+    out
+}
+
+/// Up to two contact points of two segments, without a heap allocation (a million-keyframe
+/// lattice tests ~2 M pairs).
+#[derive(Debug, Clone, Copy, Default)]
+struct Contacts {
+    pts: [EnuM; 2],
+    len: usize,
+}
+
+impl Contacts {
+    fn push(&mut self, x: EnuM) {
+        // Collinear overlaps have two ends; rounding cannot make a third distinct one, but
+        // never write out of bounds.
+        if self.len < 2 {
+            self.pts[self.len] = x;
+            self.len += 1;
+        }
+    }
+
+    fn as_slice(&self) -> &[EnuM] {
+        &self.pts[..self.len]
+    }
+
+    #[cfg(test)]
+    fn is_empty(&self) -> bool {
+        self.len == 0
+    }
 }
 
 #[cfg(test)]
@@ -646,7 +792,7 @@ mod tests {
                 for b in a + 2..n - 1 {
                     if !contacts(pts[a], pts[a + 1], pts[b], pts[b + 1]).is_empty() {
                         assert!(
-                            pairs.binary_search(&(a, b)).is_ok(),
+                            pairs.binary_search(&(a as u32, b as u32)).is_ok(),
                             "seed {seed}: segments {a} and {b} meet, not a candidate pair"
                         );
                     }

@@ -124,6 +124,11 @@ pub struct VoConfig {
     pub inlier_m: f64,
     /// One-sigma uncertainty growth with distance flown (0.02 = 2 cm per metre).
     pub sigma_per_m: f64,
+    /// During a GPS outage, turn image motion into the world with the autopilot's yaw at
+    /// the last good GPS plus the integral of its yaw rate (ATTITUDE's body rates), not with
+    /// its yaw estimate: without GPS, PX4's EKF pulled its yaw 14 deg off the truth within
+    /// 20 s of the cut (towards its compass) while the rates held the heading.
+    pub gyro_heading: bool,
 }
 
 impl Default for VoConfig {
@@ -137,6 +142,7 @@ impl Default for VoConfig {
             max_reference_shift: 0.35,
             inlier_m: 0.5,
             sigma_per_m: 0.02,
+            gyro_heading: true,
         }
     }
 }
@@ -241,6 +247,43 @@ pub struct VisionConfig {
     /// Relocalization.
     #[serde(default)]
     pub reloc: RelocConfig,
+    /// The vision thread's nice value (-20..=19; lower runs first). Below 0 the thread needs
+    /// CAP_SYS_NICE (root, or the systemd unit's `AmbientCapabilities`); without it the
+    /// thread keeps the process's and says so once ([`apply_thread_nice`]).
+    #[serde(default = "default_thread_nice")]
+    pub thread_nice: i32,
+}
+
+/// `vision.thread_nice` by default: ahead of ordinary processes (nice 0), behind nothing
+/// the system needs. Measured on the fake with two CPU hogs beside the daemon
+/// (docs/benchmarks.md, issue 10 item 5).
+pub const DEFAULT_THREAD_NICE: i32 = -5;
+
+fn default_thread_nice() -> i32 {
+    DEFAULT_THREAD_NICE
+}
+
+/// Sets the calling thread's nice value (Linux: per thread) unless it already runs at
+/// `nice` or ahead (the systemd unit's `Nice=` gives the whole process -5, and its system
+/// call filter refuses `setpriority` with EPERM); the error says why not.
+pub fn apply_thread_nice(nice: i32) -> Result<(), String> {
+    // SAFETY: gettid, getpriority and setpriority take plain integers and touch no memory
+    // of ours.
+    let rc = unsafe {
+        let tid = libc::gettid() as libc::id_t;
+        if libc::getpriority(libc::PRIO_PROCESS, tid) <= nice {
+            return Ok(());
+        }
+        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "vision.thread_nice = {nice}: {}",
+            std::io::Error::last_os_error()
+        ))
+    }
 }
 
 impl VisionConfig {
@@ -251,6 +294,7 @@ impl VisionConfig {
             vo: VoConfig::default(),
             map: MapConfig::default(),
             reloc: RelocConfig::default(),
+            thread_nice: DEFAULT_THREAD_NICE,
         }
     }
 
@@ -267,6 +311,9 @@ impl VisionConfig {
     pub fn validate(&self) -> Result<(), super::VisionError> {
         let mut errors = Vec::new();
         self.camera.check(&mut errors);
+        if !(-20..=19).contains(&self.thread_nice) {
+            errors.push(format!("thread_nice = {}: -20..=19", self.thread_nice));
+        }
         let v = &self.vo;
         if v.max_corners < 20 {
             errors.push(format!("vo.max_corners = {}: at least 20", v.max_corners));

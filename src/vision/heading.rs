@@ -13,8 +13,11 @@
 
 /// A displacement is taken every this much GPS travel, metres.
 const STEP_M: f64 = 5.0;
-/// Old displacements fade by this factor at each new one (memory of about 250 m).
-const FORGET: f64 = 0.98;
+/// Old displacements fade by this factor at each new one (memory of about 50 m). The
+/// autopilot's yaw error is not a constant: on PX4 SIH it swung from -1 to -12 deg and back
+/// to -3.5 within 25 s of one mapping flight (the EKF re-aligning its yaw after each
+/// acceleration), and a 250 m memory (0.98) gave -6.9 deg at a cut where it was -3.5.
+const FORGET: f64 = 0.9;
 /// No correction before this much GPS travel went into the fit, metres.
 const MIN_TRAVEL_M: f64 = 40.0;
 /// Corrections beyond these are refused (something else is wrong): radians, scale.
@@ -54,7 +57,7 @@ pub struct HeadingCalibration {
     s_dot: f64,
     s_cross: f64,
     s_vv: f64,
-    travel_m: f64,
+    total_m: f64,
 }
 
 impl HeadingCalibration {
@@ -77,7 +80,7 @@ impl HeadingCalibration {
         self.s_dot = FORGET * self.s_dot + (dv[0] * dg[0] + dv[1] * dg[1]);
         self.s_cross = FORGET * self.s_cross + (dv[0] * dg[1] - dv[1] * dg[0]);
         self.s_vv = FORGET * self.s_vv + (dv[0] * dv[0] + dv[1] * dv[1]);
-        self.travel_m = FORGET * self.travel_m + len;
+        self.total_m += len;
         self.anchor = Some((vo, gps));
     }
 
@@ -87,9 +90,14 @@ impl HeadingCalibration {
         self.anchor = None;
     }
 
+    /// GPS travel that went into the fit since the start, metres.
+    pub fn travel_m(&self) -> f64 {
+        self.total_m
+    }
+
     /// The fitted correction, once enough travel went in and if it is plausible.
     pub fn correction(&self) -> Option<Correction> {
-        if self.travel_m < MIN_TRAVEL_M || self.s_vv <= 0.0 {
+        if self.total_m < MIN_TRAVEL_M || self.s_vv <= 0.0 {
             return None;
         }
         let rot_rad = self.s_cross.atan2(self.s_dot);
@@ -167,5 +175,35 @@ mod tests {
             c.rot_rad.abs() < 1e-9 && (c.scale - 1.0).abs() < 1e-9,
             "{c:?}"
         );
+    }
+
+    #[test]
+    fn a_yaw_error_that_changes_is_followed_within_a_hundred_metres() {
+        // As on PX4 SIH: -12 deg along the first 150 m, then -3.5 deg; at a cut 100 m later
+        // the fit must be near the -3.5 (within 1.2 deg), not near the flight's mean (with a
+        // 0.98 memory it is -6.9).
+        let mut cal = HeadingCalibration::default();
+        let mut vo = [0.0, 0.0];
+        let mut prev = [0.0, 0.0];
+        for i in 1..=500 {
+            let g = [0.3 * f64::from(i), 0.4 * f64::from(i)]; // 0.5 m a frame
+            let err_deg: f64 = if i <= 300 { -12.0 } else { -3.5 };
+            // The odometry's track is turned by minus the yaw error (counter-clockwise).
+            let d = Correction {
+                rot_rad: -err_deg.to_radians(),
+                scale: 1.0,
+            }
+            .apply([g[0] - prev[0], g[1] - prev[1]]);
+            vo = [vo[0] + d[0], vo[1] + d[1]];
+            prev = g;
+            cal.add(vo, g);
+        }
+        let c = cal.correction().expect("correction");
+        assert!(
+            (c.rot_rad.to_degrees() - (-3.5)).abs() < 1.2,
+            "{} deg",
+            c.rot_rad.to_degrees()
+        );
+        assert!((cal.travel_m() - 250.0).abs() < 5.1, "{}", cal.travel_m());
     }
 }

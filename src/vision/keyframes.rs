@@ -313,8 +313,14 @@ impl KeyframeMap {
 
     /// Inserts a keyframe; beyond `max_keyframes` the map is culled to 90 % of it by
     /// [`Self::cull`].
+    /// A keyframe with an id already in the map replaces it (a keyframe georeferenced again
+    /// is appended to the file again: the last record of an id wins on load).
     pub fn insert(&mut self, kf: MapKeyframe) {
         self.next_id = self.next_id.max(kf.id.saturating_add(1));
+        if let Some(old) = self.keyframes.get(&kf.id) {
+            self.index
+                .remove(&GeomWithData::new(old.ground_center_m, old.id));
+        }
         self.index
             .insert(GeomWithData::new(kf.ground_center_m, kf.id));
         self.keyframes.insert(kf.id, kf);
@@ -322,6 +328,33 @@ impl KeyframeMap {
         if self.keyframes.len() > max {
             self.cull(max - max / 10);
         }
+    }
+
+    /// Turns keyframe `id`'s georeference by `rot_rad` (counter-clockwise, east towards
+    /// north) about its camera position: the heading it was made with was off by that much
+    /// ([`super::heading`]). Returns the keyframe as it is now.
+    pub fn rotate(&mut self, id: u32, rot_rad: f64) -> Option<&MapKeyframe> {
+        if !rot_rad.is_finite() {
+            return None;
+        }
+        let mut kf = self.keyframes.remove(&id)?;
+        self.index
+            .remove(&GeomWithData::new(kf.ground_center_m, kf.id));
+        let (s, c) = rot_rad.sin_cos();
+        let [cx, cy] = kf.camera_m;
+        let turn = |x: f64, y: f64| {
+            let (dx, dy) = (x - cx, y - cy);
+            [cx + c * dx - s * dy, cy + s * dx + c * dy]
+        };
+        kf.ground_center_m = turn(kf.ground_center_m[0], kf.ground_center_m[1]);
+        for p in &mut kf.points_m {
+            let [x, y] = turn(f64::from(p[0]), f64::from(p[1]));
+            *p = [x as f32, y as f32];
+        }
+        self.index
+            .insert(GeomWithData::new(kf.ground_center_m, kf.id));
+        self.keyframes.insert(id, kf);
+        self.keyframes.get(&id)
     }
 
     /// Removes keyframes until `target` are left, keeping the way home.
@@ -434,6 +467,22 @@ fn near_home(k: &MapKeyframe) -> bool {
 mod tests {
     use super::*;
 
+    /// A camera-sized checkerboard of `rows_px` x `cols_px` squares.
+    fn checkerboard(cam: &crate::vision::config::CameraConfig, rows_px: i32, cols_px: i32) -> Mat {
+        use opencv::core::{CV_8UC1, Scalar};
+        let (w, h) = (cam.width_px as i32, cam.height_px as i32);
+        let mut img =
+            Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0)).expect("mat");
+        for r in 0..h {
+            for c in 0..w {
+                if ((r / rows_px) + (c / cols_px)) % 2 == 0 {
+                    *img.at_2d_mut::<u8>(r, c).expect("px") = 255;
+                }
+            }
+        }
+        img
+    }
+
     fn kf(id: u32, x: f64) -> MapKeyframe {
         MapKeyframe {
             id,
@@ -451,21 +500,11 @@ mod tests {
         use crate::vision::camera::CameraModel;
         use crate::vision::config::CameraConfig;
         use crate::vision::geometry::AttitudeRad;
-        use opencv::core::{CV_8UC1, Scalar};
         let cam_cfg = CameraConfig::sitl_default();
         let cam = CameraModel::new(&cam_cfg).expect("camera");
         let mut orb = OrbExtractor::new(500, cam).expect("orb");
         // Textured enough: a checkerboard of 16 px squares.
-        let (w, h) = (cam_cfg.width_px as i32, cam_cfg.height_px as i32);
-        let mut img =
-            Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0)).expect("mat");
-        for r in 0..h {
-            for c in 0..w {
-                if ((r / 16) + (c / 16)) % 2 == 0 {
-                    *img.at_2d_mut::<u8>(r, c).expect("px") = 255;
-                }
-            }
-        }
+        let img = checkerboard(&cam_cfg, 16, 16);
         let mut m = KeyframeMap::new(MapConfig::default());
         let pose = |height_m: f64| FramePose {
             t_us: 1,
@@ -485,6 +524,66 @@ mod tests {
                 .expect("offer")
                 .is_some()
         );
+    }
+
+    #[test]
+    fn a_keyframe_made_with_a_wrong_yaw_turned_by_the_error_matches_one_made_with_the_right_yaw() {
+        use crate::vision::camera::CameraModel;
+        use crate::vision::config::CameraConfig;
+        use crate::vision::geometry::AttitudeRad;
+        let cam_cfg = CameraConfig::sitl_default();
+        let mut orb =
+            OrbExtractor::new(500, CameraModel::new(&cam_cfg).expect("camera")).expect("orb");
+        let img = checkerboard(&cam_cfg, 13, 19);
+        // As on PX4 SIH: nose 23 deg down (the camera looks back), true yaw 7.4 deg, the
+        // autopilot's 9.3 deg less.
+        let pose = |yaw_deg: f64| FramePose {
+            t_us: 1,
+            attitude: AttitudeRad {
+                roll: -4f64.to_radians(),
+                pitch: -23f64.to_radians(),
+                yaw: yaw_deg.to_radians(),
+            },
+            height_m: 30.0,
+        };
+        let camera_m = [0.7, 30.6];
+        let mut right = KeyframeMap::new(MapConfig::default());
+        let mut wrong = KeyframeMap::new(MapConfig::default());
+        let r = right
+            .offer(&mut orb, &img, &pose(7.4), camera_m)
+            .expect("offer")
+            .expect("keyframe");
+        let id = wrong
+            .offer(&mut orb, &img, &pose(7.4 - 9.3), camera_m)
+            .expect("offer")
+            .expect("keyframe");
+        let worst = |a: &MapKeyframe, b: &MapKeyframe| {
+            assert_eq!(a.points_m.len(), b.points_m.len());
+            a.points_m
+                .iter()
+                .zip(&b.points_m)
+                .map(|(p, q)| f64::from(p[0] - q[0]).hypot(f64::from(p[1] - q[1])))
+                .fold(0.0, f64::max)
+        };
+        let truth = right.get(r).expect("kf").clone();
+        let before = worst(&truth, wrong.get(id).expect("kf"));
+        assert!(
+            before > 4.0,
+            "a 9 deg yaw error moves far ground by {before} m"
+        );
+        // Counter-clockwise by the correction the heading calibration learns: -9.3 deg.
+        let turned = wrong.rotate(id, -9.3f64.to_radians()).expect("kf").clone();
+        let after = worst(&truth, &turned);
+        assert!(after < 0.05, "{after} m");
+        let c = (turned.ground_center_m[0] - truth.ground_center_m[0])
+            .hypot(turned.ground_center_m[1] - truth.ground_center_m[1]);
+        assert!(c < 0.05, "{c}");
+        // The index follows the turned keyframe; inserting an id again replaces it.
+        assert_eq!(wrong.index.size(), 1);
+        wrong.insert(turned.clone());
+        assert_eq!((wrong.len(), wrong.index.size()), (1, 1));
+        assert_eq!(wrong.get(id), Some(&turned));
+        assert!(wrong.rotate(id, f64::NAN).is_none());
     }
 
     #[test]

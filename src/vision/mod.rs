@@ -22,6 +22,7 @@
 //!
 //! Everything here is synchronous: the daemon runs it on its own thread.
 
+pub mod calibrate;
 pub mod camera;
 pub mod config;
 pub mod eval;

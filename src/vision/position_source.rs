@@ -15,7 +15,7 @@
 
 use super::VisionError;
 use super::camera::CameraModel;
-use super::config::VisionConfig;
+use super::config::{VisionConfig, apply_thread_nice};
 use super::geometry::AttitudeRad;
 use super::heading::{Correction, HeadingCalibration};
 use super::keyframes::{KeyframeMap, OrbExtractor};
@@ -203,6 +203,14 @@ pub struct VisionStats {
     pub fixes: u64,
     /// Verified candidates refused by the drift gate.
     pub gate_rejections: u64,
+    /// Queries with no keyframe inside the gate.
+    pub no_candidate: u64,
+    /// Queries whose candidates all failed the verification (too few inliers, a low
+    /// inlier ratio, or a rotation beyond `reloc.max_rotation_deg`).
+    pub not_verified: u64,
+    /// Those by their best candidate's inlier count: 0-4, 5-9, 10-19, 20 or more (20 or
+    /// more: the inlier ratio failed). Near misses and no match at all look alike otherwise.
+    pub not_verified_inliers: [u64; 4],
     /// Frames a live camera delivered while the pipeline was busy, dropped for a newer one.
     pub backlog_dropped: u64,
     /// Poses dropped because the queue to the thread was full ([`POSE_QUEUE`]).
@@ -230,6 +238,8 @@ struct Worker {
     store: Option<VisionMapStore>,
     /// The odometry's heading and scale against GPS, learnt while GPS is good.
     heading: HeadingCalibration,
+    /// Keyframes georeferenced before the heading calibration settled.
+    georef: Georef,
     /// Notes for the flight record.
     notes: mpsc::Sender<Report>,
 }
@@ -244,6 +254,86 @@ struct OutageState {
     last_pos: [f64; 2],
     /// Time of the last processed frame, autopilot microseconds.
     last_t_us: Option<u64>,
+}
+
+/// Keyframes and relocalization queries are georeferenced with the autopilot's yaw turned
+/// by the heading calibration ([`super::heading`]), not with the raw yaw: on PX4 SIH the
+/// yaw was 9 deg off the truth while mapping, which put the ground 30 m behind a tilted
+/// keyframe (the downward camera looks back when the nose is down) 5 m to the side, and
+/// every fix on that keyframe came out 5.8 m off (touchdown 9.4 m from home). The
+/// calibration is a fit over the last ~50 m, so it lags the yaw error by about half that:
+/// a keyframe is georeferenced with the calibration of the moment and turned again, once,
+/// when this much more GPS travel went into the fit (the fit is then centred on it), or
+/// when the outage begins, whichever comes first. Metres.
+const GEOREF_LAG_M: f64 = 25.0;
+
+/// A keyframe is written again only when its final rotation differs by more than this
+/// from the one it was made with, radians (0.5 deg).
+const GEOREF_MIN_TURN_RAD: f64 = 0.0087;
+
+/// At most this many keyframes wait for their final georeference: without a heading
+/// calibration (no GPS track long enough to fit) none is ever settled, and the oldest then
+/// keep the rotation they were made with.
+const GEOREF_MAX_PENDING: usize = 4096;
+
+/// Keyframes waiting for their final georeference ([`GEOREF_LAG_M`]).
+#[derive(Debug, Default)]
+struct Georef {
+    /// Their ids, the rotation they were made with (radians, counter-clockwise) and the
+    /// calibration's travel then (metres); oldest first, at most [`GEOREF_MAX_PENDING`].
+    pending: Vec<(u32, f64, f64)>,
+}
+
+impl Georef {
+    /// Keyframe `id`, made with rotation `rot_rad` at calibration travel `at_m`, waits; the
+    /// oldest beyond [`GEOREF_MAX_PENDING`] give up waiting.
+    fn push(&mut self, id: u32, rot_rad: f64, at_m: f64) {
+        self.pending.push((id, rot_rad, at_m));
+        if self.pending.len() > GEOREF_MAX_PENDING {
+            let over = self.pending.len() - GEOREF_MAX_PENDING;
+            self.pending.drain(..over);
+        }
+    }
+}
+
+/// A fix fused with the odometry's estimate at the same frame (inverse-variance weights,
+/// isotropic sigmas): right after another fix the odometry is as good as a fix and the two
+/// are averaged, which cuts the fix noise the autopilot sees (measured on PX4 SIH: fixes
+/// 1-2 m apart over home, a 6 m swing of the hover); after a long shortcut the odometry's
+/// sigma is large and the fix is taken almost as it is. Consecutive fixes are not
+/// independent (same keyframe, same attitude errors), so the odometry never counts for more
+/// than the fix (weight of the fix >= 1/2) and the sigma never drops below the fix's / sqrt 2.
+/// Returns the position and its sigma.
+fn fuse_fix(
+    predicted_m: [f64; 2],
+    predicted_sigma_m: f64,
+    fix: &super::reloc::RelocFix,
+) -> ([f64; 2], f64) {
+    let vf = fix.sigma_m.powi(2);
+    let vp = predicted_sigma_m.powi(2).max(vf);
+    if !(vp.is_finite() && vf > 0.0 && predicted_m.iter().all(|v| v.is_finite())) {
+        return (fix.position_m, fix.sigma_m);
+    }
+    let w = vp / (vp + vf);
+    (
+        [
+            predicted_m[0] + w * (fix.position_m[0] - predicted_m[0]),
+            predicted_m[1] + w * (fix.position_m[1] - predicted_m[1]),
+        ],
+        (vp * vf / (vp + vf)).sqrt(),
+    )
+}
+
+/// `pose` with its yaw turned by the heading correction `rot_rad` (counter-clockwise, east
+/// towards north; yaw is clockwise from north).
+fn georeferenced(pose: &FramePose, rot_rad: f64) -> FramePose {
+    FramePose {
+        attitude: AttitudeRad {
+            yaw: pose.attitude.yaw - rot_rad,
+            ..pose.attitude
+        },
+        ..*pose
+    }
 }
 
 /// The odometry sample paired with the last good GPS position must be this close to it in
@@ -271,6 +361,7 @@ impl Worker {
                     let speed = self.last_vel_m_s[0].hypot(self.last_vel_m_s[1]);
                     since_fix_m += speed * apart_s.min(10.0) + 5.0;
                 }
+                self.settle_georef(true);
                 let correction = self.heading.correction().unwrap_or(Correction::IDENTITY);
                 let _ = self.notes.send(Report::Note(serde_json::json!({
                     "odometry_correction": {"rot_deg": correction.rot_rad.to_degrees(), "scale": correction.scale},
@@ -295,6 +386,51 @@ impl Worker {
         }
     }
 
+    /// Appends keyframe `id` to the file (again, if it was georeferenced again).
+    fn persist(&mut self, id: u32) {
+        if let (Some(st), Some(kf)) = (self.store.as_mut(), self.map.get(id))
+            && let Err(e) = st.append(kf)
+        {
+            // Kept in memory; the file stops here rather than going on with a hole.
+            let note = serde_json::json!({"vision_map": st.path().display().to_string(), "error": format!("keyframe {id} not stored, persistence stopped: {e}")});
+            self.store = None;
+            let _ = self.notes.send(Report::Note(note));
+        }
+    }
+
+    /// Gives the keyframes whose calibration is now centred on them
+    /// ([`GEOREF_LAG_M`]) their final rotation; `now`: the outage begins, all of them with
+    /// what there is.
+    fn settle_georef(&mut self, now: bool) {
+        if self.georef.pending.is_empty() {
+            return; // the usual frame: nothing waits
+        }
+        let Some(c) = self.heading.correction() else {
+            return;
+        };
+        let travel_m = self.heading.travel_m();
+        let (due, wait): (Vec<_>, Vec<_>) = std::mem::take(&mut self.georef.pending)
+            .into_iter()
+            .partition(|&(_, _, at_m)| now || travel_m >= at_m + GEOREF_LAG_M);
+        self.georef.pending = wait;
+        if due.is_empty() {
+            return;
+        }
+        let mut turned = Vec::new();
+        for (id, used, _) in due {
+            let d = c.rot_rad - used;
+            if d.abs() > GEOREF_MIN_TURN_RAD && self.map.rotate(id, d).is_some() {
+                self.persist(id);
+                turned.push(id);
+            }
+        }
+        if !turned.is_empty() {
+            let _ = self.notes.send(Report::Note(serde_json::json!({
+                "georeference": {"rot_deg": c.rot_rad.to_degrees(), "keyframes_turned": turned},
+            })));
+        }
+    }
+
     fn open_map(&mut self, dir: &std::path::Path, home_deg: [f64; 2], reuse: bool, wall_s: f64) {
         let same_store = self
             .store
@@ -303,6 +439,7 @@ impl Worker {
         if !reuse {
             // Whatever the disk says: keyframes of another flight or home must not be used.
             self.map = KeyframeMap::new(self.cfg.map.clone());
+            self.georef = Georef::default();
         }
         let result = match (same_store, self.store.as_mut()) {
             // The daemon's geometric map decided (same home within its tolerance).
@@ -311,10 +448,12 @@ impl Worker {
                 .new_flight(home_deg[0], home_deg[1], wall_s)
                 .inspect(|_| {
                     self.map = KeyframeMap::new(self.cfg.map.clone());
+                    self.georef = Georef::default();
                 }),
             _ => VisionMapStore::open(dir, home_deg[0], home_deg[1], reuse, wall_s).map(
                 |(st, kfs, r)| {
                     self.map = KeyframeMap::new(self.cfg.map.clone());
+                    self.georef = Georef::default();
                     for k in kfs {
                         self.map.insert(k);
                     }
@@ -382,19 +521,17 @@ impl Worker {
                 _ => self.heading.break_track(),
             }
             if let Some(g) = p.gps_m {
+                let rot = self.heading.correction().map_or(0.0, |c| c.rot_rad);
+                let geo = georeferenced(&pose, rot);
                 let id = self
                     .map
-                    .offer(&mut self.map_orb, &f.image, &pose, [g.x, g.y])?;
+                    .offer(&mut self.map_orb, &f.image, &geo, [g.x, g.y])?;
                 self.stats.keyframes = self.map.len();
-                if let (Some(id), Some(st)) = (id, self.store.as_mut())
-                    && let Some(kf) = self.map.get(id)
-                    && let Err(e) = st.append(kf)
-                {
-                    // Kept in memory; the file stops here rather than going on with a hole.
-                    let note = serde_json::json!({"vision_map": st.path().display().to_string(), "error": format!("keyframe {id} not stored, persistence stopped: {e}")});
-                    self.store = None;
-                    let _ = self.notes.send(Report::Note(note));
+                if let Some(id) = id {
+                    self.georef.push(id, rot, self.heading.travel_m());
+                    self.persist(id);
                 }
+                self.settle_georef(false);
             }
             return Ok(());
         };
@@ -435,14 +572,16 @@ impl Worker {
                 estimate_m: position,
                 since_fix_m: o.since_fix_m,
             };
-            match self.reloc.query(&self.map, &f.image, &pose, &prior)? {
+            let geo = georeferenced(&pose, o.correction.rot_rad);
+            match self.reloc.query(&self.map, &f.image, &geo, &prior)? {
                 Outcome::Fix(fix) => {
-                    o.anchor_m = fix.position_m;
+                    let (position_m, sigma_m) = fuse_fix(position, est.sigma_m, &fix);
+                    o.anchor_m = position_m;
                     o.anchor_vo_m = step.position_m;
                     o.since_fix_m = 0.0;
-                    o.sigma0_m = fix.sigma_m;
-                    est.position = EnuM::new(fix.position_m[0], fix.position_m[1]);
-                    est.sigma_m = fix.sigma_m;
+                    o.sigma0_m = sigma_m;
+                    est.position = EnuM::new(position_m[0], position_m[1]);
+                    est.sigma_m = sigma_m;
                     est.since_fix_m = 0.0;
                     est.matched_keyframe = Some(fix.keyframe_id);
                     self.stats.fixes += 1;
@@ -461,7 +600,19 @@ impl Worker {
                         "vision: verified match outside the drift gate refused"
                     );
                 }
-                Outcome::Rejected(_) => {}
+                Outcome::Rejected(super::reloc::Rejection::NoCandidate) => {
+                    self.stats.no_candidate += 1;
+                }
+                Outcome::Rejected(super::reloc::Rejection::NotVerified { inliers, .. }) => {
+                    self.stats.not_verified += 1;
+                    let bucket = match inliers {
+                        0..=4 => 0,
+                        5..=9 => 1,
+                        10..=19 => 2,
+                        _ => 3,
+                    };
+                    self.stats.not_verified_inliers[bucket] += 1;
+                }
             }
         }
         let _ = out.send(Output::Estimate(est));
@@ -569,6 +720,7 @@ impl VisionSource {
         let mut worker = Worker {
             store: None,
             heading: HeadingCalibration::default(),
+            georef: Georef::default(),
             last_vel_m_s: [0.0; 2],
             notes: rep_tx.clone(),
             poses: PoseBuffer::default(),
@@ -594,6 +746,12 @@ impl VisionSource {
                 if let Err(e) = opencv::core::set_num_threads(1) {
                     tracing::warn!(error = %e, "vision: cannot limit OpenCV to one thread");
                 }
+                let nice = worker.cfg.thread_nice;
+                let priority = match apply_thread_nice(nice) {
+                    Ok(()) => serde_json::json!({"thread_nice": nice, "applied": true}),
+                    Err(e) => serde_json::json!({"thread_nice": nice, "applied": false, "why": e}),
+                };
+                let _ = rep_tx.send(Report::Note(priority));
                 let mut source: Option<Box<dyn FrameSource>> = None;
                 let mut last_error: Option<String> = None;
                 let mut next_open = std::time::Instant::now();
@@ -871,7 +1029,9 @@ impl PositionSource for VisionSource {
         Some(serde_json::json!({
             "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
             "frame_errors": s.frame_errors, "no_pose": s.no_pose, "keyframes": s.keyframes,
-            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections, "backlog_dropped": s.backlog_dropped,
+            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
+            "no_candidate": s.no_candidate, "not_verified": s.not_verified,
+            "not_verified_inliers": s.not_verified_inliers, "backlog_dropped": s.backlog_dropped,
             "poses_dropped": s.poses_dropped,
         }))
     }
@@ -885,6 +1045,18 @@ impl PositionSource for VisionSource {
 mod tests {
     use super::*;
 
+    #[test]
+    fn keyframes_waiting_for_their_georeference_are_bounded_oldest_out() {
+        let mut g = Georef::default();
+        let n = GEOREF_MAX_PENDING as u32 + 10;
+        for id in 0..n {
+            g.push(id, 0.0, f64::from(id));
+        }
+        assert_eq!(g.pending.len(), GEOREF_MAX_PENDING);
+        assert_eq!(g.pending.first().map(|p| p.0), Some(10));
+        assert_eq!(g.pending.last().map(|p| p.0), Some(n - 1));
+    }
+
     fn s(t_ms: u64, yaw: f64, gps: Option<f64>) -> PoseSample {
         PoseSample {
             t_us: t_ms * 1000,
@@ -897,6 +1069,83 @@ mod tests {
             height_m: 50.0,
             gps_m: gps.map(|x| EnuM::new(x, 0.0)),
         }
+    }
+
+    #[test]
+    fn a_fix_is_averaged_with_a_fresh_odometry_and_taken_after_a_long_one() {
+        let fix = |x: f64| super::super::reloc::RelocFix {
+            position_m: [x, 0.0],
+            cov_m2: [[0.25, 0.0], [0.0, 0.25]],
+            sigma_m: 0.5,
+            keyframe_id: 1,
+            inliers: 40,
+            inlier_ratio: 0.6,
+            theta_deg: 1.0,
+            correction_m: x,
+        };
+        // Right after another fix: half way (the fix weighs at least half), sigma / sqrt 2.
+        let (p, s) = fuse_fix([0.0, 0.0], 0.3, &fix(2.0));
+        assert!((p[0] - 1.0).abs() < 1e-9 && p[1].abs() < 1e-9, "{p:?}");
+        assert!((s - 0.5 / 2f64.sqrt()).abs() < 1e-9, "{s}");
+        // A hundred fixes in a row cannot make the odometry outweigh them: the estimate
+        // follows a fix that moved by 2 m within a few of them.
+        let (mut p, mut s) = ([0.0, 0.0], 0.5);
+        for _ in 0..100 {
+            (p, s) = fuse_fix(p, s, &fix(0.0));
+        }
+        for _ in 0..5 {
+            (p, s) = fuse_fix(p, s, &fix(2.0));
+        }
+        assert!((p[0] - 2.0).abs() < 0.1, "{p:?}");
+        // After a long shortcut (sigma 5 m) the fix is taken almost as it is.
+        let (p, s) = fuse_fix([0.0, 0.0], 5.0, &fix(10.0));
+        assert!(p[0] > 9.9 && s < 0.5, "{p:?} {s}");
+        // A prediction that is not finite: the fix.
+        assert_eq!(fuse_fix([f64::NAN, 0.0], 1.0, &fix(3.0)), ([3.0, 0.0], 0.5));
+    }
+
+    #[test]
+    fn the_heading_calibration_turns_the_autopilots_yaw_onto_the_true_one() {
+        // The autopilot's yaw reads 9.3 deg less (clockwise) than the truth: the odometry
+        // turns image motion into the world with it, so its track is turned by that much.
+        let (true_yaw, raw_yaw) = (7.4f64.to_radians(), (7.4f64 - 9.3).to_radians());
+        let bias = Correction {
+            rot_rad: raw_yaw - true_yaw, // clockwise bias = counter-clockwise -(-9.3)
+            scale: 1.0,
+        };
+        let vo_of = |d: [f64; 2]| {
+            Correction {
+                rot_rad: -bias.rot_rad,
+                scale: 1.0,
+            }
+            .apply(d)
+        };
+        let mut cal = HeadingCalibration::default();
+        for i in 0..=200 {
+            let g = [0.2 * f64::from(i), 0.5 * f64::from(i)];
+            cal.add(vo_of(g), g);
+        }
+        let c = cal.correction().expect("correction");
+        let raw = FramePose {
+            t_us: 0,
+            attitude: AttitudeRad {
+                roll: 0.0,
+                pitch: -0.4,
+                yaw: raw_yaw,
+            },
+            height_m: 30.0,
+        };
+        let geo = georeferenced(&raw, c.rot_rad);
+        assert!(
+            (geo.attitude.yaw - true_yaw).abs() < 0.1f64.to_radians(),
+            "{} vs {}",
+            geo.attitude.yaw.to_degrees(),
+            true_yaw.to_degrees()
+        );
+        assert_eq!(
+            (geo.attitude.pitch, geo.height_m, geo.t_us),
+            (-0.4, 30.0, 0)
+        );
     }
 
     #[test]

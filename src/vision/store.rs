@@ -10,7 +10,9 @@
 //! keyframe  record    id u32, t_us u64, camera_m 2 x f64, ground_center_m 2 x f64,
 //!                     footprint_m f32, n u32, then n x (x_m f32, y_m f32, descriptor
 //!                     32 bytes)                                 (52 + 40 n bytes)
-//! ... one keyframe record per keyframe, in the order they were made
+//! ... one keyframe record per keyframe, in the order they were made; a keyframe
+//!     georeferenced again (turned by the heading calibration) is appended again, and
+//!     on load the last record of an id wins ([`super::keyframes::KeyframeMap::insert`])
 //!
 //! record    = payload_len u32 | crc32(payload) u32 | payload
 //! ```

@@ -67,12 +67,18 @@ def pos_setpoint(e: float, n: float, u: float, mask: int = 3576, frame: int = 1)
 class Harness:
     """Drives a FakeAutopilot in simulation time and records what it sends."""
 
-    def __init__(self, flavour: str, scenario: Optional[Scenario | dict] = None, seed: int = 0) -> None:
+    def __init__(self, flavour: str, scenario: Optional[Scenario | dict] = None, seed: int = 0,
+                 wait_first_fix: bool = True) -> None:
         if isinstance(scenario, dict):
             scenario = parse_scenario(scenario)
         self.ap = FakeAutopilot(flavour, scenario or Scenario(), seed=seed)
         self.sent: list[tuple[float, Any]] = []
         self._now = 0.0
+        if wait_first_fix:
+            # ArduPilot's receiver has its first fix ardupilot.first_fix_s after boot: most
+            # tests start from there (the time before it is tested on its own).
+            while not self.ap.home_set and self._now < self.ap.rules.first_fix_s + 1.0:
+                self.run(0.05)
 
     @property
     def t(self) -> float:
@@ -263,3 +269,28 @@ def _hang_guard(request: pytest.FixtureRequest) -> Iterator[None]:
     yield
     if mine:
         faulthandler.cancel_dump_traceback_later()
+
+
+# ------------------------------------------------------------------------ flight stories
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
+    """Under a failing flight test: the story of each flight the test flew (the daemon's
+    decisions and the truth's end), so that a CI log alone says why it went wrong."""
+    import homing_run
+
+    if call.when == "setup":
+        item.stash[_RESULTS_BEFORE] = list(homing_run.RECENT_RESULTS)
+    report = yield
+    if call.when == "call" and report.failed:
+        before = item.stash.get(_RESULTS_BEFORE, [])
+        mine = [r for r in homing_run.RECENT_RESULTS if all(r is not b for b in before)]
+        for n, r in enumerate(mine, 1):
+            try:
+                report.sections.append((f"flight {n} of {len(mine)}", r.story()))
+            except Exception as e:  # a story must never hide the failure itself
+                report.sections.append((f"flight {n}", f"(no story: {e!r})"))
+    return report
+
+
+_RESULTS_BEFORE = pytest.StashKey[list]()

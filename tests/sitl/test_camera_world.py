@@ -136,3 +136,39 @@ def test_built_up_areas_are_featureful(world: World) -> None:
         img = _frame(r, cx, cy, 60.0, 0.0, 20.0)
         assert len(orb.detect(img, None)) > 300, kind
         assert img.std() > 15, kind
+
+
+def test_a_live_mosaic_generates_at_most_its_budget_of_tiles_and_shows_the_rest_as_haze() -> None:
+    """Live mode: a sudden view of unknown ground (a 40 deg tilt at a takeover) must not stall
+    the frame stream for a second while ~20 tiles are generated; beyond `max_new_tiles` the
+    missing ones are haze for that frame, and the mosaic is built again (not cached) later."""
+    from sitl.camera.world import HAZE_GRAY
+    w = World(WorldConfig(seed=3))
+    w.max_new_tiles = 1
+    mos, *_ = w.mosaic(2, 0, 0, 2, 1)  # 6 tiles, none generated yet
+    assert w.tiles_generated == 1 and w.tiles_hazed == 5
+    tp = w.cfg.tile_px >> 2
+
+    def hazed_blocks(m: np.ndarray) -> int:
+        return sum(bool(np.all(m[r:r + tp, c:c + tp] == HAZE_GRAY))
+                   for r in range(0, m.shape[0], tp) for c in range(0, m.shape[1], tp))
+
+    assert hazed_blocks(mos) == 5
+    w.prefetch((0.0, 0.0, 3 * w.tile_m - 1, 2 * w.tile_m - 1), budget_s=60.0)
+    full, *_ = w.mosaic(2, 0, 0, 2, 1)  # not the cached hazy one
+    assert w.tiles_hazed == 5 and hazed_blocks(full) == 0
+    # Offline (None) is deterministic: every tile, no haze.
+    assert np.array_equal(World(WorldConfig(seed=3)).mosaic(2, 0, 0, 2, 1)[0], full)
+
+
+def test_the_tilt_envelope_holds_every_tilted_footprint() -> None:
+    cam = CameraModel()
+    w = World(WorldConfig(seed=3))
+    r = Renderer(w, cam, SensorModel(SensorConfig(enabled=False), 640, 480))
+    pose = Pose(0.0, 10.0, -20.0, 30.0, 0.0, 0.0, 0.4)
+    env = r.tilt_envelope(pose, 40.0)
+    level = r.footprint(pose)[0]
+    assert env[0] < level[0] and env[1] < level[1] and env[2] > level[2] and env[3] > level[3]
+    for roll_deg, pitch_deg in ((35.0, 0.0), (-20.0, 33.0), (0.0, -38.0), (25.0, 25.0)):
+        fp, _ = r.footprint(Pose(0.0, 10.0, -20.0, 30.0, np.radians(roll_deg), np.radians(pitch_deg), 0.4))
+        assert env[0] <= fp[0] + 1e-6 and env[1] <= fp[1] + 1e-6 and env[2] >= fp[2] - 1e-6 and env[3] >= fp[3] - 1e-6, (roll_deg, pitch_deg, fp, env)

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "sitl"))
 
 import homing_run  # noqa: E402
-from homing_run import Flight, arrived, fly, free_tcp_port, short_scenario  # noqa: E402
+from homing_run import Flight, arrived, fly, free_tcp_port, landed, short_scenario  # noqa: E402
 
 BIN = homing_run.default_binary()
 pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scripts/test.sh builds it)")
@@ -35,7 +35,17 @@ def modes_after(r: homing_run.Result, t_s: float) -> list[str]:
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_takeover_and_homing_to_within_3_m(flavour: str) -> None:
-    r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=75.0, stop_when=arrived, linger_s=4.0))
+    # A ground station on the autopilot's other link: its HEARTBEAT is routed to the daemon's
+    # link and the daemon's to it, as the real autopilots route them.
+    scn = short_scenario(CUT_S)
+    if flavour == "ardupilot":
+        # ArduPilot sends lat = lon = 0 until its first fix (checked below). The fake's default
+        # first fix at 0.8 s left that window to the race of the two processes' start-up (once
+        # in a loaded run the daemon heard none of them): 3 s here, the cut as much later so
+        # that the flight is the same.
+        scn["ardupilot"] = {"first_fix_s": 3.0}
+        scn["events"][0]["t_s"] += 2.2
+    r = fly(Flight(flavour, scn, duration_s=77.0, stop_when=arrived, linger_s=4.0, gcs=True))
     assert r.first(event="started"), r.events
     assert r.first(event="homing_started"), [e["event"] for e in r.events]
     takeover = r.takeover_s()
@@ -53,15 +63,30 @@ def test_takeover_and_homing_to_within_3_m(flavour: str) -> None:
     # TIMESYNC both ways: the fake answers the daemon's requests (a round trip on localhost).
     sync = [e["timesync"] for e in r.events if e["event"] == "loop_timing"]
     assert sync and sync[-1]["answered"] > 0 and sync[-1]["rtt_ms"] < 200, sync[-1:]
+    # The ground station heard the daemon (component 191) through the autopilot, and the
+    # daemon, hearing the ground station's HEARTBEAT (system 255), was not put off by it.
+    assert r.gcs_heard.get("HEARTBEAT 1/191", 0) >= 10 and r.gcs_heard.get("HEARTBEAT 1/1", 0) >= 10, r.gcs_heard
+    assert "routing HEARTBEAT from 255/190 to the companion link" in r.routed, r.routed
+    home = r.first(event="map")
+    assert home and home["home"][:2] == pytest.approx([47.397742, 8.545594], abs=1e-6), home
     if flavour == "ardupilot":
         ack = r.first(event="ack", command="SET_EKF_SOURCE_SET")
         assert ack and ack["result"] == "MAV_RESULT_ACCEPTED"
-        assert r.first(event="autopilot_text", text="EKF3 IMU0 is using external nav data")
+        # As the real ArduCopter: the lane-switch texts after the switch (logged, nothing
+        # else), no "using external nav data" (a source change while aiding prints none).
+        assert r.first(event="autopilot_text", text="EKF3 lane switch 1", severity="MAV_SEVERITY_CRITICAL")
+        assert not r.first(event="autopilot_text", text="EKF3 IMU0 is using external nav data")
+        # Before its first fix ArduPilot sends lat = lon = 0: refused, never a position.
+        zero = [e for e in r.all(event="rejected") if e["reason"].startswith("GLOBAL_POSITION_INT")]
+        assert zero and "unset" in zero[0]["reason"], r.all(event="rejected")
         # The start-up parameter check read what the fake has, and found it right.
         assert r.first(event="param", name="VISO_TYPE", ok=True)
         assert r.first(event="param", name="EK3_SRC2_POSXY", ok=True)
-        # The vision feed kept the EKF failsafe away: no LAND before our hand-back.
-        assert "LAND" not in modes_after(r, CUT_S)[:-1]
+        # The vision feed kept the EKF failsafe away (the fake says "EKF variance" and
+        # "EKF Failsafe: changed to LAND Mode" when it acts, as the real ArduCopter does).
+        ekf_fs = [e["text"] for e in r.all(event="autopilot_text")
+                  if e["text"].startswith("EKF Failsafe") or e["text"] == "EKF variance"]
+        assert not ekf_fs, ekf_fs
 
 
 def test_pilot_override_yields_at_once_and_for_the_rest_of_the_flight() -> None:
@@ -153,24 +178,25 @@ def test_restart_after_a_pilot_override_does_not_take_control_again() -> None:
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_a_daemon_killed_while_in_control_hands_back_when_it_restarts(flavour: str) -> None:
-    """`kill -9` 6 s into homing: the vehicle is 40 m from the map by then. The restarted
-    daemon cannot plan from there (the planner would join it to the map as if it were
-    mapped), so it does not take control again and says why; and since the autopilot is
-    still in the daemon's control mode with nobody flying it, it hands back at once: LAND,
-    ArduPilot back on source set 1 before (set 2 with no vision data runs off)."""
+    """`kill -9` 6 s into homing. The restarted daemon never takes control again that
+    flight: if the autopilot is still in the daemon's control mode with nobody flying it, it
+    hands back at once (LAND, ArduPilot back on source set 1 before: set 2 with no vision
+    data runs off); if the autopilot's own failsafe has taken over meanwhile (PX4 leaves
+    OFFBOARD 0.5 s after the setpoints stop), it sends nothing and keeps out."""
     r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=CUT_S + 14.0, restart_daemon_at_s=CUT_S + 7.0))
     killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
     before, after = r.events[:killed], r.events[killed:]
     assert any(e["event"] == "homing_started" for e in before)
     restarted = [e for e in after if e["event"] == "restarted_in_control"]
+    assert restarted, [e["event"] for e in after]
     if flavour == "ardupilot":
         # GUIDED has no setpoint timeout that lands: the restarted daemon must act.
-        assert restarted, [e["event"] for e in after]
-    # (PX4 leaves OFFBOARD by itself 0.5 s after the setpoints stop: its own failsafe lands;
-    # a restart faster than that finds OFFBOARD and hands back as ArduPilot.)
-    refused = [e for e in after if e["event"] == "no_takeover"]
-    assert refused and "not on the map" in refused[0]["reason"], [e["event"] for e in after]
+        assert restarted[0]["action"] == "LAND", restarted
+    if restarted[0]["action"] == "none":
+        assert not any(e["event"] == "command" for e in after), [e for e in after if e["event"] == "command"]
     assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
+    assert any(e["event"] == "phase" and e.get("resumed") and e.get("phase") == "handed back" for e in after), \
+        [e for e in after if e["event"] == "phase"]
     kill_t = max(t["t_s"] for t in r.truth if t["t_s"] <= CUT_S + 7.5)
     assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, kill_t)), modes_after(r, kill_t)
     if flavour == "ardupilot":
@@ -180,11 +206,15 @@ def test_a_daemon_killed_while_in_control_hands_back_when_it_restarts(flavour: s
         assert land and land[0]["ekf_source_set"] == 1, land[:1]
 
 
-def test_tcp_link_retries_until_the_autopilot_listens() -> None:
+def test_tcp_link_retries_until_the_autopilot_listens(tmp_path: Path) -> None:
     scn = short_scenario(16.0, takeoff_alt_m=8)
     scn["mission"] = [{"e_m": 0, "n_m": 30}]
-    r = fly(Flight("ardupilot", scn, duration_s=40.0, transport="tcp",
-                   stop_when=lambda ev: any(e["event"] == "homing_started" for e in ev), linger_s=2.0))
+    # The fake (it listens) starts 2.3 s after the daemon: the first connections are refused.
+    r = fly(Flight("ardupilot", scn, duration_s=40.0, transport="tcp", fake_delay_s=2.0,
+                   stop_when=lambda ev: any(e["event"] == "homing_started" for e in ev), linger_s=2.0),
+            workdir=tmp_path)
+    err = (tmp_path / "daemon.err").read_text()
+    assert "retrying in 1 s" in err, err[-2000:]
     assert r.first(event="link_up"), [e["event"] for e in r.events]
     assert r.first(event="streams_requested")
     assert r.first(event="homing_started")
@@ -268,11 +298,13 @@ def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
 
 def test_a_wrong_ardupilot_parameter_is_reported() -> None:
     """VISO_TYPE 0: ArduPilot would ignore the estimates. The daemon reports the value, says
-    it will not take over (naming the parameter), and is not ready. The flight lasts past
-    the 5 s after which unanswered parameters are reported (before, it ended at 5 s, so the
-    "not readable" check below could never fail)."""
-    scn = {"description": "parameters", "ardupilot": {"viso_type": 0}}
-    r = fly(Flight("ardupilot", scn, duration_s=10.0))
+    it will not take over (naming the parameter), and does not take over when the GPS is
+    lost, although it flew and mapped the way home (before, the vehicle never armed, so the
+    daemon was never ready anyway and the check could not fail). The flight lasts past the
+    5 s after which unanswered parameters are reported."""
+    scn = short_scenario(CUT_S)
+    scn["ardupilot"] = {"viso_type": 0}
+    r = fly(Flight("ardupilot", scn, duration_s=CUT_S + 6.0))
     bad = r.first(event="param", name="VISO_TYPE")
     assert bad and bad["ok"] is False and bad["value"] == 0.0, [e for e in r.events if e["event"] == "param"]
     refused = [e for e in r.all(event="no_takeover") if "VISO_TYPE" in e.get("reason", "")]
@@ -281,7 +313,14 @@ def test_a_wrong_ardupilot_parameter_is_reported() -> None:
     assert asked and r.events[-1]["t_s"] - asked["t_s"] > 5.5, "the flight ended before unanswered parameters are reported"
     unread = [e["text"] for e in r.all(event="warning") if "not readable" in e.get("text", "")]
     assert not unread, unread
+    # It mapped (so the parameter, not a missing map, is what keeps it from taking over) ...
+    assert r.first(event="keyframe"), [e["event"] for e in r.events][:40]
+    assert r.first(event="gps", health="lost"), r.all(event="gps")
+    # ... and never took control.
     assert not r.first(event="ready", ready=True)
+    assert not r.first(event="command", command="RequestControl")
+    assert "GUIDED" not in modes_after(r, CUT_S), modes_after(r, CUT_S)
+    assert not r.all(event="ekf_source_set", set=2), r.all(event="ekf_source_set")
 
 
 def test_the_systemd_unit_verifies(tmp_path: Path) -> None:
@@ -330,9 +369,15 @@ def test_the_vision_map_survives_a_daemon_restart() -> None:
     r = fly(Flight("px4", scn, duration_s=90.0, vision=True, restart_daemon_at_s=22.0,
                    stop_when=arrived, linger_s=2.0))
     killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
-    before = [e for e in r.events[:killed] if e["event"] == "position_source_note"]
+    before = [e["note"] for e in r.events[:killed] if e["event"] == "position_source_note"]
     after = [e["note"] for e in r.events[killed:] if e["event"] == "position_source_note"]
-    assert before and before[0]["note"]["loaded"] == 0, before
+    opened = [n for n in before if "vision_map" in n]
+    assert opened and opened[0]["loaded"] == 0, before
+    # The vision thread asked for its priority (vision.thread_nice, -5 by default): granted
+    # (root with CAP_SYS_NICE), or refused with the reason.
+    prio = [n for n in before if "thread_nice" in n]
+    assert prio and prio[0]["thread_nice"] == -5, before
+    assert prio[0]["applied"] is True or prio[0]["why"], prio
     reloaded = next((n for n in after if n.get("loaded")), None)
     assert reloaded and reloaded["loaded"] >= 1 and not reloaded.get("archived"), after
     done = r.first(event="arrived")
@@ -346,20 +391,41 @@ def test_a_camera_failure_while_homing_lands_instead_of_flying_blind(flavour: st
     the camera died, and ArduPilot is back on source set 1 before the LAND: on source set 2
     with no vision data the real ArduCopter ran off at 10-13 m/s instead of landing."""
     scn = short_scenario(30.0, takeoff_alt_m=30)
-    r = fly(Flight(flavour, scn, duration_s=60.0, vision=True, kill_camera_at_s=33.0,
-                   stop_when=arrived, linger_s=4.0))
+    kill_s = 33.0
+    # ArduPilot flies on to the touchdown and the disarm (the fake's LAND on source set 2
+    # without vision runs off as the real one did, and never disarms).
+    r = fly(Flight(flavour, scn, duration_s=60.0 if flavour == "px4" else 95.0, vision=True,
+                   kill_camera_at_s=kill_s, stop_when=arrived if flavour == "px4" else landed, linger_s=4.0))
     assert r.first(event="homing_started")
     failed = r.first(event="homing_failed")
     assert failed and "position source silent" in failed["reason"], failed
     assert not r.first(event="arrived")
     assert any(m in ("AUTO.LAND", "LAND") for m in modes_after(r, 30.0)), modes_after(r, 30.0)
     if flavour == "ardupilot":
+        # It lands near where the camera died, and disarms: on source set 2 without vision
+        # the fake's LAND runs off at about 11 m/s as the real ArduCopter did, touches down
+        # hundreds of metres away and never disarms (checked: with the daemon's switch back
+        # to set 1 disabled, this fails: still armed, LANDING, 329 m from there at the end).
+        dead = r.truth_at(kill_s)
+        land = [t for t in r.truth if t["mode"] == "LAND"]
+        last = r.truth[-1]
+        far_m = None if dead is None else math.hypot(last["x_e_m"] - dead[0], last["y_n_m"] - dead[1])
+        down = next((t for t in land if t["landed_state"] == "ON_GROUND"), None)
+        assert dead and down, ("no touchdown", far_m, last)
+        drift_m = math.hypot(down["x_e_m"] - dead[0], down["y_n_m"] - dead[1])
+        assert drift_m < 30.0, drift_m
+        assert not last["armed"], last
         sets = [e for e in r.events if e["event"] == "ekf_source_set"]
         assert [e["set"] for e in sets][-2:] == [2, 1], sets
         # Set 1 was asked for before the homing gave up (the feed went stale first).
         assert sets[-1]["t_s"] <= failed["t_s"], (sets, failed)
-        land = [t for t in r.truth if t["mode"] == "LAND"]
         assert land and land[0]["ekf_source_set"] == 1, land[:1]
+    # Nothing stale is fed: the daemon says it stopped the feed, and the autopilot's estimator
+    # is off vision soon after the camera died (the fake drops vision 0.5 s after the last
+    # estimate, as PX4 and ArduPilot do; a repeated last estimate would keep it on).
+    assert r.first(event="feed_stopped"), [e["event"] for e in r.events][-30:]
+    on_vision = [t["t_s"] for t in r.truth if t["t_s"] >= kill_s + 2.5 and t["vision_in_use"]]
+    assert not on_vision, on_vision[:5]
 
 
 def test_a_camera_that_does_not_match_its_configuration_is_refused_by_name() -> None:

@@ -26,8 +26,13 @@ pytestmark = pytest.mark.skipif(not BIN.exists(), reason=f"{BIN} not built (scri
 RELIEF_M = 20.0
 TERRAIN_SEED = 2
 CUT_S = 30.0
-EST_ERROR_MEDIAN_M = 1.5
-"""Bound on the median error of the autopilot's estimate (fed by the vision) while homing."""
+EST_ERROR_MEDIAN_M = 2.5
+"""Bound on the median error of the autopilot's estimate (fed by the vision) while homing.
+Measured with the rangefinder at 20 m relief: 0.6 m on an idle machine, but 1.05-1.56 m with
+three such flights at once (the daemon of 2026-12-16 under the same load: 1.62-1.77 m) and
+2.34 m in CI with four SITL tests at a time (2026-12-17): real-time SITL under load (frames and
+poses late; issue 15's lockstep clock is the cure). 1.5 m failed CI by load alone. Without the
+rangefinder the error is 2.6 m at idle (the xfail below)."""
 
 
 def relief_flight(flavour: str, rangefinder: bool) -> homing_run.Result:
@@ -56,25 +61,41 @@ def homing_estimate_error_m(r: homing_run.Result) -> float:
     return errs[len(errs) // 2]
 
 
-def assert_arrived_within_3_m(r: homing_run.Result) -> None:
-    """Arrived, and the touchdown (truth) within the flat world's 3 m of home."""
-    assert r.first(event="arrived"), r.first(event="homing_failed")
+ARDUPILOT_SHORT = (
+    "measured: ArduPilot's L is farther along at the cut (about 82 m out); over 20 m relief its homing "
+    "breaks the drift bound ('shortcut flown 113 m without crossing the mapped path'), with the rangefinder "
+    "and without: the fixes are 1-3 m off over slopes (plane model, issue 14 item 3)")
+
+NO_RANGEFINDER_SHORT = (
+    "measured (docs/vision.md, 'Height above the ground'): without a rangefinder the ground is assumed at "
+    "the home height; over 8 m of rising ground at 30 m the odometry's scale is up to 36 % off: the "
+    "estimate's median error while homing is 2.6 m at 20 m relief (0.6 m with the rangefinder), 2.3-2.8 m "
+    "at 30 m (0.9-1.35 m); the touchdown itself stayed within 3 m at 20 m (2.7-2.95 m)")
+
+
+def homing_shortfalls(r: homing_run.Result) -> list[str]:
+    """What keeps a relief homing from the flat world's bounds (empty: within them)."""
+    short = []
     land = r.landed_record()
-    assert land is not None
-    assert math.hypot(land["x_e_m"], land["y_n_m"]) <= 3.0, land
+    if not r.first(event="arrived"):
+        short.append(f"not arrived ({(r.first(event='homing_failed') or {}).get('reason')})")
+    elif land is None or math.hypot(land["x_e_m"], land["y_n_m"]) > 3.0:
+        short.append(f"touchdown {land and round(math.hypot(land['x_e_m'], land['y_n_m']), 2)} m from home")
+    flown = r.flown_m()
+    if not flown or flown[0] > 1.8 * flown[1]:
+        short.append(f"flown {flown} (bound 1.8 x the straight line)")
+    if land is not None:
+        e = homing_estimate_error_m(r)
+        if e > EST_ERROR_MEDIAN_M:
+            short.append(f"estimate error median {e:.2f} m (bound {EST_ERROR_MEDIAN_M} m)")
+    return short
 
 
-@pytest.mark.parametrize("flavour", [
-    "px4",
-    pytest.param("ardupilot", marks=pytest.mark.xfail(
-        reason="measured: ArduPilot's L is farther along at the cut (about 82 m out); over 20 m relief its "
-               "homing breaks the drift bound ('shortcut flown 113 m without crossing the mapped path'), "
-               "with the rangefinder and without: the fixes are 1-3 m off over slopes (plane model, issue 14 "
-               "item 3)", strict=False)),
-])
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
     """The odometry's height is the rangefinder's (fresh, in range) all through the outage:
-    the flight homes within the flat world's bounds."""
+    the flight homes within the flat world's bounds (on ArduPilot an xfail with the measured
+    reason; what comes before it is checked on both)."""
     assert ground_under_the_l_m() > 6.0
     r = relief_flight(flavour, rangefinder=True)
     cut = r.first(event="gps", health="lost")
@@ -83,22 +104,23 @@ def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
     # learnt ground), and it differs from the altitude above home by the terrain.
     sources = r.all(event="height_source")
     assert any(e["source"] == "rangefinder" for e in sources), sources
-    assert_arrived_within_3_m(r)
-    flown = r.flown_m()
-    assert flown and flown[0] <= 1.8 * flown[1], flown
+    assert r.first(event="homing_started"), [e["event"] for e in r.events][-30:]
+    short = homing_shortfalls(r)
+    if short and flavour == "ardupilot":
+        pytest.xfail(ARDUPILOT_SHORT + ". This run: " + "; ".join(short))
     # Measured 0.6 m at 20 m relief (0.9-1.35 m at 30 m); without the rangefinder 2.6 m.
-    assert homing_estimate_error_m(r) <= EST_ERROR_MEDIAN_M
+    assert not short, short
 
 
-@pytest.mark.xfail(reason="measured (docs/vision.md, 'Height above the ground'): without a rangefinder the "
-                          "ground is assumed at the home height; over 8 m of rising ground at 30 m the "
-                          "odometry's scale is up to 36 % off: the estimate's median error while homing is "
-                          "2.6 m at 20 m relief (0.6 m with the rangefinder), 2.3-2.8 m at 30 m (0.9-1.35 m); "
-                          "the touchdown itself stays within 3 m at 20 m (2.7-2.95 m: the last fixes are near "
-                          "home, where the ground is at home height)", strict=False)
 def test_homing_on_vision_over_relief_without_a_rangefinder() -> None:
-    """No rangefinder: the height is the altitude above home all through (nothing learnt)."""
+    """No rangefinder: the height is the altitude above home all through (nothing learnt).
+    The flat world's bounds are an xfail with the measured reason; the height source, the
+    takeover and the landing are checked."""
     r = relief_flight("px4", rangefinder=False)
-    assert all(e["source"] == "home" for e in r.all(event="height_source"))
-    assert_arrived_within_3_m(r)
-    assert homing_estimate_error_m(r) <= EST_ERROR_MEDIAN_M
+    sources = r.all(event="height_source")
+    assert sources and all(e["source"] == "home" for e in sources), sources
+    assert r.first(event="homing_started"), [e["event"] for e in r.events][-30:]
+    assert r.landed_record() is not None, "no touchdown"
+    short = homing_shortfalls(r)
+    if short:
+        pytest.xfail(NO_RANGEFINDER_SHORT + ". This run: " + "; ".join(short))

@@ -17,7 +17,7 @@ from fake_autopilot.flavours import (
     px4_custom_mode,
 )
 
-from conftest import Harness, pos_setpoint, vel_setpoint
+from conftest import Harness, cmd_long, pos_setpoint, vel_setpoint
 
 SET_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 SOURCE_SET = 42007
@@ -278,7 +278,9 @@ def test_ardupilot_external_nav_keeps_guided_and_follows_velocity() -> None:
         h.send(vel_setpoint(ve=2.0))
 
     h.run(20.0, every=companion, step_s=0.1)
-    assert "EKF3 IMU0 is using external nav data" in h.texts(since=t_cut)
+    # A source change while the EKF aids prints no "using" text (measured on the real SITL).
+    assert "EKF3 IMU0 is using external nav data" not in h.texts(since=t_cut)
+    assert "EKF3 lane switch 1" in h.texts(since=t_cut)
     assert "EKF variance" not in h.texts(since=t_cut)
     assert h.ap.mode.name == "GUIDED"
     s = h.ap.vehicle.state
@@ -513,3 +515,188 @@ def test_the_rangefinder_measures_the_height_above_the_shared_terrain(flavour: s
     ground = terrain.height_m(s.e_m, s.n_m)
     assert abs(ground) > 1.0  # the vehicle really is over a slope, not at the home ground height
     assert h.ap.truth_record()["ground_u_m"] == pytest.approx(ground, abs=1e-3)
+
+
+# ------------------------------------------------------------------------------- measured on the real ArduCopter SITL
+
+def test_ardupilot_sends_lat_lon_0_before_its_first_fix() -> None:
+    """ArduCopter SITL: GLOBAL_POSITION_INT with lat = lon = 0 until the first fix (10 s there),
+    no HOME_POSITION and no LOCAL_POSITION_NED; PX4 sends no global position instead."""
+    h = Harness("ardupilot", {"ardupilot": {"first_fix_s": 10.0}}, wait_first_fix=False)
+    for mid in (24, 32, 33):
+        assert h.command(SET_INTERVAL, mid, 100_000) == MAV_RESULT_ACCEPTED
+    h.run(9.5)
+    gpi = h.of_type("GLOBAL_POSITION_INT")
+    assert len(gpi) >= 80 and all(m.lat == 0 and m.lon == 0 for m in gpi), gpi[:2]
+    assert not h.of_type("LOCAL_POSITION_NED") and not h.of_type("HOME_POSITION")
+    raw = h.of_type("GPS_RAW_INT")
+    assert raw and all(m.fix_type <= 1 and m.lat == 0 and m.lon == 0 for m in raw)
+    assert h.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 242) == MAV_RESULT_FAILED  # no home yet
+    assert h.set_mode("GUIDED") == MAV_RESULT_FAILED
+    h.run(1.0)
+    assert h.ap.home_set
+    last = h.of_type("GLOBAL_POSITION_INT")[-1]
+    assert last.lat == pytest.approx(47.397742e7, abs=100) and last.lon == pytest.approx(8.545594e7, abs=100)
+    assert h.of_type("GPS_RAW_INT")[-1].fix_type == 6
+    p = Harness("px4", wait_first_fix=False)
+    p.run(0.5)
+    assert all(m.lat != 0 for m in p.of_type("GLOBAL_POSITION_INT"))
+
+
+def _ardupilot_on_vision(alt_m: float = 20.0, **ardupilot) -> Harness:
+    """Hovering in GUIDED after a GPS cut, source set 2, vision streaming from the truth."""
+    h = hover("ardupilot", alt_m=alt_m, ardupilot=ardupilot)
+    h.ap.gps_fail("fix_drop")
+    h.run(0.5)
+    assert h.command(SOURCE_SET, 2) == MAV_RESULT_ACCEPTED
+    h.run(5.0, every=vision_from_truth, step_s=0.1)
+    assert h.ap.ekf.aid.value == "extnav" and h.ap.mode.name == "GUIDED"
+    return h
+
+
+def test_ardupilot_lane_switch_texts_after_the_source_set_switch() -> None:
+    h = hover("ardupilot", alt_m=10.0)
+    t0 = h.t
+    assert h.command(SOURCE_SET, 2) == MAV_RESULT_ACCEPTED
+    h.run(30.0, every=vision_from_truth, step_s=0.02)
+    got = [(round(t - t0, 2), m.severity, m.text) for t, m in h.sent if t >= t0 and m.get_type() == "STATUSTEXT"]
+    lanes = [(t, sev, txt) for t, sev, txt in got if "lane switch" in txt or "primary changed" in txt]
+    # 60 ms after the switch, back 0.2 s later, the pair again 14 s later (real ArduCopter SITL).
+    assert [txt for _, _, txt in lanes[:4]] == ["EKF3 lane switch 1", "EKF primary changed:1",
+                                                "EKF3 lane switch 0", "EKF primary changed:0"], got
+    assert lanes[0][0] == pytest.approx(0.06, abs=0.03) and lanes[2][0] == pytest.approx(0.26, abs=0.03)
+    assert lanes[0][1] == mavlink.MAV_SEVERITY_CRITICAL and lanes[1][1] == mavlink.MAV_SEVERITY_WARNING
+    assert len(lanes) == 12 and lanes[4][0] == pytest.approx(14.06, abs=0.03), lanes
+    assert "EKF3 IMU0 is using external nav data" not in [txt for _, _, txt in got]
+    n = len(lanes)
+    assert h.command(SOURCE_SET, 2) == MAV_RESULT_ACCEPTED  # no change: no new pair
+    h.run(1.0)
+    assert len([m for m in h.texts(since=h.t - 1.0) if "lane switch" in m]) == 0 and n == 12
+
+
+def test_ardupilot_stopped_aiding_then_using_external_nav() -> None:
+    """EKF3 prints "using external nav data" when aiding starts: after a GPS cut it stops
+    aiding 15 s later (measured), and the vision that comes after that starts it again."""
+    h = hover("ardupilot", alt_m=20.0, ardupilot={"ekf_failsafe_delay_s": 30.0})
+    h.ap.gps_fail("fix_drop")
+    t_cut = h.t
+    h.run(14.5)
+    assert "EKF3 IMU0 stopped aiding" not in h.texts(since=t_cut)
+    h.run(1.0)
+    assert {"EKF3 IMU0 stopped aiding", "EKF3 IMU1 stopped aiding"} <= set(h.texts(since=t_cut))
+    t1 = h.t
+    assert h.command(SOURCE_SET, 2) == MAV_RESULT_ACCEPTED
+    h.run(3.0, every=vision_from_truth, step_s=0.1)
+    assert "EKF3 IMU0 is using external nav data" in h.texts(since=t1)
+
+
+def test_ardupilot_land_on_source_set_2_without_vision_runs_off_and_does_not_disarm() -> None:
+    """Measured on ArduCopter SITL: with source set 2 selected and the vision stopping, LAND
+    ran off at 10-13 m/s while descending, touched down hundreds of metres away and did not
+    disarm within 4-5 minutes."""
+    h = _ardupilot_on_vision(alt_m=30.0)
+    s = h.ap.vehicle.state
+    e0, n0 = s.e_m, s.n_m
+    assert h.set_mode("LAND") == MAV_RESULT_ACCEPTED  # and the vision stops
+    speeds: list[float] = []
+
+    def watch(h: Harness) -> None:
+        speeds.append(math.hypot(h.ap.vehicle.state.ve_m_s, h.ap.vehicle.state.vn_m_s))
+
+    h.run_until(lambda h: h.ap.vehicle.state.on_ground, 60.0, every=watch, step_s=0.1)
+    s = h.ap.vehicle.state
+    assert 10.0 <= max(speeds) <= 13.0, max(speeds)
+    assert math.hypot(s.e_m - e0, s.n_m - n0) > 200.0
+    h.run(60.0)
+    assert h.ap.armed and h.ap.mode.name == "LAND"
+    # The land detector never fired: EXTENDED_SYS_STATE goes on saying LANDING.
+    assert h.ap.landed_state == mavlink.MAV_LANDED_STATE_LANDING
+    assert "EKF variance" in h.texts()
+
+
+def test_ardupilot_land_after_switching_back_to_source_set_1_lands_near_and_disarms() -> None:
+    """The daemon's hand-back: SET_EKF_SOURCE_SET 1 before LAND. ArduPilot then lands as with
+    no companion (the EKF failsafe's constant-position mode) near where it was, and disarms."""
+    h = _ardupilot_on_vision()
+    s = h.ap.vehicle.state
+    e0, n0 = s.e_m, s.n_m
+    assert h.command(SOURCE_SET, 1) == MAV_RESULT_ACCEPTED
+    assert h.set_mode("LAND") == MAV_RESULT_ACCEPTED
+    h.run_until(lambda h: not h.ap.armed, 90.0)
+    s = h.ap.vehicle.state
+    assert math.hypot(s.e_m - e0, s.n_m - n0) < 10.0
+    assert h.ap.ekf.runoff is None
+
+
+def test_ardupilot_runoff_is_a_scenario_parameter() -> None:
+    h = _ardupilot_on_vision(extnav_runoff_m_s=0.0)
+    s = h.ap.vehicle.state
+    e0, n0 = s.e_m, s.n_m
+    assert h.set_mode("LAND") == MAV_RESULT_ACCEPTED
+    h.run_until(lambda h: not h.ap.armed, 90.0)
+    s = h.ap.vehicle.state
+    assert math.hypot(s.e_m - e0, s.n_m - n0) < 10.0
+
+
+def test_messages_are_routed_between_the_companion_and_a_ground_station_link() -> None:
+    """Both real autopilots forward the companion's HEARTBEAT and VISION_POSITION_ESTIMATE to
+    the ground station's link (measured), and ArduPilot's MAVLink_routing forwards broadcast
+    messages to every other link: a ground station's HEARTBEAT reaches the companion."""
+    from fake_autopilot.core import LINK_GCS, Routed
+
+    companion = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def from_(enc, msg):
+        return enc.decode(bytearray(msg.pack(enc)))
+
+    for flavour in ("ardupilot", "px4"):
+        h = Harness(flavour)
+        h.ap.gcs_link = True
+        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                               0, 0, 0, 3)
+        gcs_hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+        h.ap.handle(from_(companion, hb))
+        h.ap.handle(from_(companion, mavlink.MAVLink_vision_position_estimate_message(1, 0, 0, 0, 0, 0, 0)))
+        h.ap.handle(from_(companion, cmd_long(mavlink.MAV_CMD_REQUEST_MESSAGE, 148)))  # for the autopilot
+        h.ap.handle(from_(ground, gcs_hb), LINK_GCS)
+        h.ap.handle(from_(ground, cmd_long(mavlink.MAV_CMD_DO_SET_MODE, 1, 99)), LINK_GCS)
+        h.run(1.1)
+        to_gcs = h.ap.take_gcs()
+        routed = [(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for m in to_gcs if isinstance(m, Routed)]
+        assert routed == [("HEARTBEAT", 1, 191), ("VISION_POSITION_ESTIMATE", 1, 191)], (flavour, routed)
+        own = [m.get_type() for m in to_gcs if not isinstance(m, Routed)]
+        assert "HEARTBEAT" in own and "COMMAND_ACK" in own, own
+        # The forwarded bytes are the sender's: they decode to its ids.
+        back = mavlink.MAVLink(None).decode(bytearray(to_gcs[0].buf))
+        assert (back.get_srcSystem(), back.get_srcComponent(), back.type) == (1, 191, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+        to_companion = [m for _, m in h.sent]
+        assert [(m.get_type(), m.get_srcSystem()) for m in to_companion if isinstance(m, Routed)] == [("HEARTBEAT", 255)]
+        acks = [m for m in to_companion if not isinstance(m, Routed) and m.get_type() == "COMMAND_ACK"]
+        # The ground station's command is answered on its link only.
+        assert [a.command for a in acks] == [mavlink.MAV_CMD_REQUEST_MESSAGE], acks
+        # A command for the ground station, from the companion, goes there (its route is known).
+        h.ap.handle(from_(companion, cmd_long(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, target=(255, 190))))
+        h.run(0.1)
+        assert [m.get_type() for m in h.ap.take_gcs() if isinstance(m, Routed)] == ["COMMAND_LONG"]
+    # Without a ground-station link nothing is routed (and nothing queued for one).
+    h = Harness("ardupilot")
+    h.ap.handle(from_(companion, mavlink.MAVLink_vision_position_estimate_message(1, 0, 0, 0, 0, 0, 0)))
+    h.run(0.5)
+    assert h.ap.take_gcs() == [] and not any(isinstance(m, Routed) for _, m in h.sent)
+
+
+def test_attitude_rates_are_body_rates_as_the_gyros_give() -> None:
+    """ATTITUDE's rollspeed/pitchspeed/yawspeed are body rates (ArduPilot sends its gyros, PX4
+    vehicle_angular_velocity): in a banked, pitched turn the daemon's yaw rate from them,
+    (q sin(roll) + r cos(roll)) / cos(pitch), is the yaw angle's rate. The fake sent the Euler
+    rates until 2026-12-17 (the daemon's heading integral over-turned by 1/cos(pitch))."""
+    import math
+    h = hover("px4", alt_m=10.0)
+    s = h.ap.vehicle.state
+    s.roll_rad, s.pitch_rad = 0.3, -0.35
+    s.roll_rate_rad_s, s.pitch_rate_rad_s, s.yaw_rate_rad_s = 0.0, 0.0, 0.2
+    m = h.ap._msg_attitude()
+    euler = (m.pitchspeed * math.sin(m.roll) + m.yawspeed * math.cos(m.roll)) / math.cos(m.pitch)
+    assert euler == pytest.approx(0.2, rel=0.01)
+    assert m.yawspeed == pytest.approx(0.2 * math.cos(0.3) * math.cos(0.35), rel=0.01)

@@ -199,7 +199,16 @@ def test_ardupilot_external_nav_keeps_guided_after_gps_cut(fake) -> None:
             return [mavlink.MAVLink_vision_position_estimate_message(
                 int(t["t_s"] * 1e6), t["y_n_m"], t["x_e_m"], -t["z_u_m"], t["roll_rad"], t["pitch_rad"], t["yaw_rad"])]
 
-        cut = stream_while(client, 9.0, 0.1, vision, until=lambda m: m.get_type() == "GPS_RAW_INT" and m.fix_type == 1)
+        fixed: list[bool] = []
+
+        def lost_after_a_fix(m: Any) -> bool:  # before its first fix (0.8 s) the fake has none either
+            if m.get_type() == "GPS_RAW_INT":
+                if m.fix_type >= 3:
+                    fixed.append(True)
+                return bool(fixed) and m.fix_type == 1
+            return False
+
+        cut = stream_while(client, 9.0, 0.1, vision, until=lost_after_a_fix)
         assert cut is not None, "no GPS cut seen"
         assert client.command(42007, 2) == ACCEPTED  # MAV_CMD_SET_EKF_SOURCE_SET 2, right after the cut
         start = truth.drain()
@@ -211,7 +220,10 @@ def test_ardupilot_external_nav_keeps_guided_after_gps_cut(fake) -> None:
         stream_while(client, 4.5, 0.1, companion)  # past the 3 s failsafe delay
         end = truth.drain()
         texts = [m.text for _, m in client.log if m.get_type() == "STATUSTEXT"]
-        assert "EKF3 IMU0 is using external nav data" in texts
+        # As on the real SITL: no "using external nav data" on a source change while aiding,
+        # the lane-switch pair instead.
+        assert "EKF3 IMU0 is using external nav data" not in texts
+        assert "EKF3 lane switch 1" in texts and "EKF primary changed:1" in texts
         assert "EKF variance" not in texts
         assert end["mode"] == "GUIDED" and end["vision_in_use"] and end["gps"] == "fix_drop"
         assert end["x_e_m"] - start["x_e_m"] > 3.5  # velocity targets followed east
@@ -307,3 +319,49 @@ def test_udpin_waits_for_the_companion(tmp_path: Path) -> None:
                 proc.kill()
                 proc.wait(5)
             logf.close()
+
+
+def test_a_ground_station_link_is_routed_both_ways(fake) -> None:
+    """``--gcs-mavlink``: the companion's HEARTBEAT reaches the ground station with its own ids
+    (as the real ArduCopter and PX4 forward it), the ground station's reaches the companion,
+    and each gets the autopilot's HEARTBEAT; a command from the ground station is answered on
+    its link only."""
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
+                                     dialect="ardupilotmega")
+    try:
+        port = gcs.port.getsockname()[1]
+        _, client = fake("ardupilot", None, ["--gcs-mavlink", f"udpout:127.0.0.1:{port}"])
+        # The companion's ids on its link (the fixture's client is 255/190 as well).
+        client.conn.mav.srcSystem, client.conn.mav.srcComponent = 1, 191
+        heard: list[Any] = []
+        deadline = time.monotonic() + 4.0
+        next_hb = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() >= next_hb:
+                client.heartbeat()
+                # (udpin: to every address heard from; before the fake's first message, nowhere)
+                gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                next_hb = time.monotonic() + 0.5
+            m = gcs.recv_match(blocking=True, timeout=0.05)
+            if m is not None:
+                heard.append(m)
+            client.pump(0.01)
+        ids = {(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for m in heard}
+        assert ("HEARTBEAT", 1, 191) in ids and ("HEARTBEAT", 1, 1) in ids, ids
+        got = {(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for _, m in client.log}
+        assert ("HEARTBEAT", 255, 190) in got and ("HEARTBEAT", 1, 1) in got, got
+        n = len(client.log)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+        ack = None
+        end = time.monotonic() + 3.0
+        while ack is None and time.monotonic() < end:
+            m = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+            if m is not None and m.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+                ack = m
+        assert ack is not None and ack.result == ACCEPTED
+        client.pump(0.3)
+        assert not [m for _, m in client.log[n:] if m.get_type() == "COMMAND_ACK"]
+    finally:
+        gcs.close()
