@@ -183,7 +183,11 @@ def test_a_daemon_killed_while_in_control_hands_back_when_it_restarts(flavour: s
     hands back at once (LAND, ArduPilot back on source set 1 before: set 2 with no vision
     data runs off); if the autopilot's own failsafe has taken over meanwhile (PX4 leaves
     OFFBOARD 0.5 s after the setpoints stop), it sends nothing and keeps out."""
-    r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=CUT_S + 14.0, restart_daemon_at_s=CUT_S + 7.0))
+    # PX4's way down is two failsafes: offboard loss (Hold, 0.5 s after the kill), then the
+    # position loss once dead reckoning outlives EKF2_NOAID_TOUT (5 s): Land about 6 s after the
+    # kill. 13 s after it leaves room for a loaded machine (CI of 2026-12-22: at 7 s the flight
+    # ended in Hold).
+    r = fly(Flight(flavour, short_scenario(CUT_S), duration_s=CUT_S + 20.0, restart_daemon_at_s=CUT_S + 7.0))
     killed = next(i for i, e in enumerate(r.events) if e["event"] == "test_daemon_killed")
     before, after = r.events[:killed], r.events[killed:]
     assert any(e["event"] == "homing_started" for e in before)
