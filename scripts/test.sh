@@ -34,11 +34,14 @@ cargo build --quiet --profile test --tests
 export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
-  # The fakes four at a time (pytest-xdist): their runs are real time and mostly wait; the
-  # systemd unit is checked with systemd-analyze where it is installed.
+  # The fakes three at a time (pytest-xdist): their runs are real time and mostly wait, but
+  # four at a time on two cores failed CI by load alone twice (a relief flight's estimate
+  # error, 2026-12-17; a restart flight's failsafe timing, 2026-12-22): real-time SITL under
+  # load, until issue 15's lockstep clock. The systemd unit is checked with systemd-analyze
+  # where it is installed.
   real=(tests/sitl/test_real_px4.py tests/sitl/test_real_ardupilot.py)
   relief=(tests/sitl/test_daemon_relief.py)
-  python3 -m pytest -q -n 4 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}"
+  python3 -m pytest -q -n 3 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}"
   # The relief flights two at a time: their renderer is the heaviest of the fakes, and their
   # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
   # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
