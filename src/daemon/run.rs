@@ -287,9 +287,18 @@ const SETPOINT_LOG_S: f64 = 0.5;
 /// Event lines each event writer may hold queued (stdout, events.jsonl).
 const EVENT_QUEUE: usize = 4096;
 
-/// Below this height above home (metres) no pose goes to the vision thread: the footprint
-/// is too small to map or track, and the vehicle is taking off or landing.
+/// Below this height above the ground (metres) no pose goes to the vision thread while the
+/// GPS is good: the footprint is too small to map or track, and the vehicle is taking off or
+/// landing.
 const MIN_VISION_HEIGHT_M: f64 = 2.0;
+
+/// The same during an outage: the vision feed is the autopilot's only position aid down to
+/// the touchdown. With the 2 m floor the feed stopped in a PX4 SIH landing over home at 2 m;
+/// EKF2 dead-reckoned the last 2 m (about 6 s; its tilt is 2-3 deg off on vision alone), the
+/// vehicle slid 10 m sideways and touched down 13 m from home (2026-12-22). Lower is not
+/// better with the SITL camera: its ground texture is 0.125 m a texel, and below about 1 m
+/// the odometry saw no motion while the vehicle slid 12 m (a floor of 0.2 m).
+const MIN_VISION_HEIGHT_OUTAGE_M: f64 = 1.0;
 
 /// ATTITUDE rate asked for at least when the vision pipeline runs, Hz.
 const VISION_ATTITUDE_HZ: f32 = 50.0;

@@ -281,6 +281,25 @@ def test_homing_on_vision_alone(flavour: str) -> None:
     assert stopped and stopped["source_stopped"] is True, stopped
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_the_vision_feed_aids_the_landing_down_to_a_metre(flavour: str) -> None:
+    """After the arrival the autopilot lands on the vision feed, its only position aid: the
+    feed must last into the last metres (below 2 m of height the poses stopped with GPS
+    rules; on PX4 SIH EKF2 then dead-reckoned the last 2 m and the vehicle slid 10 m,
+    touching down 13 m from home, 2026-12-22) and stop on the ground."""
+    scn = short_scenario(30.0, takeoff_alt_m=30)
+    r = fly(Flight(flavour, scn, duration_s=130.0, vision=True, stop_when=landed, linger_s=1.0))
+    assert r.first(event="arrived"), r.first(event="homing_failed")
+    land = r.landed_record()
+    assert land is not None
+    descent = [t for t in r.truth if t["t_s"] >= land["t_s"] and t["armed"]]
+    aided = [t["z_u_m"] for t in descent if t["vision_in_use"]]
+    assert aided, "never on vision during the landing"
+    assert min(aided) <= 1.5, f"vision aid ended {min(aided):.2f} m up"
+    err = r.home_error_m()
+    assert err is not None and err <= 3.0, err
+
+
 def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:
     """The simulated odometry turns 40 degrees (alpha is 10): the shortcut can miss the map.
     The daemon must notice (no crossing within the map's reach, or home never found) and

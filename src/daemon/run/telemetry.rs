@@ -307,7 +307,8 @@ impl Daemon {
 
     /// The camera's height above the ground (docs/vision.md, "Height above the ground"):
     /// the downward rangefinder, else the ground height learnt while mapping, else the
-    /// altitude above home. `None` below [`MIN_VISION_HEIGHT_M`].
+    /// altitude above home. `None` below [`MIN_VISION_HEIGHT_M`] ([`MIN_VISION_HEIGHT_OUTAGE_M`]
+    /// during an outage).
     pub(super) fn height_above_ground_m(&mut self, t: f64, flying: bool) -> Option<f64> {
         let up_m = self.height_up_m()?;
         let a = self.vehicle.attitude?;
@@ -329,7 +330,12 @@ impl Daemon {
             self.emit(json!({"event": "height_source", "source": h.source.name(),
                 "height_m": h.height_m, "up_m": up_m, "cells": self.ground.len(), "why": why}));
         }
-        Some(h.height_m).filter(|h| h.is_finite() && *h >= MIN_VISION_HEIGHT_M)
+        let min_m = if gps {
+            MIN_VISION_HEIGHT_M
+        } else {
+            MIN_VISION_HEIGHT_OUTAGE_M
+        };
+        Some(h.height_m).filter(|h| h.is_finite() && *h >= min_m)
     }
 
     pub(super) async fn on_global(&mut self, t: f64) {
