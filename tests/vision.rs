@@ -7,6 +7,7 @@ use homeward::vision::eval::{InputErrors, RelocRun, load_truth, map_leg, run_rel
 use homeward::vision::keyframes::{KeyframeMap, OrbExtractor};
 use homeward::vision::reloc::{Outcome, Prior, Rejection, Relocalizer};
 use homeward::vision::source::{FrameSource, ImageDirSource, SitlStreamSource};
+use homeward::vision::vo::VisualOdometry;
 use opencv::prelude::*;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -72,6 +73,51 @@ fn odometry_follows_a_rendered_leg_within_the_drift_target() {
     };
     let r = run_vo(&scenarios().join("vo0"), &cfg, bad).unwrap();
     assert!(r.drift_pct > 3.5 && r.drift_pct < 6.5, "{r:?}");
+}
+
+#[test]
+fn an_odometry_step_no_vehicle_flies_is_refused() {
+    // One frame of the leg gets a roll 5 deg off (as a frame matched to the wrong attitude
+    // sample in a hard turn): projected with it, the ground moves about 3.5 m at 40 m, in
+    // 1/15 s, and a reference started on it would keep the error. The odometry must coast
+    // over it, not jump (PX4 SIH, 2026-12-22: a 14 m jump in 0.4 s left the homing 13 m
+    // off). (At 15 deg the tracks disagree and the frame is simply lost.)
+    let cfg = VisionConfig::sitl_default();
+    let dir = scenarios().join("vo0");
+    let truth = load_truth(&dir.join("truth.jsonl")).unwrap();
+    let mut src = ImageDirSource::open(&dir).unwrap();
+    let cam = CameraModel::new(&cfg.camera).unwrap();
+    let mut vo: Option<VisualOdometry> = None;
+    let (mut n, mut refused, mut worst_jump_m) = (0usize, 0usize, 0.0f64);
+    let mut prev: Option<[f64; 2]> = None;
+    while let Some(f) = src.next_frame().unwrap() {
+        let Some(t) = truth.get(&f.seq) else { continue };
+        let vo = vo.get_or_insert_with(|| VisualOdometry::new(cfg.vo.clone(), cam.clone(), t.xy()));
+        let mut pose = t.pose();
+        if n == 40 {
+            pose.attitude.roll += 5f64.to_radians();
+        }
+        let step = vo.process(&f.image, &pose).unwrap();
+        refused += usize::from(step.implausible);
+        if let Some(p) = prev {
+            worst_jump_m =
+                worst_jump_m.max((p[0] - step.position_m[0]).hypot(p[1] - step.position_m[1]));
+        }
+        prev = Some(step.position_m);
+        n += 1;
+    }
+    assert!(n > 60, "{n} frames");
+    assert!(
+        refused >= 1,
+        "the step was not refused (worst jump {worst_jump_m:.2} m)"
+    );
+    assert!(
+        worst_jump_m < 2.0,
+        "worst frame-to-frame jump {worst_jump_m:.2} m"
+    );
+    // The rest of the leg is still tracked within the drift target.
+    let r = run_vo(&dir, &cfg, InputErrors::default()).unwrap();
+    assert_eq!(r.lost, 0, "{r:?}");
 }
 
 #[test]

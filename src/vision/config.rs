@@ -129,6 +129,12 @@ pub struct VoConfig {
     /// its yaw estimate: without GPS, PX4's EKF pulled its yaw 14 deg off the truth within
     /// 20 s of the cut (towards its compass) while the rates held the heading.
     pub gyro_heading: bool,
+    /// A frame whose motion from the previous one implies more than this speed (plus
+    /// `inlier_m` of noise) is not believed: it coasts as a lost frame and restarts the
+    /// reference. Measured on PX4 SIH (2026-12-22): at the L's corner the odometry moved 14 m
+    /// in 0.4 s (a vehicle at 8 m/s), the homing's estimate was 13 m off from then on and its
+    /// shortcut broke the drift bound.
+    pub max_speed_m_s: f64,
 }
 
 impl Default for VoConfig {
@@ -143,6 +149,7 @@ impl Default for VoConfig {
             inlier_m: 0.5,
             sigma_per_m: 0.02,
             gyro_heading: true,
+            max_speed_m_s: 20.0,
         }
     }
 }
@@ -338,6 +345,9 @@ impl VisionConfig {
                 "vo.max_reference_shift = {}: in (0, 0.9)",
                 v.max_reference_shift
             ));
+        }
+        if !(v.max_speed_m_s.is_finite() && (1.0..=100.0).contains(&v.max_speed_m_s)) {
+            errors.push(format!("vo.max_speed_m_s = {}: 1..=100", v.max_speed_m_s));
         }
         if !(v.inlier_m > 0.0 && v.sigma_per_m >= 0.0) {
             errors.push(format!(

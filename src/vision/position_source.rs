@@ -195,6 +195,8 @@ pub struct VisionStats {
     pub gaps: u64,
     /// Frames without a pose at their time (skipped).
     pub no_pose: u64,
+    /// Frames whose tracked motion was faster than `vo.max_speed_m_s` (coasted instead).
+    pub vo_implausible: u64,
     /// Keyframes in the map.
     pub keyframes: usize,
     /// Relocalization queries, fixes, gate rejections.
@@ -506,6 +508,9 @@ impl Worker {
         if !step.lost {
             self.stats.tracked += 1;
             self.last_vel_m_s = step.vel_m_s;
+        }
+        if step.implausible {
+            self.stats.vo_implausible += 1;
         }
         self.vo_history.push_back((p.daemon_s, step.position_m));
         while self
@@ -1028,7 +1033,7 @@ impl PositionSource for VisionSource {
         let s = self.last_stats;
         Some(serde_json::json!({
             "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
-            "frame_errors": s.frame_errors, "no_pose": s.no_pose, "keyframes": s.keyframes,
+            "frame_errors": s.frame_errors, "no_pose": s.no_pose, "vo_implausible": s.vo_implausible, "keyframes": s.keyframes,
             "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
             "no_candidate": s.no_candidate, "not_verified": s.not_verified,
             "not_verified_inliers": s.not_verified_inliers, "backlog_dropped": s.backlog_dropped,

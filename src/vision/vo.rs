@@ -50,9 +50,12 @@ pub struct VoStep {
     pub inliers: usize,
     /// Whether this frame became the new tracking reference.
     pub new_reference: bool,
-    /// The frame could not be tracked (too few agreeing points): the position coasted on the
-    /// last velocity (the caller should widen its uncertainty).
+    /// The frame could not be tracked (too few agreeing points, or a motion faster than
+    /// `max_speed_m_s`): the position coasted on the last velocity (the caller should widen
+    /// its uncertainty).
     pub lost: bool,
+    /// The tracked motion was refused as faster than `max_speed_m_s` (then `lost` too).
+    pub implausible: bool,
 }
 
 struct Reference {
@@ -144,6 +147,7 @@ impl VisualOdometry {
             inliers: n,
             new_reference: true,
             lost,
+            implausible: false,
         })
     }
 
@@ -276,6 +280,17 @@ impl VisualOdometry {
                 reference.ground = good_ref;
             }
         }
+        // A motion no vehicle flies between two frames (all tracks agreeing on a wrong shift
+        // over repetitive ground, or an attitude off its frame in a hard turn) is not taken.
+        let mut implausible = false;
+        if let Some(d) = moved {
+            let step_m = (reference.position_m[0] + d[0] - self.position_m[0])
+                .hypot(reference.position_m[1] + d[1] - self.position_m[1]);
+            if step_m > self.cfg.max_speed_m_s * dt_s + self.cfg.inlier_m {
+                implausible = true;
+                moved = None;
+            }
+        }
         let mut lost = false;
         let mut new_reference = false;
         match moved {
@@ -321,6 +336,7 @@ impl VisualOdometry {
             inliers,
             new_reference,
             lost,
+            implausible,
         })
     }
 }
