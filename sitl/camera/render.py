@@ -68,6 +68,14 @@ class RenderOptions:
     min_height_m: float = 0.3    # the camera never gets closer to the ground (landing gear)
     relief_grid_px: int = 8      # relief: pixel spacing of the exactly ray-cast grid
     relief_newton_iters: int = 4  # relief: Newton iterations per grid node (3: 0.6 mm, 4: 1e-10 m)
+    # Sub-texel ground detail (flat ground): real ground has texture at every scale (gravel,
+    # blades of grass), the tiles stop at 0.125 m a texel. Below a few metres (more than
+    # detail_from_px image pixels per texel) a world-anchored value noise of two octaves
+    # (detail_cells_m) fades in, full at twice that, so that a landing's last metres show
+    # trackable ground instead of a smooth blur. 0 amplitude turns it off.
+    detail_amplitude: float = 0.25
+    detail_cells_m: tuple[float, float] = (0.02, 0.008)
+    detail_from_px: float = 8.0
 
 
 @dataclass
@@ -305,6 +313,10 @@ class Renderer:
             img = cv2.addWeighted(img, 1.0 - w, self._warp(pose, bbox, lvl + 1, what), w, 0.0)
             if w >= 0.5:
                 lvl += 1
+        if what == "gray":
+            detail = self._detail(pose)
+            if detail is not None:
+                img = np.clip(img.astype(np.float32) * detail, 0, 255).astype(np.uint8)
         if clamped:
             img[self._relief_haze(pose) if self.terrain.enabled else self._haze_mask(pose)] = self.opt.haze_dn if what == "gray" else int(Region.NONE)
         if what == "gray":
@@ -341,6 +353,51 @@ class Renderer:
         mx = (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den
         my = (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
         return cv2.remap(mos, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+    def _detail(self, pose: Pose) -> np.ndarray | None:
+        """Multiplicative sub-texel detail for a flat-ground frame (float32 H x W), or None
+        when the texels are coarse enough on the image (the usual case above ~7 m)."""
+        if self.opt.detail_amplitude <= 0.0 or self.terrain.enabled:
+            return None
+        gsd = self.gsd_m(pose)
+        if not (math.isfinite(gsd) and gsd > 0.0):
+            return None
+        px_per_texel = self.world.cfg.res_m_px / gsd
+        fade = min(1.0, max(0.0, (px_per_texel - self.opt.detail_from_px) / self.opt.detail_from_px))
+        if fade <= 0.0:
+            return None
+        # Ground point of every other pixel (half resolution, then resized: the cells are
+        # several pixels wide whenever the detail shows).
+        gu, gv = self.cam.undistorted_grid()
+        gu, gv = gu[::2, ::2].astype(np.float64), gv[::2, ::2].astype(np.float64)
+        hm = np.linalg.inv(homography_ground_to_image(pose, self.cam))
+        den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gx = (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den
+            gy = (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
+        ok = np.isfinite(gx) & np.isfinite(gy)
+        gx, gy = np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+        seed = int(self.world.cfg.seed)
+        total = np.zeros(gx.shape, np.float64)
+        weights = (0.6, 0.4)
+        for octave, (cell_m, wgt) in enumerate(zip(self.opt.detail_cells_m, weights)):
+            fx, fy = gx / cell_m, gy / cell_m
+            ix, iy = np.floor(fx), np.floor(fy)
+            tx, ty = fx - ix, fy - iy
+            tx, ty = tx * tx * (3 - 2 * tx), ty * ty * (3 - 2 * ty)
+            ix, iy = ix.astype(np.int64), iy.astype(np.int64)
+
+            def h(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+                x = (a * 73856093) ^ (b * 19349663) ^ (seed * 83492791 + octave * 2654435761)
+                x = (x ^ (x >> 13)) * 1274126177
+                return ((x ^ (x >> 16)) & 0xFFFF).astype(np.float64) / 65535.0
+
+            top = h(ix, iy) * (1 - tx) + h(ix + 1, iy) * tx
+            bottom = h(ix, iy + 1) * (1 - tx) + h(ix + 1, iy + 1) * tx
+            total += wgt * (top * (1 - ty) + bottom * ty)
+        factor = 1.0 + 2.0 * self.opt.detail_amplitude * fade * (total - 0.5)
+        factor = np.where(ok, factor, 1.0).astype(np.float32)
+        return cv2.resize(factor, (self.cam.width_px, self.cam.height_px), interpolation=cv2.INTER_LINEAR)
 
     def _relief_haze(self, pose: Pose) -> np.ndarray:
         """Relief: pixels whose line of sight misses the terrain or exceeds max_range_m."""

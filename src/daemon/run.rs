@@ -295,10 +295,10 @@ const MIN_VISION_HEIGHT_M: f64 = 2.0;
 /// The same during an outage: the vision feed is the autopilot's only position aid down to
 /// the touchdown. With the 2 m floor the feed stopped in a PX4 SIH landing over home at 2 m;
 /// EKF2 dead-reckoned the last 2 m (about 6 s; its tilt is 2-3 deg off on vision alone), the
-/// vehicle slid 10 m sideways and touched down 13 m from home (2026-12-22). Lower is not
-/// better with the SITL camera: its ground texture is 0.125 m a texel, and below about 1 m
-/// the odometry saw no motion while the vehicle slid 12 m (a floor of 0.2 m).
-const MIN_VISION_HEIGHT_OUTAGE_M: f64 = 1.0;
+/// vehicle slid 10 m sideways and touched down 13 m from home (2026-12-22); with 1 m it
+/// still slid 5-8 m in the last metre (PX4 SIH takes 5-6 s for it). The odometry itself
+/// needs more than 0.5 m.
+const MIN_VISION_HEIGHT_OUTAGE_M: f64 = 0.6;
 
 /// ATTITUDE rate asked for at least when the vision pipeline runs, Hz.
 const VISION_ATTITUDE_HZ: f32 = 50.0;

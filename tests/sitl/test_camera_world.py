@@ -172,3 +172,28 @@ def test_the_tilt_envelope_holds_every_tilted_footprint() -> None:
     for roll_deg, pitch_deg in ((35.0, 0.0), (-20.0, 33.0), (0.0, -38.0), (25.0, 25.0)):
         fp, _ = r.footprint(Pose(0.0, 10.0, -20.0, 30.0, np.radians(roll_deg), np.radians(pitch_deg), 0.4))
         assert env[0] <= fp[0] + 1e-6 and env[1] <= fp[1] + 1e-6 and env[2] >= fp[2] - 1e-6 and env[3] >= fp[3] - 1e-6, (roll_deg, pitch_deg, fp, env)
+
+
+def test_sub_texel_detail_shows_only_near_the_ground_and_moves_with_it(world: World) -> None:
+    """Below a few metres the 0.125 m texels alone leave nothing to track (the odometry saw no
+    motion in a PX4 SIH landing's last metre): the detail fades in there, is anchored to the
+    ground (a 2 cm move shifts it by 2 cm of image), and leaves higher views unchanged."""
+    from sitl.camera import RenderOptions
+
+    cam = CameraModel(640, 480, hfov_deg=90.0)
+    plain = Renderer(world, cam, options=RenderOptions(detail_amplitude=0.0))
+    detailed = Renderer(world, cam)
+
+    def pose(x: float, h: float) -> Pose:
+        return Pose(t_s=0.0, x_e_m=x, y_n_m=2.0, z_u_m=h, roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0)
+
+    high_a, _ = plain.ideal(pose(3.0, 30.0))
+    high_b, _ = detailed.ideal(pose(3.0, 30.0))
+    assert np.array_equal(high_a, high_b)
+    low_plain, _ = plain.ideal(pose(3.0, 1.0))
+    low, _ = detailed.ideal(pose(3.0, 1.0))
+    moved, _ = detailed.ideal(pose(3.02, 1.0))
+    assert float(low.std()) > 2.0 * float(low_plain.std()), (low.std(), low_plain.std())
+    (dx, dy), _ = cv2.phaseCorrelate(low.astype(np.float64), moved.astype(np.float64))
+    expected_px = 0.02 * cam.fx_px / 1.0
+    assert abs(np.hypot(dx, dy) - expected_px) < 1.0, (dx, dy, expected_px)
