@@ -296,7 +296,7 @@ const MIN_VISION_HEIGHT_M: f64 = 2.0;
 /// the touchdown. With the 2 m floor the feed stopped in a PX4 SIH landing over home at 2 m;
 /// EKF2 dead-reckoned the last 2 m (about 6 s; its tilt is 2-3 deg off on vision alone), the
 /// vehicle slid 10 m sideways and touched down 13 m from home (2026-12-22); with 1 m it
-/// still slid 5-8 m in the last metre (PX4 SIH takes 5-6 s for it). The odometry itself
+/// still slid 5-8 m in the last metre (PX4 SIH takes 2-6 s for it). The odometry itself
 /// needs more than 0.5 m.
 const MIN_VISION_HEIGHT_OUTAGE_M: f64 = 0.6;
 
