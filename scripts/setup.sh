@@ -20,7 +20,10 @@ if [ "$(id -u)" != 0 ] && command -v sudo >/dev/null 2>&1; then SUDO=sudo; fi
 # 4.6 development files plus clang / libclang (the opencv crate generates its bindings with
 # libclang at build time). About 2 min and ~500 MB the first time. Chromium: the headless
 # browser of the HTML report's test (tests/python/test_html_report.py).
-APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv libopencv-dev clang libclang-dev chromium)
+# GStreamer's base plugins (tcpclientsrc, rawvideoparse, appsink): the camera device path's test
+# (tests/sitl/test_camera_device.py; libopencv's videoio only recommends them).
+APT_PACKAGES=(build-essential pkg-config python3 python3-pip python3-venv libopencv-dev clang libclang-dev chromium
+  gstreamer1.0-plugins-base)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -104,6 +104,13 @@ def short_scenario(cut_s: float = 24.0, extra_events: Optional[list] = None, tak
     }
 
 
+def gst_raw_pipeline(port: int, width_px: int = 640, height_px: int = 480) -> str:
+    """The ``vision.frames`` address of the renderer's raw camera stream on ``port``: a
+    GStreamer pipeline as a real camera's would be (v4l2src in its place), newest frame only."""
+    return (f"gst:tcpclientsrc host=127.0.0.1 port={port} ! rawvideoparse width={width_px} "
+            f"height={height_px} format=gray8 ! appsink drop=true max-buffers=1 sync=false")
+
+
 @dataclass
 class Flight:
     flavour: str
@@ -134,6 +141,14 @@ class Flight:
     fake's true pose and streams it to the daemon (`estimator.source = "vision"`), instead of
     the simulation-only odometry made from the truth."""
     camera_rate_hz: float = 15.0
+    camera_device: bool = False
+    """With ``vision``: the frames reach the daemon as a real camera's do, the renderer's raw
+    pixel stream (no header, no timestamp) through a GStreamer pipeline (``gst:tcpclientsrc !
+    rawvideoparse ! appsink``), stamped by the daemon when read, less its configured
+    ``[vision.camera] latency_ms``."""
+    camera_device_latency_ms: float = 0.0
+    """With ``camera_device``: the renderer holds each frame this long before it sends it (a
+    camera's delivery latency)."""
     kill_camera_at_s: Optional[float] = None
     """Kill the camera renderer at this time (a camera failure in flight)."""
     camera_seed: int = 1
@@ -512,6 +527,11 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         cfg["estimator"] = {"source": "vision", "simulation": False}
         del cfg["estimator.sitl"]
         cfg["vision"] = {"frames": f"sitl:127.0.0.1:{camera_port}"}
+        if flight.camera_device:
+            cfg["vision"] = {"frames": gst_raw_pipeline(camera_port)}
+            # The renderer's camera (sitl/camera defaults), as a calibration would give it.
+            cfg["vision.camera"] = {"width_px": 640, "height_px": 480, "fx_px": 320.0, "fy_px": 320.0,
+                                    "cx_px": 319.5, "cy_px": 239.5, "latency_ms": 0.0}
         # Attitude at 50 Hz: a frame's attitude is interpolated between ATTITUDE samples,
         # and at 30 m height 0.01 rad of attitude error is 0.3 m on the ground.
         cfg["link"]["telemetry_hz"] = 50.0
@@ -541,7 +561,10 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
         # The renderer listens for the fake's truth (UDP) and serves frames (TCP); the daemon
         # connects to it and retries until it is up.
         renderer = subprocess.Popen(
-            [sys.executable, str(RENDERER), "--pose-udp-port", str(truth_port), "--tcp-port", str(camera_port),
+            [sys.executable, str(RENDERER), "--pose-udp-port", str(truth_port),
+             *(["--tcp-port", "0", "--raw-tcp-port", str(camera_port),
+                "--raw-latency-ms", str(flight.camera_device_latency_ms)]
+               if flight.camera_device else ["--tcp-port", str(camera_port)]),
              "--rate-hz", str(flight.camera_rate_hz), "--seed", str(flight.camera_seed),
              "--truth-out", str(workdir / "camera_truth.jsonl"), "--log-level", "WARNING",
              *(["--relief-m", str(flight.relief_m), "--terrain-seed", str(flight.terrain_seed)]

@@ -79,6 +79,30 @@ enum Command {
         #[arg(long)]
         free_k3: bool,
     },
+    /// Measure a live camera source's delivery latency against the exposure time its frames
+    /// carry (the SITL renderer's raw stream with `--raw-stamp`): how late the stamps are
+    /// with `camera.latency_ms` subtracted (docs/vision.md, "A real camera device").
+    CameraLatency {
+        /// The source, as `vision.frames` (e.g. `gst:tcpclientsrc port=5611 ! rawvideoparse
+        /// width=640 height=480 format=gray8 ! appsink drop=true max-buffers=1 sync=false`).
+        #[arg(long)]
+        frames: String,
+        /// A daemon configuration: its `[vision.camera]` size and `latency_ms`.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The latency to subtract, ms (overrides the configuration's `camera.latency_ms`).
+        #[arg(long)]
+        latency_ms: Option<f64>,
+        /// Frames to measure.
+        #[arg(long, default_value_t = 200)]
+        frames_n: usize,
+        /// Frames read and not measured first (a starting pipeline delivers what queued).
+        #[arg(long, default_value_t = 5)]
+        warm_up: usize,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Check a configuration file: every problem is listed with its key and value.
     CheckConfig {
         /// The file (TOML).
@@ -213,6 +237,21 @@ fn main() -> Result<()> {
         Command::BenchStep(args) => cmd_bench_step(args),
         Command::Compare(args) => cmd_compare(args),
         Command::CheckConfig { path } => cmd_check_config(&path),
+        Command::CameraLatency {
+            frames,
+            config,
+            latency_ms,
+            frames_n,
+            warm_up,
+            json,
+        } => cmd_camera_latency(
+            &frames,
+            config.as_deref(),
+            latency_ms,
+            frames_n,
+            warm_up,
+            json,
+        ),
         Command::Calibrate {
             images,
             board,
@@ -671,6 +710,73 @@ fn cmd_compare(args: Table1Args) -> Result<()> {
 /// `check-config`: three stages, each only if the one before passed: the file (a regular
 /// file, not too big), the configuration itself (parse and ranges), and the machine (state
 /// directory writable, link host resolvable, serial device present).
+fn cmd_camera_latency(
+    frames: &str,
+    config: Option<&std::path::Path>,
+    latency_ms: Option<f64>,
+    frames_n: usize,
+    warm_up: usize,
+    json: bool,
+) -> Result<()> {
+    use homeward::vision::{latency, source::FrameAddress};
+    let camera = match config {
+        Some(path) => {
+            let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
+            let cfg = homeward::daemon::config::parse(&text).map_err(|errors| {
+                anyhow::anyhow!(
+                    "{}: {} problem(s), first: {}",
+                    path.display(),
+                    errors.len(),
+                    { errors.first().map(ToString::to_string).unwrap_or_default() }
+                )
+            })?;
+            cfg.vision_config().camera
+        }
+        None => homeward::vision::config::CameraConfig::sitl_default(),
+    };
+    let latency_ms = latency_ms.unwrap_or(camera.latency_ms);
+    if !(latency_ms.is_finite() && (0.0..=1000.0).contains(&latency_ms)) {
+        bail!("--latency-ms {latency_ms}: must be within 0-1000 ms");
+    }
+    if frames_n == 0 {
+        bail!("--frames-n: at least 1");
+    }
+    let address = FrameAddress::parse(frames).with_context(|| format!("--frames {frames:?}"))?;
+    let (epoch, epoch_ns) = (std::time::Instant::now(), latency::monotonic_ns());
+    let lat = std::time::Duration::from_secs_f64(latency_ms / 1000.0);
+    let mut source = address
+        .open(epoch, (camera.width_px, camera.height_px), lat)
+        .with_context(|| format!("--frames {frames:?}"))?;
+    let r = latency::measure(source.as_mut(), epoch_ns, lat, frames_n, warm_up)
+        .with_context(|| format!("--frames {frames:?}"))?;
+    let mut out = io::stdout().lock();
+    if json {
+        serde_json::to_writer(&mut out, &r).context("stdout")?;
+        writeln!(out).context("stdout")?;
+    } else {
+        writeln!(
+            out,
+            "{} frames ({} without a time strip, {} skipped by the source)\n\
+             delivery (exposure to read): p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms\n\
+             stamp error with latency_ms = {:.1}: p50 {:+.1} ms, |p95| {:.1} ms, |max| {:.1} ms\n\
+             suggested [vision.camera] latency_ms = {:.0}",
+            r.frames,
+            r.frames_without_strip,
+            r.frames_skipped,
+            r.delivery_ms_p50,
+            r.delivery_ms_p95,
+            r.delivery_ms_max,
+            r.latency_ms,
+            r.stamp_error_ms_p50,
+            r.stamp_error_ms_abs_p95,
+            r.stamp_error_ms_abs_max,
+            r.delivery_ms_p50
+        )
+        .context("stdout")?;
+    }
+    Ok(())
+}
+
 fn cmd_check_config(path: &std::path::Path) -> Result<()> {
     let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
     let errors = match homeward::daemon::config::parse(&text) {

@@ -37,6 +37,7 @@ from .protocol import PIXEL_BGR8, PIXEL_GRAY8, FrameHeader
 from .regions import Region
 from .render import Frame, Renderer, RenderOptions
 from .sensor import SensorConfig, SensorModel
+from . import timestrip
 from .server import FrameServer
 from .world import World, WorldConfig
 
@@ -105,6 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="write frames as PNG + timestamps.csv + camera.json into DIR")
     g.add_argument("--truth-out", help="write ground-truth poses keyed by frame seq (JSON lines)")
     g.add_argument("--png-compression", type=int, default=1)
+    g.add_argument("--raw-tcp-port", type=int, default=None,
+                   help="also serve the frames as a camera's raw byte stream (pixels only, no header: "
+                        "GStreamer's tcpclientsrc ! rawvideoparse reads it; 0 = ephemeral)")
+    g.add_argument("--raw-latency-ms", type=float, default=0.0,
+                   help="hold each raw frame this long before it is sent (a camera's delivery latency)")
+    g.add_argument("--raw-stamp", action="store_true",
+                   help="write each raw frame's exposure instant into its top 16 rows (timestrip.py)")
     g = p.add_argument_group("timing")
     g.add_argument("--rate-hz", type=float, default=20.0, help="frame rate (10-30 Hz typical; default 20)")
     g.add_argument("--max-frames", type=int, default=0, help="stop after N frames (0 = no limit)")
@@ -154,6 +162,7 @@ class App:
         self.renderer = Renderer(self.world, self.cam, self.sensor, RenderOptions(max_range_m=a.max_range_m))
         self.stop = threading.Event()
         self.server: FrameServer | None = None
+        self.raw_server: FrameServer | None = None
         self.truth: TextIO | None = None
         self.ts_file: TextIO | None = None
         self.seq = 0
@@ -164,6 +173,12 @@ class App:
         a = self.a
         if stream_port is not None:
             self.server = FrameServer(stream_port).start()
+        if a.raw_tcp_port is not None:
+            if not 0.0 <= a.raw_latency_ms <= 1000.0:
+                raise SystemExit(f"--raw-latency-ms {a.raw_latency_ms}: must be within 0-1000")
+            held = math.ceil(a.raw_latency_ms / 1000.0 * a.rate_hz) + 3
+            self.raw_server = FrameServer(a.raw_tcp_port, queue_frames=held,
+                                          delay_s=a.raw_latency_ms / 1000.0).start()
         if a.truth_out:
             d = os.path.dirname(os.path.abspath(a.truth_out))
             os.makedirs(d, exist_ok=True)
@@ -184,14 +199,16 @@ class App:
                 "files": "<seq:06d>.png, listed in timestamps.csv"}
 
     def close_outputs(self) -> None:
-        if self.server is not None:
-            self.server.close()
+        for srv in (self.server, self.raw_server):
+            if srv is not None:
+                srv.close()
         for f in (self.truth, self.ts_file):
             if f is not None:
                 f.close()
 
-    def emit_frame(self, pose: Pose, fr: Frame) -> None:
-        """Send / write one rendered frame and its truth record."""
+    def emit_frame(self, pose: Pose, fr: Frame, shutter_ns: int | None = None) -> None:
+        """Send / write one rendered frame and its truth record; ``shutter_ns`` is the host's
+        monotonic instant the frame was exposed (its rendering began), for the raw stream."""
         a = self.a
         seq = self.seq
         t_us = int(round(fr.t_s * 1e6))
@@ -202,6 +219,9 @@ class App:
                               self.cam.fx_px, self.cam.fy_px, self.cam.cx_px, self.cam.cy_px, self.cam.k1, self.cam.k2,
                               int(round(fr.exposure_s * 1e6)))
             self.server.publish(hdr.pack() + np.ascontiguousarray(img).tobytes())
+        if self.raw_server is not None:
+            raw = timestrip.write(img, shutter_ns or time.monotonic_ns()) if a.raw_stamp else img
+            self.raw_server.publish(np.ascontiguousarray(raw).tobytes())
         if self.ts_file is not None:
             name = f"{seq:06d}.png"
             cv2.imwrite(os.path.join(a.out, name), img, [cv2.IMWRITE_PNG_COMPRESSION, a.png_compression])
@@ -255,7 +275,8 @@ class App:
         buf = PoseBuffer()
         rx = UdpPoseReceiver(buf, port).start()
         self.open_outputs(DEFAULT_TCP_PORT if a.tcp_port is None else a.tcp_port)
-        emit("listening", tcp_port=self.server.port if self.server else None, udp_port=rx.port)
+        emit("listening", tcp_port=self.server.port if self.server else None, udp_port=rx.port,
+             raw_tcp_port=self.raw_server.port if self.raw_server else None)
         log.info("live: poses on udp 127.0.0.1:%d, frames on tcp 127.0.0.1:%d at %.1f Hz", rx.port,
                  self.server.port if self.server else -1, a.rate_hz)
         period = 1.0 / a.rate_hz
@@ -282,10 +303,11 @@ class App:
                     k_new = math.floor(newest * a.rate_hz + 1e-9)
                     skipped += k_new - k
                     k, t_frame = k_new, k_new / a.rate_hz
-                t_start = time.monotonic()
+                shutter_ns = time.monotonic_ns()
+                t_start = shutter_ns / 1e9
                 pose = buf.pose_at(t_frame)
                 fr = self.renderer.render(pose, t_frame, pose_at=buf.pose_at, color=a.color)
-                self.emit_frame(pose, fr)
+                self.emit_frame(pose, fr, shutter_ns)
                 k += 1
                 p0 = buf.pose_at(t_frame - 0.5)
                 vel = ((pose.x_e_m - p0.x_e_m) / 0.5, (pose.y_n_m - p0.y_n_m) / 0.5)
@@ -327,17 +349,19 @@ class App:
     def run_offline(self) -> int:
         a = self.a
         tr = self.trajectory()
-        if not (a.out or a.tcp_port is not None or a.truth_out):
+        if not (a.out or a.tcp_port is not None or a.raw_tcp_port is not None or a.truth_out):
             if a.write_trajectory:
                 emit("done", frames=0, trajectory=a.write_trajectory, poses=len(tr))
                 return 0
             raise SystemExit("offline mode needs --out DIR and/or --tcp-port and/or --truth-out")
         self.open_outputs(a.tcp_port)
-        if self.server is not None:
-            emit("listening", tcp_port=self.server.port, udp_port=None)
-            if a.wait_client_s > 0 and not self.server.wait_client(a.wait_client_s):
+        if self.server is not None or self.raw_server is not None:
+            emit("listening", tcp_port=self.server.port if self.server else None, udp_port=None,
+                 raw_tcp_port=self.raw_server.port if self.raw_server else None)
+            waited = self.server or self.raw_server
+            if a.wait_client_s > 0 and not waited.wait_client(a.wait_client_s):
                 log.warning("no client after %.1f s; rendering anyway", a.wait_client_s)
-        realtime = a.realtime or self.server is not None
+        realtime = a.realtime or self.server is not None or self.raw_server is not None
         k0 = math.ceil(tr.t_start_s * a.rate_hz - 1e-9)
         k1 = math.floor(tr.t_end_s * a.rate_hz + 1e-9)
         wall0 = time.monotonic()
@@ -350,8 +374,9 @@ class App:
                     delay = wall0 + (k - k0) / a.rate_hz - time.monotonic()
                     if delay > 0:
                         self.stop.wait(delay)
+                shutter_ns = time.monotonic_ns()
                 pose = tr.pose_at(t)
-                self.emit_frame(pose, self.renderer.render(pose, t, pose_at=tr.pose_at, color=a.color))
+                self.emit_frame(pose, self.renderer.render(pose, t, pose_at=tr.pose_at, color=a.color), shutter_ns)
         finally:
             self.close_outputs()
         emit("done", frames=self.seq, out=a.out, truth=a.truth_out)

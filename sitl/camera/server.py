@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
+import time
 from collections import deque
 
 log = logging.getLogger("camera.server")
@@ -21,7 +22,7 @@ class FrameServer:
     """Listen on ``host:port`` (port 0 = ephemeral; see :attr:`port`) and send published frames."""
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1", queue_frames: int = 3,
-                 send_timeout_s: float = 2.0) -> None:
+                 send_timeout_s: float = 2.0, delay_s: float = 0.0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
@@ -29,8 +30,10 @@ class FrameServer:
         self.sock.settimeout(0.2)
         self.port: int = self.sock.getsockname()[1]
         self.send_timeout_s = send_timeout_s
+        # Each frame is held this long after it is published (a camera's delivery latency).
+        self.delay_s = max(0.0, delay_s)
         self._client: socket.socket | None = None
-        self._queue: deque[bytes] = deque(maxlen=max(1, queue_frames))
+        self._queue: deque[tuple[float, bytes]] = deque(maxlen=max(1, queue_frames))
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self.stats = {"clients": 0, "disconnects": 0, "frames_sent": 0, "frames_dropped": 0}
@@ -60,7 +63,7 @@ class FrameServer:
                 return False
             if len(self._queue) == self._queue.maxlen:
                 self.stats["frames_dropped"] += 1
-            self._queue.append(frame_bytes)
+            self._queue.append((time.monotonic() + self.delay_s, frame_bytes))
             self._cv.notify_all()
             return True
 
@@ -105,7 +108,11 @@ class FrameServer:
                 self._cv.wait_for(lambda: (self._queue and self._client is not None) or self._stop.is_set(), 0.2)
                 if self._stop.is_set() or not self._queue or self._client is None:
                     continue
-                data = self._queue.popleft()
+                due, _ = self._queue[0]
+                if due > time.monotonic():
+                    self._cv.wait(due - time.monotonic())
+                    continue
+                _, data = self._queue.popleft()
                 conn = self._client
             try:
                 conn.sendall(data)

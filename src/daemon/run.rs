@@ -439,7 +439,8 @@ impl Daemon {
                 let epoch = started.into_std();
                 let vision = cfg.vision_config();
                 let size_px = (vision.camera.width_px, vision.camera.height_px);
-                let opener: Opener = Box::new(move || address.open(epoch, size_px));
+                let latency = std::time::Duration::from_secs_f64(vision.camera.latency_ms / 1000.0);
+                let opener: Opener = Box::new(move || address.open(epoch, size_px, latency));
                 let (src, feed) =
                     VisionSource::start_with(vision, opener, reopen).context("vision pipeline")?;
                 pose_feed = Some(feed);

@@ -112,7 +112,9 @@ impl Calibration {
              # OpenCV [k1, k2, p1, p2, k3]\n\
              distortion = [{:.6}, {:.6}, {:.6}, {:.6}, {:.6}]\n\
              # Camera mount relative to nadir (FRD roll, pitch, yaw, degrees): measure and set.\n\
-             mount_rpy_deg = [0.0, 0.0, 0.0]\n",
+             mount_rpy_deg = [0.0, 0.0, 0.0]\n\
+             # Delivery latency, exposure to arrival, ms: measure (`homeward camera-latency`).\n\
+             latency_ms = 0.0\n",
             self.used.len(),
             self.skipped.len(),
             self.rms_px,
@@ -267,6 +269,7 @@ fn calibrate_with(
         cy_px: at(1, 2)?,
         distortion,
         mount_rpy_deg: [0.0; 3],
+        latency_ms: 0.0,
     };
     let finite = [
         camera.fx_px,

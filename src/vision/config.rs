@@ -26,6 +26,13 @@ pub struct CameraConfig {
     /// nose), FRD Euler roll, pitch, yaw, degrees; `[0, 0, 0]` is the nadir mount.
     #[serde(default)]
     pub mount_rpy_deg: [f64; 3],
+    /// Delivery latency of a live camera (`device:`, `gst:`), ms: from the exposure's middle
+    /// to the frame's arrival in the daemon. Subtracted from the host time a live frame is
+    /// stamped with, so that the attitude and position looked up for it are the exposure's.
+    /// 0 (the default) for the SITL stream and replays, which carry their exposure time.
+    /// Measure it: `homeward camera-latency` (docs/vision.md, "A real camera device").
+    #[serde(default)]
+    pub latency_ms: f64,
 }
 
 impl CameraConfig {
@@ -40,6 +47,7 @@ impl CameraConfig {
             cy_px: 239.5,
             distortion: [0.0; 5],
             mount_rpy_deg: [0.0; 3],
+            latency_ms: 0.0,
         }
     }
 
@@ -49,6 +57,12 @@ impl CameraConfig {
     }
 
     fn check(&self, errors: &mut Vec<String>) {
+        if !(self.latency_ms.is_finite() && (0.0..=1000.0).contains(&self.latency_ms)) {
+            errors.push(format!(
+                "camera.latency_ms = {}: must be within 0-1000 ms",
+                self.latency_ms
+            ));
+        }
         if !(16..=8192).contains(&self.width_px) {
             errors.push(format!(
                 "camera.width_px = {}: must be 16..=8192",

@@ -16,6 +16,7 @@
 //! * [`store`]: the keyframe map on disk, crash-safe (length + CRC-32 records, appended and
 //!   synced one by one; a cut or corrupt tail is truncated on open).
 //! * [`reloc`]: relocalization gated to the drift bound, RANSAC-verified.
+//! * [`latency`]: a live camera's delivery latency, measured against the SITL time strip.
 //! * [`eval`]: scoring against the SITL renderer's ground truth (benchmarks, tests).
 //! * [`ransac`]: the 2-D rigid RANSAC used by relocalization (seeded, deterministic).
 //! * [`position_source`]: [`position_source::VisionSource`], the daemon's `PositionSource`.
@@ -29,6 +30,7 @@ pub mod eval;
 pub mod geometry;
 pub mod heading;
 pub mod keyframes;
+pub mod latency;
 pub mod position_source;
 pub mod protocol;
 pub mod ransac;

@@ -291,17 +291,24 @@ impl FrameAddress {
     }
 
     /// Opens the source. `epoch` is the daemon's start: live devices stamp frames with the
-    /// host time since it ([`FrameClock::Host`]). `size_px` (width, height) is asked of live
-    /// devices (a camera that delivers another size is then refused frame by frame).
+    /// host time since it ([`FrameClock::Host`]), less the camera's delivery `latency`.
+    /// `size_px` (width, height) is asked of live devices (a camera that delivers another
+    /// size is then refused frame by frame).
     pub fn open(
         &self,
         epoch: Instant,
         size_px: (u32, u32),
+        latency: Duration,
     ) -> Result<Box<dyn FrameSource>, VisionError> {
         let src: Box<dyn FrameSource> = match self {
             Self::Sitl(a) => Box::new(SitlStreamSource::connect(a, Duration::from_secs(2))?),
             Self::Dir(d) => Box::new(ImageDirSource::open(d)?),
-            Self::Capture(t) => Box::new(VideoCaptureSource::open(t.clone(), epoch, size_px)?),
+            Self::Capture(t) => Box::new(VideoCaptureSource::open(
+                t.clone(),
+                epoch,
+                size_px,
+                latency,
+            )?),
         };
         if self.reopens() {
             // Live: the newest frame only, the backlog dropped.
@@ -569,12 +576,14 @@ impl CaptureTarget {
 
 /// OpenCV `VideoCapture`. Timestamps: for files, the position in the stream
 /// (`CAP_PROP_POS_MSEC`); for devices and pipelines, microseconds of the host's monotonic
-/// clock since `epoch` when the frame was read ([`FrameClock::Host`]; the consumer maps them
-/// onto the autopilot's clock). The delivery latency of the device is not subtracted.
+/// clock since `epoch` when the frame was read, less the device's delivery latency
+/// (`camera.latency_ms`: the exposure's middle, as well as it is known), on
+/// [`FrameClock::Host`] (the consumer maps them onto the autopilot's clock).
 pub struct VideoCaptureSource {
     target: CaptureTarget,
     cap: videoio::VideoCapture,
     epoch: Instant,
+    latency: Duration,
     seq: u64,
 }
 
@@ -588,11 +597,13 @@ impl std::fmt::Debug for VideoCaptureSource {
 }
 
 impl VideoCaptureSource {
-    /// Opens the target (asking devices for `size_px`); fails if OpenCV cannot.
+    /// Opens the target (asking devices for `size_px`); fails if OpenCV cannot. Live frames
+    /// are stamped `latency` before they were read.
     pub fn open(
         target: CaptureTarget,
         epoch: Instant,
         size_px: (u32, u32),
+        latency: Duration,
     ) -> Result<Self, VisionError> {
         let mut cap = match &target {
             CaptureTarget::Device(i) => videoio::VideoCapture::new(*i, videoio::CAP_V4L2)?,
@@ -615,6 +626,7 @@ impl VideoCaptureSource {
             target,
             cap,
             epoch,
+            latency,
             seq: 0,
         })
     }
@@ -644,7 +656,11 @@ impl FrameSource for VideoCaptureSource {
                 let ms = self.cap.get(videoio::CAP_PROP_POS_MSEC)?;
                 (ms.max(0.0) * 1000.0).round() as u64
             }
-            _ => self.epoch.elapsed().as_micros() as u64,
+            _ => self
+                .epoch
+                .elapsed()
+                .saturating_sub(self.latency)
+                .as_micros() as u64,
         };
         let seq = self.seq;
         self.seq += 1;
