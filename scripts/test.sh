@@ -57,10 +57,13 @@ else
   echo "no Python tests"
 fi
 echo "== Python package (one abi3 wheel by maturin) and homeward inspect"
-# Release profile, as scripts/run.sh builds it (the test profile's `cargo rustc` would make a
-# test harness, not a library). Installed into this Python, then tested against the CLI.
+# The dev profile, which has the test profile's settings (Cargo.toml), so that the
+# dependencies built for the tests above are reused (OpenCV's bindings above all): 14 s here
+# against 4.4 min for a release build (the test profile itself cannot be used: maturin's
+# `cargo rustc` would make a test harness of it). Users build the release wheel (the
+# README's "Python package"). Installed into this Python, then tested against the CLI.
 rm -f target/wheels/homeward-*.whl
-python3 -m maturin build --quiet --release --strip --compatibility linux -m python/Cargo.toml -o target/wheels
+python3 -m maturin build --quiet --profile dev --strip --compatibility linux -m python/Cargo.toml -o target/wheels
 python3 -m pip install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels/homeward-*.whl 2>/tmp/homeward-pip.err \
   || { grep -q externally-managed /tmp/homeward-pip.err && python3 -m pip install -q --disable-pip-version-check --break-system-packages --force-reinstall --no-deps target/wheels/homeward-*.whl; } \
   || { cat /tmp/homeward-pip.err >&2; exit 1; }

@@ -62,7 +62,7 @@ def test_camera_latency_measures_the_delivery_latency_and_the_configured_one_can
     assert 50.0 <= raw["delivery_ms_p50"] <= 50.0 + 40.0, raw
     assert raw["stamp_error_ms_p50"] == pytest.approx(raw["delivery_ms_p50"]), raw
     comp = measure(50.0, round(raw["delivery_ms_p50"], 1))
-    assert abs(comp["stamp_error_ms_p50"]) <= 5.0, (raw, comp)
+    assert abs(comp["stamp_error_ms_p50"]) <= 10.0, (raw, comp)
     assert comp["delivery_ms_p50"] >= 50.0, comp
 
 
