@@ -114,6 +114,8 @@ struct Script {
     take_off: bool,
     /// The position source goes quiet from here on (the camera died).
     source_quiet_s: Option<f64>,
+    /// ... and speaks again from here (the camera back).
+    source_back_s: Option<f64>,
     /// A pilot's mode change to POSCTL here (an RC switch).
     pilot_posctl_s: Option<f64>,
     /// Both directions of the link dead over [from, to) (a radio drop).
@@ -146,6 +148,8 @@ struct Log {
     touchdown: Option<(f64, f64, f64)>,
     /// HEARTBEATs sent: (t_s, phase).
     heartbeats: Vec<(f64, Phase)>,
+    /// VISION_POSITION_ESTIMATE received: t_s.
+    vision: Vec<f64>,
 }
 
 impl Log {
@@ -308,6 +312,7 @@ impl Px4Sim {
             return;
         }
         match msg {
+            MavMessage::VISION_POSITION_ESTIMATE(_) => self.log.vision.push(t),
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => {
                 let velocity_only = sp.type_mask.bits() & 0b111 == 0b111;
                 let target = if velocity_only {
@@ -646,6 +651,7 @@ async fn fly(name: &str, script: Script) -> Log {
     let (peer_tx, mut peer_rx) = tokio::sync::mpsc::unbounded_channel::<MemoryPeer>();
     let stop_s = script.stop_s;
     let quiet_s = script.source_quiet_s;
+    let back_s = script.source_back_s;
     let kill_restart_s = script.kill_restart_s;
     let vehicle = async move {
         let mut sim = Px4Sim::new(script);
@@ -662,7 +668,8 @@ async fn fly(name: &str, script: Script) -> Log {
                     let t = sim.t();
                     if let Ok(mut s) = shared.lock() {
                         s.position = EnuM::new(sim.east_m, sim.north_m);
-                        s.quiet = quiet_s.is_some_and(|q| t >= q);
+                        s.quiet = quiet_s.is_some_and(|q| t >= q)
+                            && !back_s.is_some_and(|b| t >= b);
                     }
                     if t >= stop_s {
                         if let Some(s) = stop.take() {
@@ -854,6 +861,50 @@ async fn a_quiet_position_source_flies_on_a_second_brakes_and_lands_after_two(ap
     }
 }
 
+/// The camera dies mid-homing (the daemon hands back: LAND, the feed stopped, ArduPilot on
+/// source set 1), the daemon is killed during that landing and restarted, and the camera is
+/// back. The restarted daemon must keep the hand-back as it was: no estimates, ArduPilot
+/// not back on source set 2 (its LAND would then fly on an odometry that started again from
+/// nowhere).
+async fn a_hand_back_with_the_feed_stopped_stays_so_across_a_restart(ap: Ap) {
+    let mut script = mission_script(ap);
+    let (quiet, kill_s, back, restart_s) = (50.0, 53.0, 54.0, 55.0);
+    script.source_quiet_s = Some(quiet);
+    script.source_back_s = Some(back);
+    script.kill_restart_s = Some((kill_s, restart_s));
+    script.stop_s = 100.0;
+    let log = fly(&format!("handback-restart-{ap:?}"), script).await;
+    let land = log.land_request_after(quiet);
+    assert!(
+        land.is_some_and(|t| t < kill_s),
+        "LAND at {land:?}, before the kill at {kill_s}"
+    );
+    // (ArduPilot's pre-outage echo of its own position may run until the restarted daemon
+    // has seen the GPS lost: a second.)
+    let fed: Vec<_> = log
+        .vision
+        .iter()
+        .filter(|&&t| t > restart_s + 2.0)
+        .collect();
+    assert!(
+        fed.is_empty(),
+        "{} estimates fed after the restart, from {:?}",
+        fed.len(),
+        fed.first()
+    );
+    assert!(
+        !log.source_sets.iter().any(|s| s.0 > restart_s && s.1 == 2),
+        "source set 2 after the restart: {:?}",
+        log.source_sets
+    );
+    assert_eq!(
+        log.offboard_requests_after(restart_s),
+        0,
+        "{:?}",
+        log.set_mode
+    );
+}
+
 async fn a_pilot_mode_change_ends_the_setpoints_at_once_and_for_good(ap: Ap) {
     let mut script = mission_script(ap);
     let pilot = 48.0;
@@ -967,6 +1018,16 @@ async fn a_daemon_killed_in_control_never_takes_control_back_after_its_restart(a
                 "mode commands into PX4's failsafe: {:?}",
                 log.set_mode
             );
+            // Nor estimates: fed, they keep PX4's position valid, and its Hold (the offboard
+            // loss's) goes on instead of its no-aid failsafe's landing (fake SITL under load,
+            // 2026-12-22: Hold for the 13 s to the end of the flight).
+            let fed: Vec<_> = log.vision.iter().filter(|&&t| t > restart_s).collect();
+            assert!(
+                fed.is_empty(),
+                "{} estimates fed after the restart, from {:?}",
+                fed.len(),
+                fed.first()
+            );
         }
         Ap::ArduPilot => {
             let land = log.land_request_after(restart_s);
@@ -1076,6 +1137,7 @@ both_flavours!(
     a_daemon_stopped_while_homing_hands_back_with_land_before_it_exits,
     a_gps_loss_on_the_ground_never_takes_control,
     a_daemon_killed_in_control_never_takes_control_back_after_its_restart,
+    a_hand_back_with_the_feed_stopped_stays_so_across_a_restart,
     a_gps_loss_after_a_landing_while_still_armed_never_takes_control,
 );
 

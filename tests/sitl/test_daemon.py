@@ -198,6 +198,8 @@ def test_a_daemon_killed_while_in_control_hands_back_when_it_restarts(flavour: s
         assert restarted[0]["action"] == "LAND", restarted
     if restarted[0]["action"] == "none":
         assert not any(e["event"] == "command" for e in after), [e for e in after if e["event"] == "command"]
+        # Nor estimates (they kept PX4's failsafe Hold hovering: CI load, 2026-12-22).
+        assert any(e["event"] == "feed_stopped" for e in after), [e["event"] for e in after]
     assert not any(e["event"] == "command" and e.get("command") == "RequestControl" for e in after)
     assert any(e["event"] == "phase" and e.get("resumed") and e.get("phase") == "handed back" for e in after), \
         [e for e in after if e["event"] == "phase"]

@@ -155,7 +155,13 @@ impl Daemon {
         };
         let result = match self.phase {
             Phase::Yielded => write(json!({"yielded": true, "wall_s": wall_s()})),
-            Phase::HandedBack => write(json!({"handed_back": true, "wall_s": wall_s()})),
+            // With whether the estimates' feed was stopped (a failed homing): a restart must
+            // not start it again under the autopilot's landing.
+            Phase::HandedBack => write(json!({
+                "handed_back": true,
+                "feed_stopped": self.feed.stopped.is_some(),
+                "wall_s": wall_s()
+            })),
             Phase::Requesting { .. } | Phase::Homing { .. } => {
                 write(json!({"in_control": true, "wall_s": wall_s()}))
             }
@@ -205,7 +211,12 @@ impl Daemon {
             self.fsm.resume_yielded();
         } else if handed_back {
             // Handed back earlier this flight (homing failed, GPS back, home reached): the
-            // autopilot keeps it, as it would have without the restart.
+            // autopilot keeps it, as it would have without the restart, fed or not as before.
+            if flag("feed_stopped") {
+                let why = "stopped before the restart (homing failed)";
+                self.feed.stopped = Some(why.into());
+                self.emit(json!({"event": "feed_stopped", "reason": why}));
+            }
             self.fsm.resume_handed_back();
         } else if in_control && self.vehicle.mode() != Some(crate::daemon::fsm::Mode::Control) {
             // The autopilot left the control mode while this process was gone: its own
@@ -214,6 +225,12 @@ impl Daemon {
             // never do, so it does not take control again this flight, whatever the map and
             // the GPS say.
             self.emit(json!({"event": "restarted_in_control", "action": "none", "custom_mode": self.vehicle.custom_mode}));
+            // Nor does it feed estimates this outage: they would keep PX4's position valid
+            // and its failsafe's Hold hovering on an odometry nobody corrects, instead of its
+            // no-aid failsafe landing, as it does with no companion.
+            let why = "restarted after the autopilot's failsafe took over";
+            self.feed.stopped = Some(why.into());
+            self.emit(json!({"event": "feed_stopped", "reason": why}));
             self.say(
                 MavSeverity::MAV_SEVERITY_WARNING,
                 "Homeward: restarted, autopilot has control, no takeover",
