@@ -40,12 +40,14 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # load, until issue 15's lockstep clock. The systemd unit is checked with systemd-analyze
   # where it is installed.
   real=(tests/sitl/test_real_px4.py tests/sitl/test_real_ardupilot.py)
-  relief=(tests/sitl/test_daemon_relief.py)
+  relief=(tests/sitl/test_daemon_relief.py tests/sitl/test_camera_device.py)
   python3 -m pytest -q -n 3 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}"
   # The relief flights two at a time: their renderer is the heaviest of the fakes, and their
   # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
   # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
-  # is the cure; until then the load is kept to what the bound was measured with.
+  # is the cure; until then the load is kept to what the bound was measured with. With them
+  # the camera device path: its frames are stamped on arrival, and a renderer starved among
+  # three flights sent them late (0 fixes, 2026-12-22; docs/vision.md).
   python3 -m pytest -q -n 2 "${relief[@]}"
   # Then the real autopilots (each skips with its reason where absent), one PX4 and one
   # ArduPilot flight at a time and nothing else: a real SITL cannot be slowed down with the

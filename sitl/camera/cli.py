@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also serve the frames as a camera's raw byte stream (pixels only, no header: "
                         "GStreamer's tcpclientsrc ! rawvideoparse reads it; 0 = ephemeral)")
     g.add_argument("--raw-latency-ms", type=float, default=0.0,
-                   help="hold each raw frame this long before it is sent (a camera's delivery latency)")
+                   help="send each raw frame this long after its shutter (a camera's delivery latency)")
     g.add_argument("--raw-stamp", action="store_true",
                    help="write each raw frame's exposure instant into its top 16 rows (timestrip.py)")
     g = p.add_argument_group("timing")
@@ -220,8 +220,11 @@ class App:
                               int(round(fr.exposure_s * 1e6)))
             self.server.publish(hdr.pack() + np.ascontiguousarray(img).tobytes())
         if self.raw_server is not None:
-            raw = timestrip.write(img, shutter_ns or time.monotonic_ns()) if a.raw_stamp else img
-            self.raw_server.publish(np.ascontiguousarray(raw).tobytes())
+            shutter_ns = shutter_ns or time.monotonic_ns()
+            raw = timestrip.write(img, shutter_ns) if a.raw_stamp else img
+            # Sent --raw-latency-ms after the shutter, however long the rendering took (a
+            # camera's readout does not vary with the scene); later only if it took longer.
+            self.raw_server.publish(np.ascontiguousarray(raw).tobytes(), since_ns=shutter_ns)
         if self.ts_file is not None:
             name = f"{seq:06d}.png"
             cv2.imwrite(os.path.join(a.out, name), img, [cv2.IMWRITE_PNG_COMPRESSION, a.png_compression])
@@ -303,8 +306,11 @@ class App:
                     k_new = math.floor(newest * a.rate_hz + 1e-9)
                     skipped += k_new - k
                     k, t_frame = k_new, k_new / a.rate_hz
-                shutter_ns = time.monotonic_ns()
-                t_start = shutter_ns / 1e9
+                t_start = time.monotonic()
+                # The shutter is the frame's own instant on the host's clock, not the moment
+                # this (possibly starved) process got round to rendering it.
+                host_s = buf.host_time_of(t_frame)
+                shutter_ns = int((t_start if host_s is None else min(host_s, t_start)) * 1e9)
                 pose = buf.pose_at(t_frame)
                 fr = self.renderer.render(pose, t_frame, pose_at=buf.pose_at, color=a.color)
                 self.emit_frame(pose, fr, shutter_ns)

@@ -206,6 +206,9 @@ class PoseBuffer:
         self._poses: deque[Pose] = deque(maxlen=maxlen)
         self._cv = threading.Condition()
         self.generation = 0  # incremented on every reset (autopilot restart / time jump back)
+        # (host arrival, host arrival - pose time), host monotonic seconds: the least-delayed
+        # arrivals of the last seconds map the autopilot's time onto the host's.
+        self._offsets: deque[tuple[float, float]] = deque(maxlen=maxlen)
 
     def push(self, p: Pose) -> str:
         """Add a pose. Returns "ok", "old" (not newer than the last one, dropped) or "reset"."""
@@ -219,9 +222,22 @@ class PoseBuffer:
                     status = "reset"
                 elif p.t_s <= last:
                     return "old"
+            if status == "reset":
+                self._offsets.clear()
+            now = time.monotonic()
+            self._offsets.append((now, now - p.t_s))
             self._poses.append(p)
             self._cv.notify_all()
             return status
+
+    def host_time_of(self, t_s: float, window_s: float = 2.0) -> float | None:
+        """The host's monotonic time (s) of the autopilot time ``t_s``, by the least-delayed
+        pose of the last ``window_s`` (None before the first pose)."""
+        with self._cv:
+            if not self._offsets:
+                return None
+            newest = self._offsets[-1][0]
+            return t_s + min(o for a, o in self._offsets if a >= newest - window_s)
 
     def newest_t(self) -> float | None:
         with self._cv:

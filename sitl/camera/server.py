@@ -56,14 +56,17 @@ class FrameServer:
             return self._cv.wait_for(lambda: self._client is not None or self._stop.is_set(), timeout_s) \
                 and self._client is not None
 
-    def publish(self, frame_bytes: bytes) -> bool:
-        """Queue one complete frame (header + payload) for the current client; False if no client."""
+    def publish(self, frame_bytes: bytes, since_ns: int | None = None) -> bool:
+        """Queue one complete frame (header + payload) for the current client; False if no client.
+        It is sent ``delay_s`` after ``since_ns`` (host monotonic ns; default now): a camera's
+        latency counts from its exposure, not from the end of the rendering."""
         with self._cv:
             if self._client is None:
                 return False
             if len(self._queue) == self._queue.maxlen:
                 self.stats["frames_dropped"] += 1
-            self._queue.append((time.monotonic() + self.delay_s, frame_bytes))
+            since_s = time.monotonic() if since_ns is None else since_ns / 1e9
+            self._queue.append((since_s + self.delay_s, frame_bytes))
             self._cv.notify_all()
             return True
 

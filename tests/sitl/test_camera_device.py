@@ -58,8 +58,8 @@ def test_camera_latency_measures_the_delivery_latency_and_the_configured_one_can
     exposure (the median: under load the pipeline's own delay varies, the held 50 ms not)."""
     raw = measure(50.0, 0.0)
     assert raw["frames"] == 60 and raw["frames_without_strip"] == 0, raw
-    # Held 50 ms, plus the rendering (the shutter is its start) and the pipeline.
-    assert 50.0 <= raw["delivery_ms_p50"] <= 50.0 + 40.0, raw
+    # Sent 50 ms after the shutter, plus the pipeline (later when a rendering took longer).
+    assert 50.0 <= raw["delivery_ms_p50"] <= 50.0 + 30.0, raw
     assert raw["stamp_error_ms_p50"] == pytest.approx(raw["delivery_ms_p50"]), raw
     comp = measure(50.0, round(raw["delivery_ms_p50"], 1))
     assert abs(comp["stamp_error_ms_p50"]) <= 10.0, (raw, comp)
@@ -89,14 +89,16 @@ def test_camera_latency_refuses_a_source_without_a_time_strip(tmp_path: Path) ->
 @needs_gst
 def test_homing_on_vision_through_a_camera_device_with_its_latency_subtracted() -> None:
     """The whole pipeline on a camera device: the renderer's raw stream through GStreamer,
-    60 ms late, stamped by the daemon on arrival less its configured latency (68 ms: the
-    60 ms held plus the ~8 ms of rendering and pipeline `camera-latency` measures). Without
-    the subtraction (latency_ms = 0) the same flight, 2026-12-22, made 2 fixes (median
-    1.56 m off) and touched down 21 m from home; with it 16 fixes, 0.38-0.40 m, 0.35-0.44 m."""
+    each frame sent 60 ms after its shutter, stamped by the daemon on arrival less its
+    configured latency (62 ms: the 60 ms plus the ~2 ms of pipeline `camera-latency`
+    measures). Without the subtraction (latency_ms = 0) the same flight, 2026-12-22, made 2
+    fixes (median 1.56 m off) and touched down 21 m from home; with it 16 fixes, 0.38-0.40 m,
+    0.35-0.44 m (the renderer then sent 60 ms after the end of the rendering, and under CI
+    load the rendering's own delay made 0 fixes: now a camera's latency is constant)."""
     scn = short_scenario(30.0, takeoff_alt_m=30)
     r = fly(Flight("px4", scn, duration_s=90.0, vision=True, stop_when=arrived, linger_s=3.0,
                    camera_device=True, camera_device_latency_ms=60.0,
-                   config={"vision.camera": {"latency_ms": 68.0}}))
+                   config={"vision.camera": {"latency_ms": 62.0}}))
     done = r.first(event="arrived")
     assert done, r.first(event="homing_failed")
     errors = r.fix_errors()
