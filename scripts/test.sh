@@ -40,15 +40,19 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # load, until issue 15's lockstep clock. The systemd unit is checked with systemd-analyze
   # where it is installed.
   real=(tests/sitl/test_real_px4.py tests/sitl/test_real_ardupilot.py)
-  relief=(tests/sitl/test_daemon_relief.py tests/sitl/test_camera_device.py)
-  python3 -m pytest -q -n 3 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}"
+  relief=(tests/sitl/test_daemon_relief.py)
+  device=(tests/sitl/test_camera_device.py)
+  python3 -m pytest -q -n 3 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}" \
+    "${device[@]/#/--ignore=}"
   # The relief flights two at a time: their renderer is the heaviest of the fakes, and their
   # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
   # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
-  # is the cure; until then the load is kept to what the bound was measured with. With them
-  # the camera device path: its frames are stamped on arrival, and a renderer starved among
-  # three flights sent them late (0 fixes, 2026-12-22; docs/vision.md).
+  # is the cure; until then the load is kept to what the bound was measured with.
   python3 -m pytest -q -n 2 "${relief[@]}"
+  # The camera device path alone (about a minute): its frames are stamped on arrival, so
+  # every delay of a loaded machine is in them (among three flights: 0 fixes; with two CPU
+  # hogs: 4.9 m from home, 2026-12-22; docs/vision.md, "A real camera device").
+  python3 -m pytest -q "${device[@]}"
   # Then the real autopilots (each skips with its reason where absent), one PX4 and one
   # ArduPilot flight at a time and nothing else: a real SITL cannot be slowed down with the
   # machine, and among four flights on two cores the daemon's estimates reached PX4 440 ms
