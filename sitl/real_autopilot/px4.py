@@ -92,10 +92,12 @@ BOOT_PARAMS: dict[str, float] = {
 VISION_BOOT_PARAMS: dict[str, float] = {
     # Vision latency, ms. Marked reboot_required in PX4 (it sizes EKF2's observation buffers),
     # so it cannot be set over MAVLink in flight: on a vehicle set it and reboot; here it is
-    # set at boot. The daemon answers no TIMESYNC, so PX4 stamps each estimate with its arrival
-    # time (Timesync::sync_stamp without a converged sync) and this delay is the whole age of
-    # the estimate at arrival: camera frame to arrival, measured median 63 ms, p90 87 ms
-    # (``vision_feed_stats``; README-fake-autopilot.md, "Where real PX4 (SIH) differs").
+    # set at boot. Set when the daemon answered no TIMESYNC, so that PX4 stamped each estimate
+    # with its arrival time (Timesync::sync_stamp without a converged sync) and this delay was
+    # the whole age of the estimate at arrival: camera frame to arrival, measured median 63 ms,
+    # p90 87 ms (``vision_feed_stats``; README-fake-autopilot.md, "Where real PX4 (SIH)
+    # differs"). The daemon answers TIMESYNC now; 0 ms was tried and was no better (three
+    # flights, docs/benchmarks.md, "PX4 SIH: the landing's last metres"): kept at 60.
     "EKF2_EV_DELAY": 60.0,
 }
 
