@@ -720,18 +720,7 @@ fn cmd_camera_latency(
 ) -> Result<()> {
     use homeward::vision::{latency, source::FrameAddress};
     let camera = match config {
-        Some(path) => {
-            let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
-            let cfg = homeward::daemon::config::parse(&text).map_err(|errors| {
-                anyhow::anyhow!(
-                    "{}: {} problem(s), first: {}",
-                    path.display(),
-                    errors.len(),
-                    { errors.first().map(ToString::to_string).unwrap_or_default() }
-                )
-            })?;
-            cfg.vision_config().camera
-        }
+        Some(path) => load_config(path)?.vision_config().camera,
         None => homeward::vision::config::CameraConfig::sitl_default(),
     };
     let latency_ms = latency_ms.unwrap_or(camera.latency_ms);
@@ -793,9 +782,10 @@ fn cmd_check_config(path: &std::path::Path) -> Result<()> {
     bail!("{}: {} problem(s)", path.display(), errors.len())
 }
 
-fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
+/// A daemon configuration file, read and validated; every problem in the error.
+fn load_config(path: &std::path::Path) -> Result<homeward::daemon::config::Config> {
     let text = homeward::daemon::config::read_file(path).map_err(anyhow::Error::msg)?;
-    let mut cfg = homeward::daemon::config::parse(&text).map_err(|errors| {
+    homeward::daemon::config::parse(&text).map_err(|errors| {
         anyhow::anyhow!(
             "{}: {}",
             path.display(),
@@ -805,7 +795,11 @@ fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
                 .collect::<Vec<_>>()
                 .join("; ")
         )
-    })?;
+    })
+}
+
+fn cmd_run(path: &std::path::Path, connection: Option<String>) -> Result<()> {
+    let mut cfg = load_config(path)?;
     if let Some(c) = connection {
         cfg.link.connection = c;
         let errors = cfg.validate();

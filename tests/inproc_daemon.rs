@@ -745,6 +745,17 @@ fn mission_script(ap: Ap) -> Script {
 }
 
 /// The setpoints while in control, and their gaps sorted.
+/// No VISION_POSITION_ESTIMATE after `t_s`.
+fn assert_nothing_fed_after(log: &Log, t_s: f64) {
+    let fed: Vec<_> = log.vision.iter().filter(|&&t| t > t_s).collect();
+    assert!(
+        fed.is_empty(),
+        "{} estimates fed after {t_s} s, from {:?}",
+        fed.len(),
+        fed.first()
+    );
+}
+
 fn control_gaps(log: &Log, from_s: f64) -> (usize, Vec<f64>) {
     let t: Vec<f64> = log
         .setpoints
@@ -881,17 +892,7 @@ async fn a_hand_back_with_the_feed_stopped_stays_so_across_a_restart(ap: Ap) {
     );
     // (ArduPilot's pre-outage echo of its own position may run until the restarted daemon
     // has seen the GPS lost: a second.)
-    let fed: Vec<_> = log
-        .vision
-        .iter()
-        .filter(|&&t| t > restart_s + 2.0)
-        .collect();
-    assert!(
-        fed.is_empty(),
-        "{} estimates fed after the restart, from {:?}",
-        fed.len(),
-        fed.first()
-    );
+    assert_nothing_fed_after(&log, restart_s + 2.0);
     assert!(
         !log.source_sets.iter().any(|s| s.0 > restart_s && s.1 == 2),
         "source set 2 after the restart: {:?}",
@@ -1021,13 +1022,7 @@ async fn a_daemon_killed_in_control_never_takes_control_back_after_its_restart(a
             // Nor estimates: fed, they keep PX4's position valid, and its Hold (the offboard
             // loss's) goes on instead of its no-aid failsafe's landing (fake SITL under load,
             // 2026-12-22: Hold for the 13 s to the end of the flight).
-            let fed: Vec<_> = log.vision.iter().filter(|&&t| t > restart_s).collect();
-            assert!(
-                fed.is_empty(),
-                "{} estimates fed after the restart, from {:?}",
-                fed.len(),
-                fed.first()
-            );
+            assert_nothing_fed_after(&log, restart_s);
         }
         Ap::ArduPilot => {
             let land = log.land_request_after(restart_s);
