@@ -60,6 +60,28 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     {
         cfg.reloc.min_inliers = n;
     }
+    let env_num = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
+    if let Some(n) = env_num("VISION_VO_CORNERS") {
+        cfg.vo.max_corners = n as i32;
+    }
+    if let Some(n) = env_num("VISION_KLT_WINDOW") {
+        cfg.vo.klt_window_px = n as i32;
+    }
+    if let Some(n) = env_num("VISION_KLT_LEVELS") {
+        cfg.vo.klt_levels = n as i32;
+    }
+    if let Some(n) = env_num("VISION_VO_DOWNSCALE") {
+        cfg.vo.downscale = n as u32;
+    }
+    if let Some(n) = env_num("VISION_KLT_ITERATIONS") {
+        cfg.vo.klt_iterations = n as i32;
+    }
+    if let Some(e) = env_num("VISION_KLT_EPSILON") {
+        cfg.vo.klt_epsilon_px = e;
+    }
+    if let Some(n) = env_num("VISION_VO_MIN_TRACKED") {
+        cfg.vo.min_tracked = n as usize;
+    }
     // The bench georeferences its keyframes with the renderer's truth: no map error to add
     // to a fix's covariance (in flight, map_sigma_m stands for the autopilot's GPS error).
     cfg.reloc.map_sigma_m = 0.0;

@@ -65,8 +65,9 @@ fn spawn_pinned_reader(
     tap: TlogTap,
 ) -> JoinHandle<()> {
     tokio::spawn(async move {
+        let mut buf = vec![0u8; super::udp_pinned::MAX_DATAGRAM];
         loop {
-            match conn.recv().await {
+            match conn.recv(&mut buf).await {
                 Ok(messages) => {
                     for (h, m) in messages {
                         tap.received(h, &m);

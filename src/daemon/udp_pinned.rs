@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use tokio::net::UdpSocket;
 
 /// The largest UDP payload.
-const MAX_DATAGRAM: usize = 65_536;
+pub const MAX_DATAGRAM: usize = 65_536;
 
 /// A listening UDP socket pinned to the autopilot's address once it is heard.
 pub struct PinnedUdp {
@@ -67,11 +67,11 @@ impl PinnedUdp {
 
     /// Waits for the next datagram from the pinned peer (or, before pinning, from anyone)
     /// and returns the messages in it that parse (and verify, with signing). An error is the
-    /// socket's own.
-    pub async fn recv(&self) -> std::io::Result<Vec<(MavHeader, MavMessage)>> {
-        let mut buf = vec![0u8; MAX_DATAGRAM];
+    /// socket's own. `buf` is the caller's, kept across calls ([`MAX_DATAGRAM`] bytes: a
+    /// fresh zeroed 64 KiB per datagram cost more CPU than parsing it).
+    pub async fn recv(&self, buf: &mut [u8]) -> std::io::Result<Vec<(MavHeader, MavMessage)>> {
         loop {
-            let (n, from) = self.socket.recv_from(&mut buf).await?;
+            let (n, from) = self.socket.recv_from(buf).await?;
             let pinned = self.peer();
             if pinned.is_some_and(|p| p != from) {
                 self.foreign.fetch_add(1, Ordering::Relaxed);
@@ -187,7 +187,7 @@ mod tests {
             .await
             .unwrap();
         autopilot.send_to(&heartbeat_frame(1, 1), at).await.unwrap();
-        let got = link.recv().await.unwrap();
+        let got = link.recv(&mut vec![0; MAX_DATAGRAM]).await.unwrap();
         assert_eq!(
             got[0].0.system_id, 1,
             "the stranger's message was passed on"
@@ -200,7 +200,7 @@ mod tests {
         }
         stranger.send_to(&heartbeat_frame(1, 1), at).await.unwrap();
         autopilot.send_to(&heartbeat_frame(1, 1), at).await.unwrap();
-        let got = link.recv().await.unwrap();
+        let got = link.recv(&mut vec![0; MAX_DATAGRAM]).await.unwrap();
         assert_eq!(got.len(), 1);
         for _ in 0..5 {
             link.send(&ours, &hb).await.unwrap();
@@ -236,7 +236,7 @@ mod tests {
         mavlink::write_versioned_msg_signed(&mut buf, MavlinkVersion::V2, h, &hb, Some(&signing))
             .unwrap();
         autopilot.send_to(&buf, at).await.unwrap();
-        let got = link.recv().await.unwrap();
+        let got = link.recv(&mut vec![0; MAX_DATAGRAM]).await.unwrap();
         assert_eq!(got.len(), 1);
         assert_eq!(link.peer(), Some(autopilot.local_addr().unwrap()));
     }

@@ -15,6 +15,9 @@
 //!   [`Status::error`] until a write succeeds, so the daemon says it once and again when it
 //!   recovers. Lines behind it wait in the queue (and, when that is full, in the caller's
 //!   memory).
+//! * **Batching**: the lines queued behind one are written with it in one `write` (one
+//!   `fdatasync` for a durable file); a non-durable file's writer then waits [`COALESCE`]
+//!   before the next, so that a stream of small lines costs a few syscalls a second.
 
 use std::fs::File;
 use std::io::{self, Write};
@@ -106,18 +109,40 @@ fn write_line(sink: &mut Sink, line: &[u8]) -> io::Result<()> {
     }
 }
 
+/// A writer to a non-durable file waits this long after each write, so that the lines
+/// queued meanwhile go out in one `write` (the flight record's telemetry comes at hundreds of
+/// lines a second: one wake-up and one syscall each cost more CPU than the vision). A crash
+/// loses what is queued either way; this adds at most this much to it.
+const COALESCE: Duration = Duration::from_millis(100);
+
+/// The most bytes joined into one write.
+const BATCH_MAX_BYTES: usize = 1 << 20;
+
 fn run(mut sink: Sink, rx: Receiver<Vec<u8>>, shared: Arc<Shared>) {
     let set = |f: &dyn Fn(&mut Status)| {
         if let Ok(mut s) = shared.status.lock() {
             f(&mut s);
         }
     };
-    for line in rx {
+    let coalesce = matches!(sink, Sink::File { durable: false, .. });
+    while let Ok(first) = rx.recv() {
+        // Everything queued behind the first line goes out with it, in order.
+        let mut batch = first;
+        let mut lines = 1u64;
+        while batch.len() < BATCH_MAX_BYTES {
+            match rx.try_recv() {
+                Ok(line) => {
+                    batch.extend_from_slice(&line);
+                    lines += 1;
+                }
+                Err(_) => break,
+            }
+        }
         loop {
-            match write_line(&mut sink, &line) {
+            match write_line(&mut sink, &batch) {
                 Ok(()) => {
                     set(&|s| {
-                        s.written += 1;
+                        s.written += lines;
                         s.error = None;
                     });
                     break;
@@ -129,7 +154,7 @@ fn run(mut sink: Sink, rx: Receiver<Vec<u8>>, shared: Arc<Shared>) {
                     set(&|s| {
                         s.error = Some(text.clone());
                         if give_up {
-                            s.lost += 1;
+                            s.lost += lines;
                         }
                     });
                     if give_up {
@@ -138,6 +163,9 @@ fn run(mut sink: Sink, rx: Receiver<Vec<u8>>, shared: Arc<Shared>) {
                     std::thread::sleep(RETRY_EVERY);
                 }
             }
+        }
+        if coalesce && !shared.closing.load(Ordering::Relaxed) {
+            std::thread::sleep(COALESCE);
         }
     }
     shared.done.store(true, Ordering::Release);

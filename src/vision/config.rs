@@ -130,6 +130,14 @@ pub struct VoConfig {
     pub klt_window_px: i32,
     /// KLT pyramid levels above the base.
     pub klt_levels: i32,
+    /// The frame is reduced this many times (1, 2 or 4; Gaussian pyramid) before corners are
+    /// found and tracked: tracking cost falls with the pixels, and the median over the
+    /// tracked points keeps the metric accuracy (docs/vision.md, "CPU").
+    pub downscale: u32,
+    /// KLT iterations per point and level, at most.
+    pub klt_iterations: i32,
+    /// KLT stops iterating a point when its update is below this, px.
+    pub klt_epsilon_px: f64,
     /// A new reference frame is started when fewer points than this still track.
     pub min_tracked: usize,
     /// ... or when the ground moved more than this fraction of the footprint width.
@@ -154,11 +162,17 @@ pub struct VoConfig {
 impl Default for VoConfig {
     fn default() -> Self {
         Self {
-            max_corners: 300,
+            // Measured (scripts/bench-vision, docs/benchmarks.md "Vision CPU"): 100 corners
+            // tracked in a half-size image with a 15 px window cost a sixth of 300 corners at
+            // full size with 21 px, for the same drift with the autopilot's attitude errors.
+            max_corners: 100,
             min_corner_distance_px: 15.0,
-            klt_window_px: 21,
-            klt_levels: 3,
-            min_tracked: 60,
+            klt_window_px: 15,
+            klt_levels: 2,
+            downscale: 2,
+            klt_iterations: 30,
+            klt_epsilon_px: 0.01,
+            min_tracked: 20,
             max_reference_shift: 0.35,
             inlier_m: 0.5,
             sigma_per_m: 0.02,
@@ -347,6 +361,18 @@ impl VisionConfig {
         }
         if !(0..=6).contains(&v.klt_levels) {
             errors.push(format!("vo.klt_levels = {}: 0..=6", v.klt_levels));
+        }
+        if ![1, 2, 4].contains(&v.downscale) {
+            errors.push(format!("vo.downscale = {}: 1, 2 or 4", v.downscale));
+        }
+        if !(1..=100).contains(&v.klt_iterations) {
+            errors.push(format!("vo.klt_iterations = {}: 1..=100", v.klt_iterations));
+        }
+        if !(v.klt_epsilon_px.is_finite() && v.klt_epsilon_px > 0.0 && v.klt_epsilon_px <= 1.0) {
+            errors.push(format!(
+                "vo.klt_epsilon_px = {}: above 0, at most 1",
+                v.klt_epsilon_px
+            ));
         }
         if v.min_tracked < 8 || v.min_tracked as i64 >= i64::from(v.max_corners) {
             errors.push(format!(

@@ -32,6 +32,7 @@ use std::collections::BTreeMap;
 pub type Descriptor = [u8; 32];
 
 /// Hamming distance of two descriptors.
+#[inline(always)]
 pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
     let mut d = 0;
     for k in 0..4 {
@@ -40,6 +41,41 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
         d += (x ^ y).count_ones();
     }
     d
+}
+
+/// The nearest and second-nearest of `candidates` to `q` (Hamming distances, `u32::MAX`
+/// where there is none) and the nearest's index: the inner loop of relocalization.
+pub fn nearest_two(q: &Descriptor, candidates: &[Descriptor]) -> (u32, u32, usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU has POPCNT (checked just above), the only feature enabled there.
+        return unsafe { nearest_two_popcnt(q, candidates) };
+    }
+    nearest_two_portable(q, candidates)
+}
+
+/// x86-64's baseline has no POPCNT: `count_ones` is a dozen instructions per word there,
+/// and the matching was half of a relocalization query's time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "popcnt")]
+fn nearest_two_popcnt(q: &Descriptor, candidates: &[Descriptor]) -> (u32, u32, usize) {
+    nearest_two_portable(q, candidates)
+}
+
+#[inline(always)]
+fn nearest_two_portable(q: &Descriptor, candidates: &[Descriptor]) -> (u32, u32, usize) {
+    let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, 0);
+    for (j, d) in candidates.iter().enumerate() {
+        let h = hamming(q, d);
+        if h < best {
+            second = best;
+            best = h;
+            bi = j;
+        } else if h < second {
+            second = h;
+        }
+    }
+    (best, second, bi)
 }
 
 /// Features of one image, projected on the ground.
@@ -594,6 +630,11 @@ mod tests {
         b[31] = 0x80;
         assert_eq!(hamming(&a, &b), 4);
         assert_eq!(hamming(&b, &b), 0);
+        let mut c = [0u8; 32];
+        c[5] = 0b1;
+        assert_eq!(nearest_two(&a, &[b, c, a]), (0, 1, 2));
+        assert_eq!(nearest_two(&a, &[b]), (4, u32::MAX, 0));
+        assert_eq!(nearest_two(&a, &[]), (u32::MAX, u32::MAX, 0));
     }
 
     #[test]

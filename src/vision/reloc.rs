@@ -17,7 +17,7 @@
 
 use super::VisionError;
 use super::config::RelocConfig;
-use super::keyframes::{GroundFeatures, KeyframeMap, MapKeyframe, OrbExtractor, hamming};
+use super::keyframes::{GroundFeatures, KeyframeMap, MapKeyframe, OrbExtractor, nearest_two};
 use super::ransac::fit_rigid;
 use super::vo::FramePose;
 use opencv::core::Mat;
@@ -103,17 +103,7 @@ fn matches(cfg: &RelocConfig, q: &GroundFeatures, kf: &MapKeyframe) -> (Pairs, V
     let mut out = Vec::new();
     let mut idx = Vec::new();
     for (qi, qd) in q.descriptors.iter().enumerate() {
-        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, 0);
-        for (j, d) in kf.descriptors.iter().enumerate() {
-            let h = hamming(qd, d);
-            if h < best {
-                second = best;
-                best = h;
-                bi = j;
-            } else if h < second {
-                second = h;
-            }
-        }
+        let (best, second, bi) = nearest_two(qd, &kf.descriptors);
         if best <= cfg.max_hamming && f64::from(best) < cfg.ratio * f64::from(second) {
             let p = kf.points_m[bi];
             out.push((q.offsets_m[qi], [f64::from(p[0]), f64::from(p[1])]));

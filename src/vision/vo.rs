@@ -74,7 +74,10 @@ pub struct VisualOdometry {
     cfg: VoConfig,
     cam: CameraModel,
     reference: Option<Reference>,
-    prev_image: Mat,
+    /// The previous frame's image pyramid with its derivatives
+    /// (`build_optical_flow_pyramid`), built once per frame: the next frame is tracked from
+    /// it without rebuilding it.
+    prev_pyramid: Vector<Mat>,
     position_m: [f64; 2],
     vel_m_s: [f64; 2],
     last_t_us: Option<u64>,
@@ -88,6 +91,21 @@ impl std::fmt::Debug for VisualOdometry {
             .field("distance_m", &self.distance_m)
             .finish()
     }
+}
+
+/// Undistorts points tracked in the tracking image, reduced `downscale` times: pixel `x` of
+/// an image reduced `d` times by `pyr_down` is pixel `d x` of the frame.
+fn undistort_tracked(
+    cam: &CameraModel,
+    downscale: u32,
+    pts: &Vector<Point2f>,
+) -> Result<Vec<[f64; 2]>, VisionError> {
+    if downscale <= 1 {
+        return cam.undistort(pts);
+    }
+    let d = downscale as f32;
+    let full: Vector<Point2f> = pts.iter().map(|p| Point2f::new(p.x * d, p.y * d)).collect();
+    cam.undistort(&full)
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -107,7 +125,7 @@ impl VisualOdometry {
             cfg,
             cam,
             reference: None,
-            prev_image: Mat::default(),
+            prev_pyramid: Vector::new(),
             position_m,
             vel_m_s: [0.0; 2],
             last_t_us: None,
@@ -133,12 +151,13 @@ impl VisualOdometry {
     fn restart(
         &mut self,
         image: &Mat,
+        pyramid: Vector<Mat>,
         proj: &GroundProjector,
         t_us: u64,
         lost: bool,
     ) -> Result<VoStep, VisionError> {
         let n = self.start_reference(image, proj)?;
-        image.copy_to(&mut self.prev_image)?;
+        self.prev_pyramid = pyramid;
         Ok(VoStep {
             t_us,
             position_m: self.position_m,
@@ -162,13 +181,13 @@ impl VisualOdometry {
             &mut corners,
             self.cfg.max_corners,
             0.01,
-            self.cfg.min_corner_distance_px,
+            self.cfg.min_corner_distance_px / f64::from(self.cfg.downscale),
             &opencv::core::no_array(),
             3,
             false,
             0.04,
         )?;
-        let und = self.cam.undistort(&corners)?;
+        let und = undistort_tracked(&self.cam, self.cfg.downscale, &corners)?;
         let mut ground = Vec::with_capacity(und.len());
         let mut pixels = Vector::new();
         for (p, u) in corners.iter().zip(und) {
@@ -210,26 +229,61 @@ impl VisualOdometry {
             self.reference = None;
             self.vel_m_s = [0.0; 2];
         }
+        // One pyramid per frame, with the derivatives it needs when it becomes the previous
+        // frame: calc_optical_flow_pyr_lk on plain images would build both pyramids and the
+        // previous one's derivatives again on every call.
+        let mut small = Mat::default();
+        let image = if self.cfg.downscale > 1 {
+            let mut src = image;
+            let mut tmp = Mat::default();
+            let mut d = 1;
+            while d < self.cfg.downscale {
+                imgproc::pyr_down(
+                    src,
+                    &mut tmp,
+                    Size::new((src.cols() + 1) / 2, (src.rows() + 1) / 2),
+                    opencv::core::BORDER_DEFAULT,
+                )?;
+                std::mem::swap(&mut small, &mut tmp);
+                src = &small;
+                d *= 2;
+            }
+            &small
+        } else {
+            image
+        };
+        let window = Size::new(self.cfg.klt_window_px, self.cfg.klt_window_px);
+        let mut pyramid: Vector<Mat> = Vector::new();
+        let levels = video::build_optical_flow_pyramid(
+            image,
+            &mut pyramid,
+            window,
+            self.cfg.klt_levels,
+            true,
+            opencv::core::BORDER_REFLECT_101,
+            opencv::core::BORDER_CONSTANT,
+            false,
+        )?;
         let Some(reference) = self.reference.as_mut() else {
-            return self.restart(image, &proj, pose.t_us, gap);
+            return self.restart(image, pyramid, &proj, pose.t_us, gap);
         };
         let mut next: Vector<Point2f> = Vector::new();
         let mut status: Vector<u8> = Vector::new();
         let mut err: Vector<f32> = Vector::new();
         if !reference.pixels.is_empty() {
             video::calc_optical_flow_pyr_lk(
-                &self.prev_image,
-                image,
+                &self.prev_pyramid,
+                &pyramid,
                 &reference.pixels,
                 &mut next,
                 &mut status,
                 &mut err,
-                Size::new(self.cfg.klt_window_px, self.cfg.klt_window_px),
-                self.cfg.klt_levels,
+                window,
+                levels,
                 TermCriteria::new(
                     TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32,
-                    30,
-                    0.01,
+                    self.cfg.klt_iterations,
+                    self.cfg.klt_epsilon_px,
                 )?,
                 0,
                 1e-4,
@@ -245,7 +299,7 @@ impl VisualOdometry {
                 kept_ref.push(reference.ground[i]);
             }
         }
-        let und = self.cam.undistort(&kept_px)?;
+        let und = undistort_tracked(&self.cam, self.cfg.downscale, &kept_px)?;
         // Camera displacement from the reference, one vote per tracked point.
         let mut votes = Vec::with_capacity(und.len());
         let mut idx = Vec::with_capacity(und.len());
@@ -327,7 +381,7 @@ impl VisualOdometry {
         if new_reference {
             self.start_reference(image, &proj)?;
         }
-        image.copy_to(&mut self.prev_image)?;
+        self.prev_pyramid = pyramid;
         Ok(VoStep {
             t_us: pose.t_us,
             position_m: self.position_m,
