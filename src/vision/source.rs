@@ -6,7 +6,7 @@
 
 use super::VisionError;
 use super::protocol::{PixelFormat, StreamDecoder};
-use opencv::core::{CV_8UC1, CV_8UC3, Mat};
+use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc, videoio};
 use std::io::Read;
@@ -446,7 +446,13 @@ pub struct SitlStreamSource {
     /// Frames whose seq jumped (frames dropped by the renderer for a slow reader).
     pub dropped: u64,
     last_seq: Option<u32>,
+    /// The socket's read buffer, kept between frames (a fresh zeroed one per frame was a
+    /// tenth of the camera thread's time).
+    read_buf: Vec<u8>,
 }
+
+/// Bytes read from the SITL stream at a time.
+const STREAM_READ_BYTES: usize = 256 * 1024;
 
 impl SitlStreamSource {
     /// Connects to `addr` (HOST:PORT), waiting at most `timeout` for the connection.
@@ -470,6 +476,7 @@ impl SitlStreamSource {
             decoder: StreamDecoder::new(),
             dropped: 0,
             last_seq: None,
+            read_buf: vec![0; STREAM_READ_BYTES],
         })
     }
 
@@ -481,7 +488,6 @@ impl SitlStreamSource {
     /// Waits at most `timeout` for the next frame (`Ok(None)` if the server closed).
     pub fn next_frame_timeout(&mut self, timeout: Duration) -> Result<Option<Frame>, VisionError> {
         let deadline = Instant::now() + timeout;
-        let mut buf = vec![0u8; 256 * 1024];
         loop {
             if let Some(raw) = self.decoder.next_frame() {
                 let h = raw.header;
@@ -489,18 +495,22 @@ impl SitlStreamSource {
                     self.dropped += u64::from(h.seq.wrapping_sub(last).saturating_sub(1));
                 }
                 self.last_seq = Some(h.seq);
-                let typ = match h.format {
-                    PixelFormat::Gray8 => CV_8UC1,
-                    PixelFormat::Bgr8 => CV_8UC3,
-                };
+                // A view of the payload, then one copy: into the grey image itself, or
+                // through the colour conversion.
                 let flat = Mat::from_slice(&raw.pixels)?;
                 let shaped = flat.reshape(h.format.channels() as i32, i32::from(h.height))?;
-                let mut img = Mat::default();
-                shaped.convert_to(&mut img, typ, 1.0, 0.0)?;
+                let image = match h.format {
+                    PixelFormat::Gray8 => shaped.try_clone()?,
+                    PixelFormat::Bgr8 => {
+                        let mut g = Mat::default();
+                        imgproc::cvt_color_def(&shaped, &mut g, imgproc::COLOR_BGR2GRAY)?;
+                        g
+                    }
+                };
                 return Ok(Some(Frame {
                     seq: u64::from(h.seq),
                     t_us: h.timestamp_us,
-                    image: to_gray(img)?,
+                    image,
                 }));
             }
             let left = deadline.saturating_duration_since(Instant::now());
@@ -513,9 +523,9 @@ impl SitlStreamSource {
             self.stream
                 .set_read_timeout(Some(left.max(Duration::from_millis(1))))
                 .ok();
-            match self.stream.read(&mut buf) {
+            match self.stream.read(&mut self.read_buf) {
                 Ok(0) => return Ok(None),
-                Ok(n) => self.decoder.push(&buf[..n]),
+                Ok(n) => self.decoder.push(&self.read_buf[..n]),
                 Err(e)
                     if matches!(
                         e.kind(),
