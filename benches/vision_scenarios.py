@@ -5,7 +5,8 @@
 Scenario kinds (each a directory with timestamps.csv, PNGs, camera.json and truth.jsonl):
   vo        a straight or curved leg: odometry drift against the truth
   map       a leg flown with GPS: becomes the keyframe map
-  cross     a leg crossing a map leg at an angle: relocalization recall and error
+  cross     a leg crossing a map leg at an angle: relocalization recall and error (with
+            `light_min`: rendered with the sun moved that many minutes after the mapping)
   falsefix  a leg over ground the map does not cover, with the odometry prior moved onto a
             mapped leg and the gate opened: every fix is a false fix
 
@@ -135,15 +136,28 @@ def main() -> int:
     for i, leg in enumerate(map_legs):
         d = add("map", f"map{i}", leg=leg)
         maps.append(render(d, a.rate_hz, a.seed, **leg))
-    for i, (mi, s, ang, h, v, length) in enumerate(crossings):
+    def crossing_leg(i: int, crossing: tuple, **extra) -> dict:
+        mi, s, ang, h, v, length = crossing
         x, y, hdg = point_along(maps[mi], s)
         heading = (hdg + ang) % 360.0
         hr = math.radians(heading)
         sx, sy = x - 0.5 * length * math.sin(hr), y - 0.5 * length * math.cos(hr)
-        leg = dict(leg="straight", length_m=length, height_m=h, speed_m_s=v, heading_deg=round(heading, 3),
-                   start_x_m=round(sx, 3), start_y_m=round(sy, 3), start_t_s=1000.0 + 100.0 * i)
-        d = add("cross", f"cross{i}", leg=leg, map=f"map{mi}", angle_deg=ang, grass=(mi == 1))
+        return dict(leg="straight", length_m=length, height_m=h, speed_m_s=v, heading_deg=round(heading, 3),
+                    start_x_m=round(sx, 3), start_y_m=round(sy, 3), start_t_s=1000.0 + 100.0 * i, **extra)
+
+    for i, c in enumerate(crossings):
+        leg = crossing_leg(i, c)
+        d = add("cross", f"cross{i}", leg=leg, map=f"map{c[0]}", angle_deg=c[2], grass=(c[0] == 1))
         render(d, a.rate_hz, a.seed, **leg)
+    # The same crossings of the built-up map with the sun moved as it does in 60 and 90
+    # minutes (sitl/camera/sun.py): shadows turned 26 / 39 degrees, a homing long after the
+    # mapping. Reported apart from the crossings above (`light` in the bench's JSON).
+    for minutes in ([] if a.quick else [60, 90]):
+        for i, c in enumerate(c for c in crossings if c[0] == 0):
+            leg = crossing_leg(i, c, sun_later_min=minutes)
+            d = add("cross", f"light{minutes}_{i}", leg=leg, map=f"map{c[0]}", angle_deg=c[2], grass=False,
+                    light_min=minutes)
+            render(d, a.rate_hz, a.seed, **leg)
     for i, (mi, leg) in enumerate(false_legs):
         rows = render(out / f"false{i}", a.rate_hz, a.seed, **leg)
         # The prior starts on the map leg's middle, heading the same way as the query leg.

@@ -7,7 +7,8 @@
 //! * drift: end-of-leg position error / path length, per VO leg; mean and p95 over legs;
 //! * recall: accepted correct fixes / queries whose true footprint overlaps a keyframe
 //!   (ground centre within 30 % of the footprint's short side of a keyframe's), over the
-//!   crossings of the non-grass map; the grass crossing is reported on its own;
+//!   crossings of the non-grass map; the grass crossing is reported on its own, and so are
+//!   the crossings rendered with the sun moved (`light`: by minutes after the mapping);
 //! * a false fix: an accepted fix more than 3 m from the truth (any scenario);
 //! * fps: odometry frames / seconds inside `VisualOdometry::process`, one OpenCV thread;
 //! * map MiB/km: map bytes / mapped path length.
@@ -160,6 +161,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut main_q: Vec<QueryRecord> = Vec::new();
     let mut grass_q: Vec<QueryRecord> = Vec::new();
     let mut false_q: Vec<QueryRecord> = Vec::new();
+    // Crossings rendered with the sun moved (`light_min`), by minutes: reported on their own.
+    let mut light_q: std::collections::BTreeMap<u64, Vec<QueryRecord>> = Default::default();
     for s in scenarios
         .iter()
         .filter(|s| s["kind"] == "cross" || s["kind"] == "falsefix")
@@ -222,6 +225,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         if falsefix {
             false_q.extend(q);
+        } else if let Some(minutes) = light_minutes(s) {
+            light_q.entry(minutes).or_default().extend(q);
         } else if s["grass"].as_bool().unwrap_or(false) {
             grass_q.extend(q);
         } else {
@@ -286,10 +291,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             c.refine_pose = refine;
             let mut rl = Relocalizer::new(c, OrbExtractor::new(cfg.map.features, cam.clone())?);
             let (mut errs, mut eligible) = (Vec::new(), 0);
-            for s in scenarios
-                .iter()
-                .filter(|s| s["kind"] == "cross" && !s["grass"].as_bool().unwrap_or(false))
-            {
+            for s in scenarios.iter().filter(|s| {
+                s["kind"] == "cross"
+                    && !s["grass"].as_bool().unwrap_or(false)
+                    && light_minutes(s).is_none()
+            }) {
                 let m = maps
                     .get(s["map"].as_str().unwrap_or_default())
                     .ok_or("manifest: unknown map")?;
@@ -324,7 +330,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         percentile(&errs_rigid, 95.0),
         eligible_ie
     );
+    let light: serde_json::Map<String, Value> = light_q
+        .iter()
+        .map(|(minutes, q)| {
+            let errs: Vec<f64> = q
+                .iter()
+                .filter_map(|r| r.err_m.filter(|&e| e <= FALSE_FIX_M))
+                .collect();
+            let figures = json!({
+                "reloc_recall": recall(q),
+                "reloc_queries_eligible": q.iter().filter(|r| r.eligible).count(),
+                "reloc_fixes": errs.len(),
+                "reloc_err_m_median": percentile(&errs, 50.0),
+                "reloc_err_m_p95": percentile(&errs, 95.0),
+                "false_fixes": q.iter().filter(|r| r.err_m.is_some_and(|e| e > FALSE_FIX_M)).count(),
+            });
+            (minutes.to_string(), figures)
+        })
+        .collect();
     let out = json!({
+        "light": light,
         "reloc_err_m_median_input_errors_refined": percentile(&errs_refined, 50.0),
         "reloc_err_m_p95_input_errors_refined": percentile(&errs_refined, 95.0),
         "reloc_fixes_input_errors_refined": errs_refined.len(),
@@ -362,4 +387,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// The `light_min` of a crossing rendered with the sun moved (none for the others).
+fn light_minutes(s: &Value) -> Option<u64> {
+    s["light_min"].as_u64().filter(|&m| m > 0)
 }

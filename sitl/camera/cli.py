@@ -34,6 +34,7 @@ from .geometry import CameraModel, mount_rotation
 from .layout import BLOCK_KINDS
 from .pose import Pose, PoseBuffer, Trajectory, UdpPoseReceiver, generate_leg
 from .protocol import PIXEL_BGR8, PIXEL_GRAY8, FrameHeader
+from .sun import sun_later
 from .regions import Region
 from .render import Frame, Renderer, RenderOptions
 from .sensor import SensorConfig, SensorModel
@@ -64,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--terrain-seed", type=int, default=None,
                    help="seed of the relief (default: --seed); give the fake autopilot's --terrain-seed the same")
     g.add_argument("--cache-tiles", type=int, default=192, help="tile cache size in tiles (~0.7 MiB each; default 192)")
+    g.add_argument("--sun-azimuth-deg", type=float, default=150.0,
+                   help="direction towards the sun, clockwise from north (default 150): shadows and roof shading")
+    g.add_argument("--sun-elevation-deg", type=float, default=55.0, help="sun elevation (default 55)")
+    g.add_argument("--sun-later-min", type=float, default=0.0,
+                   help="lighting change: the sun as it stands this many minutes later (48 deg N; "
+                        "sitl/camera/sun.py), e.g. 60 for a homing an hour after the mapping")
     g = p.add_argument_group("camera")
     g.add_argument("--width", type=int, default=640)
     g.add_argument("--height", type=int, default=480)
@@ -148,8 +155,13 @@ class App:
         if not (10.0 <= a.rate_hz <= 30.0):
             log.warning("--rate-hz %.1f is outside the intended 10-30 Hz", a.rate_hz)
         try:
+            sun_az, sun_el = sun_later(a.sun_azimuth_deg, a.sun_elevation_deg, a.sun_later_min)
+        except ValueError as e:
+            raise SystemExit(f"--sun-azimuth-deg / --sun-elevation-deg / --sun-later-min: {e}") from None
+        try:
             self.world = World(WorldConfig(seed=a.seed, res_m_px=a.world_res_m, max_cached_tiles=a.cache_tiles,
-                                           relief_m=a.relief_m, terrain_seed=a.terrain_seed))
+                                           relief_m=a.relief_m, terrain_seed=a.terrain_seed,
+                                           sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el))
         except ValueError as e:
             raise SystemExit(f"--relief-m: {e}") from None
         mr = [math.radians(v) for v in _floats(a.mount_rpy_deg, 3)]
@@ -195,6 +207,8 @@ class App:
         return {"format": "GRAY8" if not self.a.color else "BGR8", "rate_hz": self.a.rate_hz,
                 "intrinsics": self.cam.intrinsics(), "seed": self.a.seed, "world_res_m_px": self.world.cfg.res_m_px,
                 "relief_m": self.world.terrain.relief_m, "terrain_seed": self.world.terrain.seed,
+                "sun_azimuth_deg": round(self.world.cfg.sun_azimuth_deg, 3),
+                "sun_elevation_deg": round(self.world.cfg.sun_elevation_deg, 3),
                 "timestamps": "t_us = exposure mid-time, µs on the autopilot boot time base",
                 "files": "<seq:06d>.png, listed in timestamps.csv"}
 

@@ -1,0 +1,77 @@
+"""SITL camera renderer: a lighting change between mapping and homing (the sun moved)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from sitl.camera import Region, World, WorldConfig  # noqa: E402
+from sitl.camera.sun import declination_hour_angle, sun_later, sun_position  # noqa: E402
+
+
+def test_the_sun_model_inverts_and_moves_west_at_15_degrees_of_hour_angle_per_hour() -> None:
+    for az, el in ((150.0, 55.0), (95.0, 20.0), (240.0, 35.0)):
+        dec, ha = declination_hour_angle(az, el)
+        az2, el2 = sun_position(dec, ha)
+        assert az2 == pytest.approx(az, abs=1e-9) and el2 == pytest.approx(el, abs=1e-9)
+        assert sun_later(az, el, 0.0) == pytest.approx((az, el), abs=1e-9)
+    # The world's default sun at 48 deg N: 10:50 solar time, declination 16 deg.
+    dec, ha = declination_hour_angle(150.0, 55.0)
+    assert dec == pytest.approx(16.04, abs=0.01) and ha == pytest.approx(-17.36, abs=0.01)
+    az60, el60 = sun_later(150.0, 55.0, 60.0)
+    az90, el90 = sun_later(150.0, 55.0, 90.0)
+    assert (az60, el60) == pytest.approx((175.72, 57.98), abs=0.01)
+    assert (az90, el90) == pytest.approx((189.29, 57.77), abs=0.01)
+    # An hour earlier it was lower and farther east; an hour later and back is where it was.
+    az_m60, el_m60 = sun_later(150.0, 55.0, -60.0)
+    assert az_m60 < 150.0 and el_m60 < 55.0
+    assert sun_later(az60, el60, -60.0) == pytest.approx((150.0, 55.0), abs=1e-9)
+
+
+@pytest.mark.parametrize("az, el, minutes", [
+    (150.0, 0.0, 60.0), (150.0, 91.0, 60.0), (float("nan"), 55.0, 60.0), (150.0, 55.0, float("inf")),
+    (150.0, 55.0, 480.0),  # 18:50 solar time: 3.7 deg high
+])
+def test_the_sun_model_refuses_what_it_cannot_place(az: float, el: float, minutes: float) -> None:
+    with pytest.raises(ValueError):
+        sun_later(az, el, minutes)
+
+
+def _built_up_tile(world: World) -> tuple[int, int]:
+    for tx in range(-3, 4):
+        for ty in range(-3, 4):
+            if np.mean(world.tile(tx, ty).cls == int(Region.BUILDING)) > 0.05:
+                return tx, ty
+    raise AssertionError("no built-up tile near the origin")
+
+
+def test_a_later_sun_moves_the_shadows_and_keeps_the_ground() -> None:
+    now = World(WorldConfig(seed=1))
+    tx, ty = _built_up_tile(now)
+    az, el = sun_later(150.0, 55.0, 60.0)
+    later = World(WorldConfig(seed=1, sun_azimuth_deg=az, sun_elevation_deg=el))
+    a, b = now.tile(tx, ty), later.tile(tx, ty)
+    # The same world: every texel's class is unchanged.
+    assert np.array_equal(a.cls, b.cls)
+    diff = np.abs(a.gray[0].astype(np.int16) - b.gray[0].astype(np.int16)) > 8
+    # The shadows moved: a visible share of the tile changed, but most of it did not.
+    assert 0.01 < diff.mean() < 0.3, diff.mean()
+    # Shadows fall on the ground beside the buildings: most changed texels are not roofs
+    # (roofs change only their shading, a few grey levels).
+    assert np.mean(a.cls[diff] != int(Region.BUILDING)) > 0.5
+
+
+def test_the_renderer_cli_refuses_a_sun_that_has_set(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, str(REPO / "sitl" / "camera_renderer.py"), "--leg", "straight",
+                        "--length-m", "10", "--out", str(tmp_path / "f"), "--sun-later-min", "600"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "--sun-later-min" in r.stderr and "choose a shorter change" in r.stderr
