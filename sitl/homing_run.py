@@ -156,6 +156,10 @@ class Flight:
     """Terrain relief of the world (sitl/terrain.py, seeded with ``terrain_seed``): the renderer
     draws it and the fake's rangefinder measures it; 0 is the flat world."""
     terrain_seed: int = 1
+    sun_later_min: float = 0.0
+    """With ``vision``: a lighting change, the sun moved this many minutes (sitl/camera/sun.py)
+    from ``sun_change_at_s`` on (the scenario's time; None: for the whole flight)."""
+    sun_change_at_s: Optional[float] = None
     rangefinder: bool = False
     """Fit the fake with a downward rangefinder (DISTANCE_SENSOR to that terrain)."""
     gcs: bool = False
@@ -568,7 +572,10 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
              "--rate-hz", str(flight.camera_rate_hz), "--seed", str(flight.camera_seed),
              "--truth-out", str(workdir / "camera_truth.jsonl"), "--log-level", "WARNING",
              *(["--relief-m", str(flight.relief_m), "--terrain-seed", str(flight.terrain_seed)]
-               if flight.relief_m else [])],
+               if flight.relief_m else []),
+             *((["--sun-later-min", str(flight.sun_later_min)]
+                + ([] if flight.sun_change_at_s is None else ["--sun-change-at-s", str(flight.sun_change_at_s)]))
+               if flight.sun_later_min else [])],
             stdout=subprocess.DEVNULL,
             stderr=open(workdir / "camera.log", "w"),
         )
@@ -695,6 +702,9 @@ def main() -> int:
     ap.add_argument("--estimator", choices=["vision", "sitl-odometry"], default="vision",
                     help="vision: the real pipeline on the SITL camera renderer (default); "
                          "sitl-odometry: the simulation-only odometry made from the truth")
+    ap.add_argument("--sun-later-min", type=float, default=0.0, metavar="M",
+                    help="with vision: at the GPS cut the renderer's sun moves as it does in M minutes "
+                         "(a homing long after the mapping; sitl/README-camera.md, \"Lighting\")")
     args = ap.parse_args()
     if not default_binary().exists():
         print(f"homeward binary not found ({default_binary()}); build it first", file=sys.stderr)
@@ -706,7 +716,8 @@ def main() -> int:
     shutil.rmtree(args.keep, ignore_errors=True)
     config = {"mapping": {"record_flights": False}} if args.no_record else {}
     r = fly(Flight(args.flavour, scenario, duration_s=200.0, stop_when=landed, linger_s=1.0,
-                   vision=args.estimator == "vision", config=config), args.keep)
+                   vision=args.estimator == "vision", config=config, sun_later_min=args.sun_later_min,
+                   sun_change_at_s=scenario["events"][0]["t_s"] if args.sun_later_min else None), args.keep)
     s = r.summary()
     records = sorted((args.keep / "state" / "flights").glob("flight-*"))
     s["record"] = str(records[-1]) if records else None

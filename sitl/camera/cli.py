@@ -71,6 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sun-later-min", type=float, default=0.0,
                    help="lighting change: the sun as it stands this many minutes later (48 deg N; "
                         "sitl/camera/sun.py), e.g. 60 for a homing an hour after the mapping")
+    g.add_argument("--sun-change-at-s", type=float, default=None,
+                   help="with --sun-later-min: frames before this time (s, the pose time base) keep the "
+                        "sun of --sun-azimuth-deg / --sun-elevation-deg, later ones get the moved sun "
+                        "(a lighting change within one flight, e.g. at the GPS cut)")
     g = p.add_argument_group("camera")
     g.add_argument("--width", type=int, default=640)
     g.add_argument("--height", type=int, default=480)
@@ -155,13 +159,16 @@ class App:
         if not (10.0 <= a.rate_hz <= 30.0):
             log.warning("--rate-hz %.1f is outside the intended 10-30 Hz", a.rate_hz)
         try:
-            sun_az, sun_el = sun_later(a.sun_azimuth_deg, a.sun_elevation_deg, a.sun_later_min)
+            self.later_sun = sun_later(a.sun_azimuth_deg, a.sun_elevation_deg, a.sun_later_min)
         except ValueError as e:
             raise SystemExit(f"--sun-azimuth-deg / --sun-elevation-deg / --sun-later-min: {e}") from None
+        if a.sun_change_at_s is not None and not (math.isfinite(a.sun_change_at_s) and a.sun_later_min != 0.0):
+            raise SystemExit("--sun-change-at-s needs a finite time and a non-zero --sun-later-min")
+        # With --sun-change-at-s the flight starts under the given sun and switches at that time.
+        self.sun_change_pending = a.sun_change_at_s is not None
+        sun_az, sun_el = (a.sun_azimuth_deg, a.sun_elevation_deg) if self.sun_change_pending else self.later_sun
         try:
-            self.world = World(WorldConfig(seed=a.seed, res_m_px=a.world_res_m, max_cached_tiles=a.cache_tiles,
-                                           relief_m=a.relief_m, terrain_seed=a.terrain_seed,
-                                           sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el))
+            self.world = self.make_world(sun_az, sun_el)
         except ValueError as e:
             raise SystemExit(f"--relief-m: {e}") from None
         mr = [math.radians(v) for v in _floats(a.mount_rpy_deg, 3)]
@@ -202,6 +209,27 @@ class App:
             with open(os.path.join(a.out, "camera.json"), "w", encoding="utf-8") as f:
                 json.dump(self.describe(), f, indent=2)
 
+    def make_world(self, sun_azimuth_deg: float, sun_elevation_deg: float) -> World:
+        a = self.a
+        return World(WorldConfig(seed=a.seed, res_m_px=a.world_res_m, max_cached_tiles=a.cache_tiles,
+                                 relief_m=a.relief_m, terrain_seed=a.terrain_seed,
+                                 sun_azimuth_deg=sun_azimuth_deg, sun_elevation_deg=sun_elevation_deg))
+
+    def change_sun_if_due(self, t_s: float) -> None:
+        """At ``--sun-change-at-s``: the same world under the later sun from this frame on (its
+        tiles are painted anew; the old ones are dropped)."""
+        if not self.sun_change_pending or t_s < self.a.sun_change_at_s:
+            return
+        self.sun_change_pending = False
+        limit = self.world.max_new_tiles
+        self.world = self.make_world(*self.later_sun)
+        self.world.max_new_tiles = limit
+        self.renderer = Renderer(self.world, self.cam, self.sensor, RenderOptions(max_range_m=self.a.max_range_m))
+        emit("sun_changed", t_s=round(t_s, 3), sun_azimuth_deg=round(self.later_sun[0], 3),
+             sun_elevation_deg=round(self.later_sun[1], 3))
+        log.info("sun moved %.0f min at t = %.2f s: azimuth %.1f, elevation %.1f deg", self.a.sun_later_min, t_s,
+                 *self.later_sun)
+
     def describe(self) -> dict:
         """Static stream description (also written as camera.json)."""
         return {"format": "GRAY8" if not self.a.color else "BGR8", "rate_hz": self.a.rate_hz,
@@ -209,6 +237,8 @@ class App:
                 "relief_m": self.world.terrain.relief_m, "terrain_seed": self.world.terrain.seed,
                 "sun_azimuth_deg": round(self.world.cfg.sun_azimuth_deg, 3),
                 "sun_elevation_deg": round(self.world.cfg.sun_elevation_deg, 3),
+                "sun_change_at_s": self.a.sun_change_at_s,
+                "sun_later": [round(v, 3) for v in self.later_sun] if self.a.sun_change_at_s is not None else None,
                 "timestamps": "t_us = exposure mid-time, µs on the autopilot boot time base",
                 "files": "<seq:06d>.png, listed in timestamps.csv"}
 
@@ -253,6 +283,8 @@ class App:
                             "center_region": self.world.region_at(cx, cy).label})
             rec.update({"exposure_us": int(round(fr.exposure_s * 1e6)), "gain": round(fr.gain, 5),
                         "blur_px": [round(fr.blur_px[0], 3), round(fr.blur_px[1], 3)], "mip_level": fr.level})
+            if a.sun_change_at_s is not None:  # which sun lit this frame
+                rec["sun_azimuth_deg"] = round(self.world.cfg.sun_azimuth_deg, 3)
             self.truth.write(json.dumps(rec) + "\n")
             self.truth.flush()
         self.seq += 1
@@ -326,6 +358,7 @@ class App:
                 host_s = buf.host_time_of(t_frame)
                 shutter_ns = int((t_start if host_s is None else min(host_s, t_start)) * 1e9)
                 pose = buf.pose_at(t_frame)
+                self.change_sun_if_due(t_frame)
                 fr = self.renderer.render(pose, t_frame, pose_at=buf.pose_at, color=a.color)
                 self.emit_frame(pose, fr, shutter_ns)
                 k += 1
@@ -396,6 +429,7 @@ class App:
                         self.stop.wait(delay)
                 shutter_ns = time.monotonic_ns()
                 pose = tr.pose_at(t)
+                self.change_sun_if_due(t)
                 self.emit_frame(pose, self.renderer.render(pose, t, pose_at=tr.pose_at, color=a.color), shutter_ns)
         finally:
             self.close_outputs()

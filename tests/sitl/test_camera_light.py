@@ -75,3 +75,35 @@ def test_the_renderer_cli_refuses_a_sun_that_has_set(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0
     assert "--sun-later-min" in r.stderr and "choose a shorter change" in r.stderr
+
+
+def _render_leg(out: Path, *extra: str) -> list[np.ndarray]:
+    import cv2
+    args = [sys.executable, str(REPO / "sitl" / "camera_renderer.py"), "--leg", "straight", "--length-m", "12",
+            "--speed-m-s", "8", "--height-m", "40", "--start-over", "residential", "--rate-hz", "10",
+            "--start-t-s", "10", "--out", str(out), "--truth-out", str(out / "truth.jsonl"),
+            "--log-level", "WARNING", *extra]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = (out / "timestamps.csv").read_text().splitlines()[1:]
+    return [cv2.imread(str(out / row.split(",")[2]), cv2.IMREAD_GRAYSCALE) for row in rows]
+
+
+def test_a_sun_change_within_a_run_switches_at_its_time(tmp_path: Path) -> None:
+    before = _render_leg(tmp_path / "a")
+    after = _render_leg(tmp_path / "b", "--sun-later-min", "60")
+    switched = _render_leg(tmp_path / "c", "--sun-later-min", "60", "--sun-change-at-s", "10.75")
+    assert len(before) == len(after) == len(switched) >= 12
+    # Frames at 10.0 .. 10.7 s keep the first sun, those from 10.8 s on have the later one.
+    k = 8
+    for i, img in enumerate(switched):
+        ref, other = (before[i], after[i]) if i < k else (after[i], before[i])
+        assert np.array_equal(img, ref), i
+        assert not np.array_equal(img, other), i
+    # The truth says which sun lit each frame.
+    import json
+    rows = [json.loads(line) for line in (tmp_path / "c" / "truth.jsonl").read_text().splitlines()]
+    az_later = sun_later(150.0, 55.0, 60.0)[0]
+    assert [r["sun_azimuth_deg"] for r in rows] == pytest.approx([150.0] * k + [az_later] * (len(rows) - k), abs=1e-3)
+    assert all("sun_azimuth_deg" not in json.loads(line)
+               for line in (tmp_path / "a" / "truth.jsonl").read_text().splitlines())
