@@ -3,17 +3,21 @@
 # integration tests, and the Python SITL tests. Does its own set-up first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Each stage's header says when it started (seconds since this script began), so that a CI
+# log shows where the time goes (issue 10: CI under 30 minutes).
+stage() { echo "== $* [${SECONDS} s]"; }
+stage "set-up"
 bash scripts/setup.sh
 
-echo "== cargo fmt --check"
+stage "cargo fmt --check"
 cargo fmt --all -- --check
 
-echo "== cargo clippy --all-targets -- -D warnings"
+stage "cargo clippy --all-targets -- -D warnings"
 # In the test profile, so that build scripts (and, with vision, the OpenCV bindings) are
 # built once for clippy and the tests.
 cargo clippy --quiet --profile test --all-targets -- -D warnings
 
-echo "== Rust tests"
+stage "Rust tests"
 # Property tests explore new random cases on every local run; in CI they use a fixed seed so
 # that a landing never hangs on a rare draw (a counterexample found locally becomes a named
 # regression test: see tests/planner_degenerate.rs).
@@ -27,7 +31,7 @@ else
   cargo test --no-fail-fast
 fi
 
-echo "== Python SITL tests (fakes, and the daemon against them)"
+stage "Python SITL tests (fakes, and the daemon against them)"
 # The binary the integration tests use (same features as the test build above: building
 # `--bin homeward` alone would unify features without the dev-dependencies and recompile).
 cargo build --quiet --profile test --tests
@@ -48,21 +52,24 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
   # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
   # is the cure; until then the load is kept to what the bound was measured with.
+  stage "Python SITL tests: relief flights"
   python3 -m pytest -q -n 2 "${relief[@]}"
   # The camera device path alone (about a minute): its frames are stamped on arrival, so
   # every delay of a loaded machine is in them (among three flights: 0 fixes; with two CPU
   # hogs: 4.9 m from home, 2026-12-22; docs/vision.md, "A real camera device").
+  stage "Python SITL tests: the camera device path"
   python3 -m pytest -q "${device[@]}"
   # Then the real autopilots (each skips with its reason where absent), one PX4 and one
   # ArduPilot flight at a time and nothing else: a real SITL cannot be slowed down with the
   # machine, and among four flights on two cores the daemon's estimates reached PX4 440 ms
   # old, past EKF2's delay horizon (CI of 2026-12-17). Same wall time: they were the longest
   # group anyway (about 9 min against 6 for all the fakes).
+  stage "Python SITL tests: the real autopilots"
   python3 -m pytest -q -n 2 --dist loadgroup "${real[@]}"
 else
   echo "no Python tests"
 fi
-echo "== Python package (one abi3 wheel by maturin) and homeward inspect"
+stage "Python package (one abi3 wheel by maturin) and homeward inspect"
 # The dev profile, which has the test profile's settings (Cargo.toml), so that the
 # dependencies built for the tests above are reused (OpenCV's bindings above all): 14 s here
 # against 4.4 min for a release build (the test profile itself cannot be used: maturin's
@@ -74,4 +81,4 @@ python3 -m pip install -q --disable-pip-version-check --force-reinstall --no-dep
   || { grep -q externally-managed /tmp/homeward-pip.err && python3 -m pip install -q --disable-pip-version-check --break-system-packages --force-reinstall --no-deps target/wheels/homeward-*.whl; } \
   || { cat /tmp/homeward-pip.err >&2; exit 1; }
 python3 -m pytest -q tests/python
-echo "== all tests passed"
+stage "all tests passed"
