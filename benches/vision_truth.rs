@@ -43,46 +43,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json"))?)?;
     let mut cfg = VisionConfig::sitl_default();
     // Overrides for measuring alternatives (documented in docs/vision.md).
-    if let Some(n) = std::env::var("VISION_FEATURES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        cfg.map.features = n;
-    }
-    if let Some(r) = std::env::var("VISION_RATIO")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        cfg.reloc.ratio = r;
-    }
-    if let Some(n) = std::env::var("VISION_MIN_INLIERS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-    {
-        cfg.reloc.min_inliers = n;
-    }
-    let env_num = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
-    if let Some(n) = env_num("VISION_VO_CORNERS") {
-        cfg.vo.max_corners = n as i32;
-    }
-    if let Some(n) = env_num("VISION_KLT_WINDOW") {
-        cfg.vo.klt_window_px = n as i32;
-    }
-    if let Some(n) = env_num("VISION_KLT_LEVELS") {
-        cfg.vo.klt_levels = n as i32;
-    }
-    if let Some(n) = env_num("VISION_VO_DOWNSCALE") {
-        cfg.vo.downscale = n as u32;
-    }
-    if let Some(n) = env_num("VISION_KLT_ITERATIONS") {
-        cfg.vo.klt_iterations = n as i32;
-    }
-    if let Some(e) = env_num("VISION_KLT_EPSILON") {
-        cfg.vo.klt_epsilon_px = e;
-    }
-    if let Some(n) = env_num("VISION_VO_MIN_TRACKED") {
-        cfg.vo.min_tracked = n as usize;
-    }
+    env_override("VISION_FEATURES", &mut cfg.map.features)?;
+    env_override("VISION_RATIO", &mut cfg.reloc.ratio)?;
+    env_override("VISION_MIN_INLIERS", &mut cfg.reloc.min_inliers)?;
+    env_override("VISION_VO_CORNERS", &mut cfg.vo.max_corners)?;
+    env_override("VISION_KLT_WINDOW", &mut cfg.vo.klt_window_px)?;
+    env_override("VISION_KLT_LEVELS", &mut cfg.vo.klt_levels)?;
+    env_override("VISION_VO_DOWNSCALE", &mut cfg.vo.downscale)?;
+    env_override("VISION_KLT_ITERATIONS", &mut cfg.vo.klt_iterations)?;
+    env_override("VISION_KLT_EPSILON", &mut cfg.vo.klt_epsilon_px)?;
+    env_override("VISION_VO_MIN_TRACKED", &mut cfg.vo.min_tracked)?;
     // The bench georeferences its keyframes with the renderer's truth: no map error to add
     // to a fix's covariance (in flight, map_sigma_m stands for the autopilot's GPS error).
     cfg.reloc.map_sigma_m = 0.0;
@@ -392,4 +362,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 /// The `light_min` of a crossing rendered with the sun moved (none for the others).
 fn light_minutes(s: &Value) -> Option<u64> {
     s["light_min"].as_u64().filter(|&m| m > 0)
+}
+
+/// The setting `slot` from the environment variable `name` when it is set; an error naming
+/// it when it does not parse as the setting's type.
+fn env_override<T: std::str::FromStr>(name: &str, slot: &mut T) -> Result<(), String> {
+    match std::env::var(name) {
+        Ok(v) => v
+            .parse()
+            .map(|x| *slot = x)
+            .map_err(|_| format!("{name}={v:?}: not a number of the setting's type")),
+        Err(_) => Ok(()),
+    }
 }
