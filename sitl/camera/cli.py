@@ -75,6 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --sun-later-min: frames before this time (s, the pose time base) keep the "
                         "sun of --sun-azimuth-deg / --sun-elevation-deg, later ones get the moved sun "
                         "(a lighting change within one flight, e.g. at the GPS cut)")
+    g.add_argument("--parallax", action="store_true",
+                   help="buildings and tree crowns drawn at their height: true parallax, walls, occlusion "
+                        "(sitl/camera/raised.py; default: flat on the ground)")
+    g.add_argument("--vegetation-noise", type=float, default=0.0,
+                   help="wind on grass, fields and trees: their texture multiplied by noise of this amplitude, "
+                        "redrawn every 0.25 s (e.g. 0.15; default 0 = still)")
     g = p.add_argument_group("camera")
     g.add_argument("--width", type=int, default=640)
     g.add_argument("--height", type=int, default=480)
@@ -178,7 +184,9 @@ class App:
                           motion_blur=not a.no_motion_blur, optics_blur_px=a.optics_blur_px,
                           vignetting=a.vignetting, seed=a.seed)
         self.sensor = SensorModel(sc, a.width, a.height)
-        self.renderer = Renderer(self.world, self.cam, self.sensor, RenderOptions(max_range_m=a.max_range_m))
+        if not (math.isfinite(a.vegetation_noise) and 0.0 <= a.vegetation_noise <= 0.5):
+            raise SystemExit(f"--vegetation-noise {a.vegetation_noise}: must be within 0-0.5")
+        self.renderer = Renderer(self.world, self.cam, self.sensor, self.render_options())
         self.stop = threading.Event()
         self.server: FrameServer | None = None
         self.raw_server: FrameServer | None = None
@@ -186,6 +194,10 @@ class App:
         self.ts_file: TextIO | None = None
         self.seq = 0
         self.t_wall0 = time.monotonic()
+
+    def render_options(self) -> RenderOptions:
+        a = self.a
+        return RenderOptions(max_range_m=a.max_range_m, parallax=a.parallax, vegetation_noise=a.vegetation_noise)
 
     # ---- outputs -------------------------------------------------------------------
     def open_outputs(self, stream_port: int | None) -> None:
@@ -224,7 +236,7 @@ class App:
         limit = self.world.max_new_tiles
         self.world = self.make_world(*self.later_sun)
         self.world.max_new_tiles = limit
-        self.renderer = Renderer(self.world, self.cam, self.sensor, RenderOptions(max_range_m=self.a.max_range_m))
+        self.renderer = Renderer(self.world, self.cam, self.sensor, self.render_options())
         emit("sun_changed", t_s=round(t_s, 3), sun_azimuth_deg=round(self.later_sun[0], 3),
              sun_elevation_deg=round(self.later_sun[1], 3))
         log.info("sun moved %.0f min at t = %.2f s: azimuth %.1f, elevation %.1f deg", self.a.sun_later_min, t_s,

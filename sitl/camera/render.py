@@ -36,6 +36,7 @@ import numpy as np
 from .geometry import (CameraModel, ground_to_pixel, homography_ground_to_image, pixel_rays_enu, pixel_to_ground,
                        rot_enu_from_cam)
 from .pose import Pose
+from .raised import RaisedObjects, vegetation_noise
 from .regions import Region
 from .sensor import SensorModel
 from .world import World
@@ -76,6 +77,10 @@ class RenderOptions:
     detail_amplitude: float = 0.25
     detail_cells_m: tuple[float, float] = (0.02, 0.008)
     detail_from_px: float = 8.0
+    # The hard world (sitl/camera/raised.py): buildings and tree crowns drawn at their height
+    # (true parallax), and wind noise on the vegetation (amplitude; 0 = off).
+    parallax: bool = False
+    vegetation_noise: float = 0.0
 
 
 @dataclass
@@ -113,6 +118,7 @@ class Renderer:
         self.last_level = 0
         self.terrain = world.terrain
         self._relief_cache: tuple[Pose, tuple] | None = None
+        self._raised = RaisedObjects(self)
         if self.terrain.enabled:
             g = max(1, int(self.opt.relief_grid_px))
             nu, nv = -(-(w - 1) // g) + 1, -(-(h - 1) // g) + 1
@@ -311,8 +317,15 @@ class Renderer:
         img = self._warp(pose, bbox, lvl, what)
         if w > 0.0:  # transition band: blend with the next coarser level
             img = cv2.addWeighted(img, 1.0 - w, self._warp(pose, bbox, lvl + 1, what), w, 0.0)
-            if w >= 0.5:
-                lvl += 1
+        if self.opt.parallax or (what == "gray" and self.opt.vegetation_noise > 0.0):
+            cls = self._warp(pose, bbox, lvl, "cls") if what == "gray" else img
+            if what == "gray" and self.opt.vegetation_noise > 0.0:
+                img = vegetation_noise(pose, self, img, cls, self.opt.vegetation_noise, int(self.world.cfg.seed))
+            if self.opt.parallax:
+                img = self._raised.apply(pose, bbox, self._mosaic(bbox, lvl, what), img, what,
+                                         cls if what == "gray" else None)
+        if w >= 0.5:
+            lvl += 1
         if what == "gray":
             detail = self._detail(pose)
             if detail is not None:
@@ -323,12 +336,15 @@ class Renderer:
             self.last_level = lvl
         return img, lvl
 
+    def _mosaic(self, bbox: tuple[float, float, float, float], lvl: int, what: str) -> tuple:
+        """The mosaic of level ``lvl`` under ``bbox`` (world.mosaic: the last one is reused)."""
+        pad = 2 * self.world.res_m(lvl)
+        tr = self.world.tile_range((bbox[0] - pad, bbox[1] - pad, bbox[2] + pad, bbox[3] + pad))
+        return self.world.mosaic(lvl, *tr, what=what)
+
     def _warp(self, pose: Pose, bbox: tuple[float, float, float, float], lvl: int, what: str) -> np.ndarray:
         """Warp the mosaic of level ``lvl`` under ``bbox`` into the image."""
-        res = self.world.res_m(lvl)
-        pad = 2 * res
-        tr = self.world.tile_range((bbox[0] - pad, bbox[1] - pad, bbox[2] + pad, bbox[3] + pad))
-        mos, x0, y1, res = self.world.mosaic(lvl, *tr, what=what)
+        mos, x0, y1, res = self._mosaic(bbox, lvl, what)
         interp = cv2.INTER_LINEAR if what == "gray" else cv2.INTER_NEAREST
         border = self.opt.haze_dn if what == "gray" else int(Region.NONE)
         if self.terrain.enabled:  # per-pixel ground point of the height field -> mosaic texel
