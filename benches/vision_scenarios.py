@@ -10,7 +10,13 @@ Scenario kinds (each a directory with timestamps.csv, PNGs, camera.json and trut
   falsefix  a leg over ground the map does not cover, with the odometry prior moved onto a
             mapped leg and the gate opened: every fix is a false fix
 
-Deterministic for a seed. Usage: vision_scenarios.py OUT_DIR [--quick] [--rate-hz 15]
+With `--hard` the same scenarios are rendered in the hard world (issue 14): terrain relief
+of +-30 m (every leg 30 m higher above the home datum, so that it clears the hills: 0-60 m
+more above the ground than in the flat world), buildings and tree crowns at their height
+(`--parallax`), wind on the vegetation (`--vegetation-noise 0.15`), and every crossing and
+false-fix leg flown with the sun 60 minutes after the mapping (`--sun-later-min 60`).
+
+Deterministic for a seed. Usage: vision_scenarios.py OUT_DIR [--quick] [--hard] [--rate-hz 15]
 """
 
 from __future__ import annotations
@@ -26,6 +32,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RENDERER = ROOT / "sitl" / "camera_renderer.py"
+HARD_RELIEF_M = 30.0
+HARD_VEGETATION_NOISE = 0.15
+HARD_LIGHT_MIN = 60.0
 
 
 def render(out: Path, rate_hz: float, seed: int, **leg) -> list:
@@ -84,6 +93,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="tiny set for tests")
     ap.add_argument("--rate-hz", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--hard", action="store_true", help="the hard world (see the module's docstring)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +139,16 @@ def main() -> int:
                      start_x_m=0, start_y_m=-1200)),
         ]
 
+    if a.hard:
+        world = dict(relief_m=HARD_RELIEF_M, parallax=True, vegetation_noise=HARD_VEGETATION_NOISE)
+        vo = [{**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M} for leg in vo]
+        map_legs = [{**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M} for leg in map_legs]
+        crossings = [(mi, s, ang, h + HARD_RELIEF_M, v, length) for mi, s, ang, h, v, length in crossings]
+        false_legs = [(mi, {**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M,
+                            "sun_later_min": HARD_LIGHT_MIN}) for mi, leg in false_legs]
+        later = dict(world, sun_later_min=HARD_LIGHT_MIN)
+    else:
+        later = {}
     for i, leg in enumerate(vo):
         d = add("vo", f"vo{i}", leg=leg)
         render(d, a.rate_hz, a.seed, **leg)
@@ -146,13 +166,13 @@ def main() -> int:
                     start_x_m=round(sx, 3), start_y_m=round(sy, 3), start_t_s=1000.0 + 100.0 * i, **extra)
 
     for i, c in enumerate(crossings):
-        leg = crossing_leg(i, c)
+        leg = crossing_leg(i, c, **later)
         d = add("cross", f"cross{i}", leg=leg, map=f"map{c[0]}", angle_deg=c[2], grass=(c[0] == 1))
         render(d, a.rate_hz, a.seed, **leg)
     # The same crossings of the built-up map with the sun moved as it does in 60 and 90
     # minutes (sitl/camera/sun.py): shadows turned 26 / 39 degrees, a homing long after the
     # mapping. Reported apart from the crossings above (`light` in the bench's JSON).
-    for minutes in ([] if a.quick else [60, 90]):
+    for minutes in ([] if a.quick or a.hard else [60, 90]):
         for i, c in enumerate(c for c in crossings if c[0] == 0):
             leg = crossing_leg(i, c, sun_later_min=minutes)
             d = add("cross", f"light{minutes}_{i}", leg=leg, map=f"map{c[0]}", angle_deg=c[2], grass=False,
@@ -166,7 +186,7 @@ def main() -> int:
         add("falsefix", f"false{i}", leg=leg, map=f"map{mi}",
             prior_offset_m=[mx - rows[len(rows) // 2]["x_e_m"], my - rows[len(rows) // 2]["y_n_m"]])
     tmp = out / f"manifest.json.tmp{os.getpid()}"
-    tmp.write_text(json.dumps({"rate_hz": a.rate_hz, "seed": a.seed, "scenarios": sc}, indent=1))
+    tmp.write_text(json.dumps({"rate_hz": a.rate_hz, "seed": a.seed, "hard": a.hard, "scenarios": sc}, indent=1))
     os.replace(tmp, out / "manifest.json")
     print(json.dumps({"event": "scenarios", "dir": str(out), "count": len(sc)}))
     return 0

@@ -43,7 +43,7 @@ from .regions import Region
 if TYPE_CHECKING:  # pragma: no cover
     from .render import Renderer
 
-TREE_BAND_M = 2.0          # crowns are lifted in height bands this wide
+TREE_BAND_M = 3.0          # crowns are lifted in height bands this wide
 STOREY_M = 3.0             # a dark line on the walls every storey
 MIN_CLEARANCE_M = 0.5      # a camera closer than this above a roof leaves it flat
 VEG_CELL_M = 0.5           # wind noise cell (world-anchored)
@@ -78,7 +78,12 @@ class RaisedObjects:
         arr, x0, y1, res = mos
         u0, v0, u1, v1 = roi
         a = np.array([[res, 0.0, x0 + 0.5 * res], [0.0, -res, y1 - 0.5 * res], [0.0, 0.0, 1.0]])
-        hm = np.linalg.inv(homography_ground_to_image(_lifted(pose, z_m), self.r.cam) @ a)
+        h_img = homography_ground_to_image(_lifted(pose, z_m), self.r.cam) @ a
+        if not self.r.cam.has_distortion:  # one projective warp of the box (fast path)
+            shift = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]])
+            return cv2.warpPerspective(arr, shift @ h_img, (u1 - u0, v1 - v0), flags=interp,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+        hm = np.linalg.inv(h_img)
         gu, gv = self.r.cam.undistorted_grid()
         gu, gv = gu[v0:v1, u0:u1].astype(np.float64), gv[v0:v1, u0:u1].astype(np.float64)
         den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]

@@ -28,8 +28,12 @@ pub struct TruthRow {
     pub x_e_m: f64,
     /// North, m.
     pub y_n_m: f64,
-    /// Height above the ground, m.
+    /// Height above the home datum, m (above the ground on flat ground).
     pub z_u_m: f64,
+    /// Height above the terrain under the camera, m: the renderer writes it with relief
+    /// (what a downward rangefinder over bare ground reads, tilt aside); `z_u_m` without.
+    #[serde(default)]
+    pub height_agl_m: Option<f64>,
     /// Roll, rad.
     pub roll_rad: f64,
     /// Pitch, rad.
@@ -48,7 +52,7 @@ impl TruthRow {
                 pitch: self.pitch_rad,
                 yaw: self.yaw_rad,
             },
-            height_m: self.z_u_m,
+            height_m: self.height_agl_m.unwrap_or(self.z_u_m),
         }
     }
 
