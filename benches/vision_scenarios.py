@@ -94,6 +94,8 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=15.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--hard", action="store_true", help="the hard world (see the module's docstring)")
+    ap.add_argument("--hard-parts", default="relief,parallax,wind,light",
+                    help="with --hard: which of relief, parallax, wind, light (to measure them apart)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -140,13 +142,19 @@ def main() -> int:
         ]
 
     if a.hard:
-        world = dict(relief_m=HARD_RELIEF_M, parallax=True, vegetation_noise=HARD_VEGETATION_NOISE)
-        vo = [{**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M} for leg in vo]
-        map_legs = [{**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M} for leg in map_legs]
-        crossings = [(mi, s, ang, h + HARD_RELIEF_M, v, length) for mi, s, ang, h, v, length in crossings]
-        false_legs = [(mi, {**leg, **world, "height_m": leg["height_m"] + HARD_RELIEF_M,
-                            "sun_later_min": HARD_LIGHT_MIN}) for mi, leg in false_legs]
-        later = dict(world, sun_later_min=HARD_LIGHT_MIN)
+        parts = {p for p in a.hard_parts.split(",") if p}
+        if not parts <= {"relief", "parallax", "wind", "light"}:
+            ap.error(f"--hard-parts {a.hard_parts}: parts are relief, parallax, wind, light")
+        world = {**(dict(relief_m=HARD_RELIEF_M) if "relief" in parts else {}),
+                 **(dict(parallax=True) if "parallax" in parts else {}),
+                 **(dict(vegetation_noise=HARD_VEGETATION_NOISE) if "wind" in parts else {})}
+        sun = dict(sun_later_min=HARD_LIGHT_MIN) if "light" in parts else {}
+        up = HARD_RELIEF_M  # every leg higher, whatever the parts (the same views with or without relief)
+        vo = [{**leg, **world, "height_m": leg["height_m"] + up} for leg in vo]
+        map_legs = [{**leg, **world, "height_m": leg["height_m"] + up} for leg in map_legs]
+        crossings = [(mi, s, ang, h + up, v, length) for mi, s, ang, h, v, length in crossings]
+        false_legs = [(mi, {**leg, **world, **sun, "height_m": leg["height_m"] + up}) for mi, leg in false_legs]
+        later = dict(world, **sun)
     else:
         later = {}
     for i, leg in enumerate(vo):

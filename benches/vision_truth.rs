@@ -100,6 +100,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
 
     let mut maps: HashMap<String, KeyframeMap> = HashMap::new();
+    let mut triangulated = Vec::new();
     let (mut map_bytes, mut map_km, mut map_s) = (0usize, 0.0f64, 0.0f64);
     for s in scenarios.iter().filter(|s| s["kind"] == "map") {
         let mut m = KeyframeMap::new(cfg.map.clone());
@@ -112,13 +113,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             &mut orb,
         )?;
         map_s += t.elapsed().as_secs_f64();
+        // Points triangulated (an altitude of their own, not their keyframe's ground plane).
+        let (tri, pts) = m.iter().fold((0usize, 0usize), |(t, n), k| {
+            let plane = k.camera_alt_m - k.height_m;
+            let own = k
+                .point_alt_m
+                .iter()
+                .filter(|&&a| (a - plane).abs() > 1e-3)
+                .count();
+            (t + own, n + k.point_alt_m.len())
+        });
         eprintln!(
-            "map {:5}: {:5.0} m, {} keyframes, {:.1} KiB",
+            "map {:5}: {:5.0} m, {} keyframes, {:.1} KiB, {:.0} % of the points triangulated",
             s["name"].as_str().unwrap_or("?"),
             path_m,
             m.len(),
-            m.bytes() as f64 / 1024.0
+            m.bytes() as f64 / 1024.0,
+            100.0 * tri as f64 / pts.max(1) as f64
         );
+        triangulated.push(tri as f64 / pts.max(1) as f64);
         map_bytes += m.bytes();
         map_km += path_m / 1000.0;
         maps.insert(s["name"].as_str().unwrap_or_default().to_string(), m);
@@ -347,6 +360,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "reloc_query_ms_median": percentile(&qtimes, 50.0),
         "reloc_query_ms_p95": percentile(&qtimes, 95.0),
         "map_mib_per_km": map_bytes as f64 / 1_048_576.0 / map_km.max(1e-9),
+        "map_triangulated_fraction": triangulated.iter().sum::<f64>() / triangulated.len().max(1) as f64,
         "map_build_s": map_s,
         "wall_s": wall.elapsed().as_secs_f64(),
         "legs": legs,

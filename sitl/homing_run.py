@@ -160,6 +160,11 @@ class Flight:
     """With ``vision``: a lighting change, the sun moved this many minutes (sitl/camera/sun.py)
     from ``sun_change_at_s`` on (the scenario's time; None: for the whole flight)."""
     sun_change_at_s: Optional[float] = None
+    parallax: bool = False
+    """With ``vision``: buildings and tree crowns drawn at their height (the renderer's
+    ``--parallax``, sitl/camera/raised.py)."""
+    vegetation_noise: float = 0.0
+    """With ``vision``: wind on the vegetation (the renderer's ``--vegetation-noise``)."""
     rangefinder: bool = False
     """Fit the fake with a downward rangefinder (DISTANCE_SENSOR to that terrain)."""
     gcs: bool = False
@@ -575,7 +580,9 @@ def fly(flight: Flight, workdir: Optional[Path] = None) -> Result:
                if flight.relief_m else []),
              *((["--sun-later-min", str(flight.sun_later_min)]
                 + ([] if flight.sun_change_at_s is None else ["--sun-change-at-s", str(flight.sun_change_at_s)]))
-               if flight.sun_later_min else [])],
+               if flight.sun_later_min else []),
+             *(["--parallax"] if flight.parallax else []),
+             *(["--vegetation-noise", str(flight.vegetation_noise)] if flight.vegetation_noise else [])],
             stdout=subprocess.DEVNULL,
             stderr=open(workdir / "camera.log", "w"),
         )

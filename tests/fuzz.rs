@@ -182,6 +182,9 @@ fn store_keyframe(id: u32, n: usize) -> MapKeyframe {
         descriptors: (0..n)
             .map(|i| std::array::from_fn(|k| (i * 31 + k * 7 + id as usize) as u8))
             .collect(),
+        camera_alt_m: 50.0,
+        height_m: 50.0,
+        point_alt_m: (0..n).map(|i| i as f32 * 0.25).collect(),
     }
 }
 
@@ -193,6 +196,9 @@ fn same_keyframe(a: &MapKeyframe, b: &MapKeyframe) -> bool {
         && a.footprint_m == b.footprint_m
         && a.points_m == b.points_m
         && a.descriptors == b.descriptors
+        && a.camera_alt_m == b.camera_alt_m
+        && a.height_m == b.height_m
+        && a.point_alt_m == b.point_alt_m
 }
 
 fn open_store(dir: &Path) -> std::io::Result<(VisionMapStore, Vec<MapKeyframe>)> {

@@ -53,6 +53,7 @@ impl TruthRow {
                 yaw: self.yaw_rad,
             },
             height_m: self.height_agl_m.unwrap_or(self.z_u_m),
+            alt_m: self.z_u_m,
         }
     }
 
@@ -122,6 +123,7 @@ impl InputErrors {
         p.attitude.roll += self.tilt_bias_deg.to_radians();
         p.attitude.pitch += self.tilt_bias_deg.to_radians();
         p.height_m *= 1.0 + self.height_scale_error;
+        p.alt_m *= 1.0 + self.height_scale_error;
         p
     }
 }

@@ -105,6 +105,14 @@ impl GroundProjector {
         (d.z > 1e-9 && px[0].is_finite() && px[1].is_finite()).then_some(px)
     }
 
+    /// The pixel (undistorted) that sees the point at horizontal offset (east, north) and
+    /// `drop_m` below the lens; `None` behind. `pixel_of` is this at the lens height.
+    pub fn pixel_of_point(&self, offset: [f64; 2], drop_m: f64) -> Option<[f64; 2]> {
+        let d = self.r_enu_cam.transpose() * Vector3::new(offset[0], offset[1], -drop_m);
+        let px = [self.cx + self.fx * d.x / d.z, self.cy + self.fy * d.y / d.z];
+        (d.z > 1e-9 && px[0].is_finite() && px[1].is_finite()).then_some(px)
+    }
+
     /// The ground offset of the principal point (where the optical axis meets the ground).
     pub fn center_offset(&self) -> Option<[f64; 2]> {
         self.ground_offset(self.cx, self.cy)

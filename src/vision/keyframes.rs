@@ -7,8 +7,24 @@
 //! than `(1 - min_overlap)` x the footprint's short side: the ground overlap with every
 //! stored keyframe is below `min_overlap`. Re-flying mapped ground adds nothing.
 //!
+//! # Points off the ground
+//! A feature is first projected on the ground plane under the lens (its height above the
+//! ground: a rangefinder, the map's learnt ground, else the altitude above home). Roofs,
+//! tree crowns and slopes are not on that plane: seen from two places, their flat
+//! projections disagree by the baseline x their height / the lens height, and a fix
+//! computed on them is off by metres (the hard world of issue 14 gave 57 false fixes over
+//! relief alone). So each new keyframe's features are matched (ratio test) with the previous
+//! keyframe's when the two overlap, and each match is **triangulated**: with `u` a ray's
+//! horizontal offset per metre of drop, both rays `P = C + u (Z - Zp)` (lens at `C`,
+//! altitude `Z` above home, GPS and the autopilot's altitude) meet at the point's altitude
+//! `Zp` (least squares; refused with too little parallax, rays that miss each other by more
+//! than half a metre there, or a point within 3 m of either lens). The point is stored at
+//! its true position with `Zp`; the others at their flat projection with the plane's
+//! altitude. The relocalization projects a query's feature matched to a point with the
+//! point's own drop below the query's lens ([`super::reloc`]).
+//!
 //! # Memory
-//! 40 bytes per feature (2 x f32 ground position + 32-byte descriptor) plus ~64 bytes per
+//! 44 bytes per feature (2 x f32 ground position, f32 altitude + 32-byte descriptor) plus ~64 bytes per
 //! keyframe: 500 features -> 20 KiB per keyframe. At 50 m height the footprint's short side
 //! is 75 m and keyframes come every 30 m: ~0.65 MiB per km of path (measured by
 //! `scripts/bench-vision`). Beyond `max_keyframes` the map is culled to 90 % of it by a rule
@@ -214,13 +230,138 @@ pub struct MapKeyframe {
     pub points_m: Vec<[f32; 2]>,
     /// Descriptors, parallel to `points_m`.
     pub descriptors: Vec<Descriptor>,
+    /// Lens altitude above home when taken, metres (NaN: unknown, a map of the first file
+    /// format).
+    pub camera_alt_m: f32,
+    /// Lens height above the ground plane the points were first projected on, metres
+    /// (NaN: unknown).
+    pub height_m: f32,
+    /// Altitude above home of each point, metres, parallel to `points_m`: triangulated
+    /// against the previous keyframe where both saw it, else the ground plane's
+    /// (`camera_alt_m - height_m`); NaN: unknown (the relocalization then projects the
+    /// query on its own ground plane, as over flat ground). See "Points off the ground".
+    pub point_alt_m: Vec<f32>,
 }
 
 impl MapKeyframe {
     /// Bytes this keyframe holds.
     pub fn bytes(&self) -> usize {
-        std::mem::size_of::<Self>() + self.points_m.len() * (8 + 32)
+        std::mem::size_of::<Self>() + self.points_m.len() * (8 + 4 + 32)
     }
+}
+
+/// Triangulation of a new keyframe's points against the previous keyframe (see "Points off
+/// the ground" in the module documentation): the Lowe ratio and Hamming bound of a match
+/// among the geometrically possible ones, the smallest parallax (difference of the two
+/// rays' horizontal offsets per metre of drop), the largest miss of the two rays at the
+/// solved altitude (metres), the nearest a point may be below either lens and the farthest
+/// below the new keyframe's ground plane (metres).
+const TRI_RATIO: f64 = 0.8;
+const TRI_MAX_HAMMING: u32 = 80;
+const TRI_MIN_PARALLAX: f64 = 0.08;
+const TRI_MAX_MISS_M: f64 = 0.5;
+const TRI_MIN_DROP_M: f64 = 3.0;
+const TRI_MAX_BELOW_PLANE_M: f64 = 35.0;
+/// A point triangulated within this of its keyframe's ground plane stays on the plane
+/// (metres): over flat ground the triangulation's noise would only add to the fix's.
+const TRI_MIN_OFF_PLANE_M: f64 = 1.0;
+
+/// One ray of a keyframe: lens position and altitude, horizontal offset per metre of drop.
+#[derive(Clone, Copy)]
+struct Ray {
+    c: [f64; 2],
+    z: f64,
+    u: [f64; 2],
+}
+
+/// Where two rays come closest in altitude (least squares): the point's altitude, its
+/// horizontal position and how far apart the rays are there; `None` with too little
+/// parallax or a point too close below either lens.
+fn intersect(a: &Ray, b: &Ray) -> Option<([f64; 2], f64, f64)> {
+    let du = [b.u[0] - a.u[0], b.u[1] - a.u[1]];
+    let du2 = du[0] * du[0] + du[1] * du[1];
+    if du2 < TRI_MIN_PARALLAX * TRI_MIN_PARALLAX {
+        return None;
+    }
+    // P = C + u (Z - Zp) on both: (u_b - u_a) Zp = (C_b + u_b Z_b) - (C_a + u_a Z_a).
+    let k = [
+        b.c[0] + b.u[0] * b.z - a.c[0] - a.u[0] * a.z,
+        b.c[1] + b.u[1] * b.z - a.c[1] - a.u[1] * a.z,
+    ];
+    let zp = (du[0] * k[0] + du[1] * k[1]) / du2;
+    if !(a.z - zp > TRI_MIN_DROP_M && b.z - zp > TRI_MIN_DROP_M) {
+        return None;
+    }
+    let pa = [a.c[0] + a.u[0] * (a.z - zp), a.c[1] + a.u[1] * (a.z - zp)];
+    let pb = [b.c[0] + b.u[0] * (b.z - zp), b.c[1] + b.u[1] * (b.z - zp)];
+    let miss = (pa[0] - pb[0]).hypot(pa[1] - pb[1]);
+    miss.is_finite()
+        .then(|| ([0.5 * (pa[0] + pb[0]), 0.5 * (pa[1] + pb[1])], zp, miss))
+}
+
+/// The new keyframe's points (ground offsets `offsets` from a lens at `camera_m`, altitude
+/// `alt_m`, projected at `height_m` below it) triangulated against the previous keyframe's:
+/// guided matching (only the previous points whose ray meets this one within
+/// `TRI_MAX_MISS_M`, at a plausible altitude, are candidates; the best by Hamming distance
+/// is taken if it passes the ratio test among them), then the rays' meeting point. `None`
+/// for a point without a match.
+fn triangulate(
+    prev: &MapKeyframe,
+    camera_m: [f64; 2],
+    alt_m: f64,
+    height_m: f64,
+    f: &GroundFeatures,
+) -> Vec<Option<([f64; 2], f64)>> {
+    let z1 = f64::from(prev.camera_alt_m);
+    let rays: Vec<Option<Ray>> = prev
+        .points_m
+        .iter()
+        .zip(&prev.point_alt_m)
+        .map(|(p, &zp)| {
+            let drop = z1 - f64::from(zp);
+            (drop > TRI_MIN_DROP_M).then(|| Ray {
+                c: prev.camera_m,
+                z: z1,
+                u: [
+                    (f64::from(p[0]) - prev.camera_m[0]) / drop,
+                    (f64::from(p[1]) - prev.camera_m[1]) / drop,
+                ],
+            })
+        })
+        .collect();
+    let floor = alt_m - height_m - TRI_MAX_BELOW_PLANE_M;
+    f.offsets_m
+        .iter()
+        .zip(&f.descriptors)
+        .map(|(o, d)| {
+            let ray = Ray {
+                c: camera_m,
+                z: alt_m,
+                u: [o[0] / height_m, o[1] / height_m],
+            };
+            let (mut best, mut second) = ((u32::MAX, None), u32::MAX);
+            for (r, pd) in rays.iter().zip(&prev.descriptors) {
+                let Some(r) = r else { continue };
+                let Some(hit) = intersect(r, &ray).filter(|h| h.2 <= TRI_MAX_MISS_M && h.1 > floor)
+                else {
+                    continue;
+                };
+                let h = hamming(d, pd);
+                if h < best.0 {
+                    second = best.0;
+                    best = (h, Some(hit));
+                } else if h < second {
+                    second = h;
+                }
+            }
+            let (h, hit) = best;
+            (h <= TRI_MAX_HAMMING && f64::from(h) < TRI_RATIO * f64::from(second))
+                .then_some(hit)
+                .flatten()
+                .filter(|&(_, zp, _)| (zp - (alt_m - height_m)).abs() >= TRI_MIN_OFF_PLANE_M)
+                .map(|(xy, zp, _)| (xy, zp))
+        })
+        .collect()
 }
 
 type Indexed = GeomWithData<[f64; 2], u32>;
@@ -234,6 +375,8 @@ pub struct KeyframeMap {
     next_id: u32,
     /// Keyframes culled so far to respect `max_keyframes` ([`Self::cull`]).
     pub culled: usize,
+    /// Keyframes whose points were triangulated after they were made ([`Self::take_refined`]).
+    refined: Vec<u32>,
 }
 
 impl KeyframeMap {
@@ -245,6 +388,7 @@ impl KeyframeMap {
             index: RTree::new(),
             next_id: 0,
             culled: 0,
+            refined: Vec::new(),
         }
     }
 
@@ -330,21 +474,92 @@ impl KeyframeMap {
         }
         let id = self.next_id;
         self.next_id += 1;
+        // The previous keyframe, if it overlaps this one and knows its altitudes: the
+        // points both saw are triangulated, the others stay on this keyframe's ground plane.
+        let prev = id
+            .checked_sub(1)
+            .and_then(|p| self.keyframes.get(&p))
+            .filter(|p| {
+                let d = (p.ground_center_m[0] - center[0]).hypot(p.ground_center_m[1] - center[1]);
+                p.camera_alt_m.is_finite()
+                    && pose.alt_m.is_finite()
+                    && d < 0.8 * footprint.min(f64::from(p.footprint_m))
+            });
+        let plane_alt_m = pose.alt_m - pose.height_m;
+        let tri = prev.map(|p| triangulate(p, camera_m, pose.alt_m, pose.height_m, &f));
+        let (mut points_m, mut point_alt_m) = (Vec::new(), Vec::new());
+        for (i, o) in f.offsets_m.iter().enumerate() {
+            let (xy, alt) = tri
+                .as_ref()
+                .and_then(|t| t[i])
+                .unwrap_or(([camera_m[0] + o[0], camera_m[1] + o[1]], plane_alt_m));
+            points_m.push([xy[0] as f32, xy[1] as f32]);
+            point_alt_m.push(alt as f32);
+        }
         let kf = MapKeyframe {
             id,
             t_us: pose.t_us,
             camera_m,
             ground_center_m: center,
             footprint_m: footprint as f32,
-            points_m: f
-                .offsets_m
-                .iter()
-                .map(|o| [(camera_m[0] + o[0]) as f32, (camera_m[1] + o[1]) as f32])
-                .collect(),
+            points_m,
             descriptors: f.descriptors,
+            camera_alt_m: pose.alt_m as f32,
+            height_m: pose.height_m as f32,
+            point_alt_m,
         };
+        // And the other way: the previous keyframe's points still on its ground plane (all
+        // of them for the first keyframe of a leg) triangulated against this one.
+        let back = prev.map(|p| {
+            let plane = p.camera_alt_m - p.height_m;
+            let flat: Vec<usize> = (0..p.points_m.len())
+                .filter(|&i| (p.point_alt_m[i] - plane).abs() <= 1e-3)
+                .collect();
+            let g = GroundFeatures {
+                offsets_m: flat
+                    .iter()
+                    .map(|&i| {
+                        [
+                            f64::from(p.points_m[i][0]) - p.camera_m[0],
+                            f64::from(p.points_m[i][1]) - p.camera_m[1],
+                        ]
+                    })
+                    .collect(),
+                descriptors: flat.iter().map(|&i| p.descriptors[i]).collect(),
+                pixels_px: Vec::new(),
+            };
+            let t = triangulate(
+                &kf,
+                p.camera_m,
+                f64::from(p.camera_alt_m),
+                f64::from(p.height_m),
+                &g,
+            );
+            (p.id, flat, t)
+        });
+        if let Some((pid, flat, t)) = back
+            && let Some(p) = self.keyframes.get_mut(&pid)
+        {
+            let mut changed = false;
+            for (i, hit) in flat.into_iter().zip(t) {
+                if let Some((xy, alt)) = hit {
+                    p.points_m[i] = [xy[0] as f32, xy[1] as f32];
+                    p.point_alt_m[i] = alt as f32;
+                    changed = true;
+                }
+            }
+            if changed {
+                self.refined.push(pid);
+            }
+        }
         self.insert(kf);
         Ok(Some(id))
+    }
+
+    /// Keyframes changed since the last call (points triangulated after they were stored:
+    /// the caller stores them again).
+    pub fn take_refined(&mut self) -> Vec<u32> {
+        std::mem::take(&mut self.refined)
     }
 
     /// Inserts a keyframe; beyond `max_keyframes` the map is culled to 90 % of it by
@@ -503,6 +718,91 @@ fn near_home(k: &MapKeyframe) -> bool {
 mod tests {
     use super::*;
 
+    /// A descriptor unique to `i` (far from every other in Hamming distance).
+    fn unique_descriptor(i: usize) -> Descriptor {
+        let mut x = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        std::array::from_fn(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+    }
+
+    /// A keyframe's flat projection of 3-D points (east, north, altitude above home) seen
+    /// from a lens at `c` (altitude `z`) onto its ground plane `height` below.
+    fn flat_offsets(c: [f64; 2], z: f64, height: f64, pts: &[[f64; 3]]) -> Vec<[f64; 2]> {
+        pts.iter()
+            .map(|p| {
+                let k = height / (z - p[2]);
+                [(p[0] - c[0]) * k, (p[1] - c[1]) * k]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn points_off_the_ground_are_triangulated_to_their_place_and_altitude() {
+        // Ground on a slope, a roof 10 m up, a valley 15 m down, seen from two lenses 40 m
+        // apart at 80 m above home, whose ground planes are 5 m and 2 m above home.
+        let pts: Vec<[f64; 3]> = vec![
+            [10.0, 5.0, 5.0],
+            [-20.0, 12.0, 3.5],
+            [25.0, -8.0, 15.0],
+            [0.0, 30.0, -10.0],
+            [-5.0, -25.0, 8.0],
+        ];
+        let (c1, c2) = ([-20.0, 0.0], [20.0, 0.0]);
+        let (z1, z2, h1, h2) = (80.0, 80.5, 75.0, 78.5);
+        let o1 = flat_offsets(c1, z1, h1, &pts);
+        let prev = MapKeyframe {
+            id: 0,
+            t_us: 0,
+            camera_m: c1,
+            ground_center_m: c1,
+            footprint_m: 110.0,
+            points_m: o1
+                .iter()
+                .map(|o| [(c1[0] + o[0]) as f32, (c1[1] + o[1]) as f32])
+                .collect(),
+            descriptors: (0..pts.len()).map(unique_descriptor).collect(),
+            camera_alt_m: z1 as f32,
+            height_m: h1 as f32,
+            point_alt_m: vec![(z1 - h1) as f32; pts.len()],
+        };
+        let new = GroundFeatures {
+            offsets_m: flat_offsets(c2, z2, h2, &pts),
+            descriptors: (0..pts.len()).map(unique_descriptor).collect(),
+            pixels_px: Vec::new(),
+        };
+        let tri = triangulate(&prev, c2, z2, h2, &new);
+        for (p, t) in pts.iter().zip(&tri) {
+            let (xy, alt) = t.expect("triangulated");
+            // f32 storage of the previous keyframe's points: millimetres
+            assert!(
+                (xy[0] - p[0]).abs() < 0.02 && (xy[1] - p[1]).abs() < 0.02,
+                "{xy:?} vs {p:?}"
+            );
+            assert!((alt - p[2]).abs() < 0.05, "{alt} vs {}", p[2]);
+        }
+        // A descriptor seen nowhere else is not matched; nor is a point whose ray misses
+        // every ray of the previous keyframe (the same descriptor, moved 5 m aside).
+        let mut odd = new.clone();
+        odd.descriptors[0] = unique_descriptor(99);
+        odd.offsets_m[1][1] += 5.0;
+        let t = triangulate(&prev, c2, z2, h2, &odd);
+        assert!(t[0].is_none() && t[1].is_none() && t[2].is_some());
+        // Without parallax (the same lens position) nothing is triangulated.
+        let same = GroundFeatures {
+            offsets_m: o1.clone(),
+            ..new.clone()
+        };
+        assert!(
+            triangulate(&prev, c1, z1, h1, &same)
+                .iter()
+                .all(Option::is_none)
+        );
+    }
+
     /// A camera-sized checkerboard of `rows_px` x `cols_px` squares.
     fn checkerboard(cam: &crate::vision::config::CameraConfig, rows_px: i32, cols_px: i32) -> Mat {
         use opencv::core::{CV_8UC1, Scalar};
@@ -528,6 +828,9 @@ mod tests {
             footprint_m: 75.0,
             points_m: vec![[x as f32, 0.0]; 10],
             descriptors: vec![[0; 32]; 10],
+            camera_alt_m: 50.0,
+            height_m: 50.0,
+            point_alt_m: vec![0.0; 10],
         }
     }
 
@@ -546,6 +849,7 @@ mod tests {
             t_us: 1,
             attitude: AttitudeRad::default(),
             height_m,
+            alt_m: height_m,
         };
         for low in [0.5, 9.9, f64::NAN] {
             assert_eq!(
@@ -581,6 +885,7 @@ mod tests {
                 yaw: yaw_deg.to_radians(),
             },
             height_m: 30.0,
+            alt_m: 30.0,
         };
         let camera_m = [0.7, 30.6];
         let mut right = KeyframeMap::new(MapConfig::default());

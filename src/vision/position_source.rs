@@ -41,6 +41,8 @@ pub struct PoseSample {
     pub attitude: AttitudeRad,
     /// Lens height above ground, metres.
     pub height_m: f64,
+    /// Lens altitude above home, metres (NaN: unknown).
+    pub alt_m: f64,
     /// Horizontal position in the home frame while GPS is good; `None` during an outage.
     pub gps_m: Option<EnuM>,
 }
@@ -127,6 +129,7 @@ impl PoseBuffer {
                 yaw: ang(a.attitude.yaw, b.attitude.yaw),
             },
             height_m: l(a.height_m, b.height_m),
+            alt_m: l(a.alt_m, b.alt_m),
             gps_m: match (a.gps_m, b.gps_m) {
                 (Some(p), Some(q)) => Some(EnuM::new(l(p.x, q.x), l(p.y, q.y))),
                 _ => None,
@@ -502,6 +505,7 @@ impl Worker {
             t_us: f.t_us,
             attitude: p.attitude,
             height_m: p.height_m,
+            alt_m: p.alt_m,
         };
         let step = self.vo.process(&f.image, &pose)?;
         self.stats.frames += 1;
@@ -535,6 +539,9 @@ impl Worker {
                 if let Some(id) = id {
                     self.georef.push(id, rot, self.heading.travel_m());
                     self.persist(id);
+                }
+                for id in self.map.take_refined() {
+                    self.persist(id); // its points triangulated against the new keyframe
                 }
                 self.settle_georef(false);
             }
@@ -1072,6 +1079,7 @@ mod tests {
                 yaw,
             },
             height_m: 50.0,
+            alt_m: 50.0,
             gps_m: gps.map(|x| EnuM::new(x, 0.0)),
         }
     }
@@ -1139,6 +1147,7 @@ mod tests {
                 yaw: raw_yaw,
             },
             height_m: 30.0,
+            alt_m: 30.0,
         };
         let geo = georeferenced(&raw, c.rot_rad);
         assert!(

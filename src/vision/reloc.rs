@@ -97,20 +97,42 @@ pub struct Relocalizer {
 /// Matched pairs for the 2-D fit: (query ground offset, map point), metres.
 type Pairs = Vec<([f64; 2], [f64; 2])>;
 
+/// How far below the query's lens a map point lies, metres, if both altitudes are known
+/// (the point's own, triangulated or its keyframe's ground plane, and the query lens's) and
+/// the point is at least a metre below; else `None` (the query's ground plane is used).
+fn drop_below_m(pose: &FramePose, point_alt_m: Option<&f32>) -> Option<f64> {
+    let d = pose.alt_m - f64::from(*point_alt_m?);
+    (d >= 1.0 && pose.height_m > 0.0).then_some(d)
+}
+
 /// Ratio-test matches of the query against one keyframe: (query ground offset, map point),
-/// and the query feature index of each.
-fn matches(cfg: &RelocConfig, q: &GroundFeatures, kf: &MapKeyframe) -> (Pairs, Vec<usize>) {
+/// the query feature index of each, and the drop below the lens it was projected to. A
+/// query feature matched to a point whose altitude is known is projected to that point's
+/// altitude (its offset scaled by drop / height), not to the query's ground plane: a roof,
+/// a crown or a slope then lands where the map has it ("Points off the ground" in
+/// [`super::keyframes`]).
+fn matches(
+    cfg: &RelocConfig,
+    q: &GroundFeatures,
+    kf: &MapKeyframe,
+    pose: &FramePose,
+) -> (Pairs, Vec<usize>, Vec<f64>) {
     let mut out = Vec::new();
     let mut idx = Vec::new();
+    let mut drops = Vec::new();
     for (qi, qd) in q.descriptors.iter().enumerate() {
         let (best, second, bi) = nearest_two(qd, &kf.descriptors);
         if best <= cfg.max_hamming && f64::from(best) < cfg.ratio * f64::from(second) {
             let p = kf.points_m[bi];
-            out.push((q.offsets_m[qi], [f64::from(p[0]), f64::from(p[1])]));
+            let o = q.offsets_m[qi];
+            let drop = drop_below_m(pose, kf.point_alt_m.get(bi)).unwrap_or(pose.height_m);
+            let k = drop / pose.height_m;
+            out.push(([o[0] * k, o[1] * k], [f64::from(p[0]), f64::from(p[1])]));
             idx.push(qi);
+            drops.push(drop);
         }
     }
-    (out, idx)
+    (out, idx, drops)
 }
 
 impl Relocalizer {
@@ -157,7 +179,7 @@ impl Relocalizer {
         let mut best: Option<(usize, f64, u32, super::ransac::RigidFit, Vec<Observation>)> = None;
         let mut best_any = (0usize, 0.0f64);
         for kf in cands {
-            let (pairs, qidx) = matches(&self.cfg, &q, kf);
+            let (pairs, qidx, drops) = matches(&self.cfg, &q, kf, pose);
             let Some(fit) = fit_rigid(
                 &pairs,
                 self.cfg.inlier_m,
@@ -183,6 +205,7 @@ impl Relocalizer {
                         Some(Observation {
                             pixel_px: *q.pixels_px.get(*qidx.get(i)?)?,
                             map_m: pairs[i].1,
+                            above_ground_m: pose.height_m - drops.get(i)?,
                         })
                     })
                     .collect();
@@ -240,8 +263,10 @@ impl Relocalizer {
 pub struct Observation {
     /// Undistorted pixel (column, row).
     pub pixel_px: [f64; 2],
-    /// Ground point (east, north), home frame, metres (on flat ground).
+    /// Map point (east, north), home frame, metres.
     pub map_m: [f64; 2],
+    /// How far above the query's ground plane the map point is, metres (0 on it).
+    pub above_ground_m: f64,
 }
 
 /// A fix's camera pose refined on the image.
@@ -315,7 +340,10 @@ pub fn refine_pose(
         let proj = GroundProjector::new(cam, att, x[2]);
         let mut r = Vec::with_capacity(2 * obs.len() + 4);
         for o in obs {
-            let px = proj.pixel_of([o.map_m[0] - x[0], o.map_m[1] - x[1]])?;
+            let px = proj.pixel_of_point(
+                [o.map_m[0] - x[0], o.map_m[1] - x[1]],
+                x[2] - o.above_ground_m,
+            )?;
             r.push((px[0] - o.pixel_px[0]) / PIXEL_SIGMA_PX);
             r.push((px[1] - o.pixel_px[1]) / PIXEL_SIGMA_PX);
         }
@@ -451,6 +479,7 @@ mod tests {
             obs.push(Observation {
                 pixel_px: [nu, nv],
                 map_m: map,
+                above_ground_m: 0.0,
             });
         }
         (pairs, obs)
@@ -482,6 +511,7 @@ mod tests {
             t_us: 0,
             attitude: believed,
             height_m: 30.0,
+            alt_m: 30.0,
         };
         let r = refine_pose(&cam, &pose, &fit, &obs).expect("refined");
         let refined_err = err(r.position_m, c);
@@ -516,6 +546,7 @@ mod tests {
             t_us: 0,
             attitude: att,
             height_m: 30.0,
+            alt_m: 30.0,
         };
         assert!(err(fit.position_m, c) < 0.3, "{fit:?}");
         // Six parameters would only fit the pixel noise: no significant gain, no refinement.
@@ -530,6 +561,7 @@ mod tests {
             t_us: 0,
             attitude: AttitudeRad::default(),
             height_m: 30.0,
+            alt_m: 30.0,
         };
         let fit = super::super::ransac::RigidFit {
             position_m: [0.0, 0.0],
@@ -540,6 +572,7 @@ mod tests {
         let o = Observation {
             pixel_px: [f64::NAN, 1.0],
             map_m: [0.0, 0.0],
+            above_ground_m: 0.0,
         };
         assert!(refine_pose(&cam, &pose, &fit, &[o; 3]).is_none());
         assert!(refine_pose(&cam, &pose, &fit, &[o; 20]).is_none());

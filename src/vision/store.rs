@@ -5,11 +5,12 @@
 //! # File format
 //! Little-endian throughout:
 //! ```text
-//! magic     8 bytes   b"HWVMAP1\n"
+//! magic     8 bytes   b"HWVMAP2\n"
 //! header    record    home_lat_deg f64, home_lon_deg f64, created_wall_s f64 (24 bytes)
 //! keyframe  record    id u32, t_us u64, camera_m 2 x f64, ground_center_m 2 x f64,
-//!                     footprint_m f32, n u32, then n x (x_m f32, y_m f32, descriptor
-//!                     32 bytes)                                 (52 + 40 n bytes)
+//!                     footprint_m f32, camera_alt_m f32, height_m f32, n u32, then
+//!                     n x (x_m f32, y_m f32, alt_m f32, descriptor 32 bytes)
+//!                                                               (60 + 44 n bytes)
 //! ... one keyframe record per keyframe, in the order they were made; a keyframe
 //!     georeferenced again (turned by the heading calibration) is appended again, and
 //!     on load the last record of an id wins ([`super::keyframes::KeyframeMap::insert`])
@@ -35,6 +36,11 @@
 //! fresh file (magic and header) is written to `vision_map.bin.tmp`, synced and renamed into
 //! place, so a crash never leaves a file without a header.
 //!
+//! Version 2 (issue 14) added the altitudes (the triangulated points, "Points off the
+//! ground" in [`super::keyframes`]). A version-1 file is not read: its magic does not match,
+//! so it is archived like any unreadable file and a new map begins (a map lives for one
+//! flight; a daemon is not upgraded in the air).
+//!
 //! # Lifecycle
 //! The file is reused only if asked to (`reuse`) and its home is within
 //! [`SAME_HOME_M`] (horizontally) of the autopilot's. Otherwise (another home, `reuse`
@@ -43,7 +49,7 @@
 //! finished flight when the vehicle arms again ([`VisionMapStore::new_flight`]).
 //!
 //! # Size
-//! A record is 60 + 40 n bytes: 500 features -> 20 KiB per keyframe, ~0.65 MiB per km of
+//! A record is 68 + 44 n bytes: 500 features -> 22 KiB per keyframe, ~0.7 MiB per km of
 //! path at 50 m height (keyframes every 30 m). The file is never compacted: the in-memory
 //! map culls keyframes beyond `max_keyframes` (keeping the way home)
 //! ([`super::keyframes::KeyframeMap::insert`]), the file keeps every keyframe of the flight
@@ -59,8 +65,8 @@ use std::fs::{File, OpenOptions};
 use std::io::{self, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
-/// The first 8 bytes of the file (format version 1).
-pub const MAGIC: &[u8; 8] = b"HWVMAP1\n";
+/// The first 8 bytes of the file (format version 2).
+pub const MAGIC: &[u8; 8] = b"HWVMAP2\n";
 
 /// Features per keyframe record, at most (the extractor keeps 50..=5000).
 pub const MAX_FEATURES: usize = 100_000;
@@ -73,9 +79,9 @@ const RECORD_HEAD_BYTES: u64 = 8;
 /// The header payload: home latitude, longitude, created wall time.
 const HEADER_PAYLOAD_BYTES: usize = 24;
 /// A keyframe payload before its features.
-const KEYFRAME_FIXED_BYTES: usize = 52;
-/// One feature: 2 x f32 ground position and a 32-byte descriptor.
-const FEATURE_BYTES: usize = 40;
+const KEYFRAME_FIXED_BYTES: usize = 60;
+/// One feature: 2 x f32 ground position, f32 altitude and a 32-byte descriptor.
+const FEATURE_BYTES: usize = 44;
 
 const FILE_NAME: &str = "vision_map.bin";
 const TMP_NAME: &str = "vision_map.bin.tmp";
@@ -368,10 +374,11 @@ fn fresh_len() -> u64 {
 /// A keyframe's record.
 fn encode_keyframe(kf: &MapKeyframe) -> Result<Vec<u8>, String> {
     let n = kf.points_m.len();
-    if kf.descriptors.len() != n {
+    if kf.descriptors.len() != n || kf.point_alt_m.len() != n {
         return Err(format!(
-            "{n} points but {} descriptors",
-            kf.descriptors.len()
+            "{n} points but {} descriptors and {} altitudes",
+            kf.descriptors.len(),
+            kf.point_alt_m.len()
         ));
     }
     if n > MAX_FEATURES {
@@ -384,10 +391,13 @@ fn encode_keyframe(kf: &MapKeyframe) -> Result<Vec<u8>, String> {
         p.extend_from_slice(&v.to_le_bytes());
     }
     p.extend_from_slice(&kf.footprint_m.to_le_bytes());
+    p.extend_from_slice(&kf.camera_alt_m.to_le_bytes());
+    p.extend_from_slice(&kf.height_m.to_le_bytes());
     p.extend_from_slice(&(n as u32).to_le_bytes());
-    for (pt, d) in kf.points_m.iter().zip(&kf.descriptors) {
+    for ((pt, d), alt) in kf.points_m.iter().zip(&kf.descriptors).zip(&kf.point_alt_m) {
         p.extend_from_slice(&pt[0].to_le_bytes());
         p.extend_from_slice(&pt[1].to_le_bytes());
+        p.extend_from_slice(&alt.to_le_bytes());
         p.extend_from_slice(d);
     }
     Ok(record(p))
@@ -422,6 +432,8 @@ fn decode_keyframe(payload: &[u8]) -> Result<MapKeyframe, String> {
     let camera_m = [f.f64("camera_m")?, f.f64("camera_m")?];
     let ground_center_m = [f.f64("ground_center_m")?, f.f64("ground_center_m")?];
     let footprint_m = f.f32("footprint_m")?;
+    let camera_alt_m = f.f32("camera_alt_m")?;
+    let height_m = f.f32("height_m")?;
     // These go into the spatial index and the selection arithmetic: they must be numbers.
     if !(camera_m
         .iter()
@@ -449,8 +461,10 @@ fn decode_keyframe(payload: &[u8]) -> Result<MapKeyframe, String> {
     }
     let mut points_m = Vec::with_capacity(n);
     let mut descriptors: Vec<Descriptor> = Vec::with_capacity(n);
+    let mut point_alt_m = Vec::with_capacity(n);
     for _ in 0..n {
         points_m.push([f.f32("a point")?, f.f32("a point")?]);
+        point_alt_m.push(f.f32("a point's altitude")?);
         descriptors.push(f.take("a descriptor")?);
     }
     Ok(MapKeyframe {
@@ -461,6 +475,9 @@ fn decode_keyframe(payload: &[u8]) -> Result<MapKeyframe, String> {
         footprint_m,
         points_m,
         descriptors,
+        camera_alt_m,
+        height_m,
+        point_alt_m,
     })
 }
 
@@ -818,12 +835,20 @@ mod tests {
             descriptors: (0..n)
                 .map(|i| std::array::from_fn(|k| (i * 31 + k * 7 + id as usize) as u8))
                 .collect(),
+            camera_alt_m: 50.5 + id as f32,
+            height_m: 48.25,
+            point_alt_m: (0..n)
+                .map(|i| match i {
+                    0 => f32::NAN,
+                    _ => i as f32 * 0.5 - 3.0,
+                })
+                .collect(),
         }
     }
 
     /// Every field as bits, so -0.0 and NaN compare exactly.
     #[allow(clippy::type_complexity)]
-    fn bits(k: &MapKeyframe) -> (u32, u64, [u64; 4], u32, Vec<[u32; 2]>, Vec<Descriptor>) {
+    fn bits(k: &MapKeyframe) -> (u32, u64, [u64; 4], [u32; 3], Vec<[u32; 3]>, Vec<Descriptor>) {
         (
             k.id,
             k.t_us,
@@ -833,10 +858,15 @@ mod tests {
                 k.ground_center_m[0].to_bits(),
                 k.ground_center_m[1].to_bits(),
             ],
-            k.footprint_m.to_bits(),
+            [
+                k.footprint_m.to_bits(),
+                k.camera_alt_m.to_bits(),
+                k.height_m.to_bits(),
+            ],
             k.points_m
                 .iter()
-                .map(|p| [p[0].to_bits(), p[1].to_bits()])
+                .zip(&k.point_alt_m)
+                .map(|(p, a)| [p[0].to_bits(), p[1].to_bits(), a.to_bits()])
                 .collect(),
             k.descriptors.clone(),
         )
@@ -902,7 +932,7 @@ mod tests {
         assert_eq!(s.len_bytes(), len);
         assert_eq!(s.home_deg(), HOME);
         // 500 features: 20 060 bytes on disk.
-        assert_eq!(len, fresh_len() + 20_060 + 60 + (60 + 120) + (60 + 40));
+        assert_eq!(len, fresh_len() + 22_068 + 68 + (68 + 132) + (68 + 44));
     }
 
     #[test]
@@ -916,7 +946,7 @@ mod tests {
         let full = std::fs::read(s.path()).unwrap();
         let path = s.path().to_path_buf();
         drop(s);
-        let last_start = full.len() - (60 + 3 * 40);
+        let last_start = full.len() - (68 + 3 * 44);
         for cut in last_start..full.len() {
             std::fs::write(&path, &full[..cut]).unwrap();
             let (mut s, kfs, r) = open(&dir.0, HOME, true);
@@ -946,7 +976,7 @@ mod tests {
         let path = s.path().to_path_buf();
         drop(s);
         let mut bytes = std::fs::read(&path).unwrap();
-        let rec = 60 + 4 * 40;
+        let rec = 68 + 4 * 44;
         let second = fresh_len() as usize + rec;
         // The last byte of the second record: a descriptor byte, only the CRC can tell.
         bytes[second + rec - 1] ^= 0x01;
@@ -977,7 +1007,7 @@ mod tests {
         let path = s.path().to_path_buf();
         drop(s);
         let mut bytes = std::fs::read(&path).unwrap();
-        let rec = 60 + 3 * 40;
+        let rec = 68 + 3 * 44;
         let third = fresh_len() as usize + 2 * rec;
         bytes[third..third + 4].copy_from_slice(&1_000_000u32.to_le_bytes());
         std::fs::write(&path, &bytes).unwrap();

@@ -33,6 +33,10 @@ pub struct FramePose {
     /// Lens height above the ground, metres (rangefinder, or relative altitude over flat
     /// ground).
     pub height_m: f64,
+    /// Lens altitude above home, metres (the autopilot's relative altitude; NaN when
+    /// unknown): with the map points' own altitudes, what the relocalization projects a
+    /// point off the ground plane with ([`super::keyframes`], "Points off the ground").
+    pub alt_m: f64,
 }
 
 /// The odometry after one frame.

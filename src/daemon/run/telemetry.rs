@@ -301,6 +301,7 @@ impl Daemon {
                 yaw,
             },
             height_m,
+            alt_m: self.height_up_m().unwrap_or(f64::NAN),
             gps_m,
         });
     }
