@@ -315,6 +315,7 @@ impl FrameSource for Replay {
                             daemon_s: t.t_us as f64 * 1e-6,
                             attitude: p.attitude,
                             height_m: p.height_m,
+                            alt_m: p.alt_m,
                             gps_m: gps.then(|| homeward::planner::EnuM::new(t.x_e_m, t.y_n_m)),
                         });
                     }
