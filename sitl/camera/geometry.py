@@ -158,6 +158,16 @@ def homography_ground_to_image(pose, cam: CameraModel) -> np.ndarray:  # noqa: A
     return cam.K @ m
 
 
+def unproject(h_img_from_plane: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Plane coordinates (float64; inf / NaN where the plane is not seen) of the undistorted
+    pixels ``gu, gv`` through the inverse of a plane-to-image homography."""
+    hm = np.linalg.inv(h_img_from_plane)
+    gu, gv = np.asarray(gu, dtype=np.float64), np.asarray(gv, dtype=np.float64)
+    den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den, (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
+
+
 def ground_to_pixel(pose, cam: CameraModel, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
     """Project ground points (N, 2) (z = 0) to distorted pixels (N, 2); also returns an in-front mask."""
     xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)

@@ -31,6 +31,14 @@ def _to_u32(a: np.ndarray | int) -> np.ndarray:
     return (np.asarray(a, dtype=np.int64) & _MASK32).astype(np.uint32)
 
 
+def cell_hash01(ix: np.ndarray, iy: np.ndarray, salt: int) -> np.ndarray:
+    """A value in [0, 1] per integer cell (ix, iy) (int64 arrays), 16 bits, for a salt: the
+    renderer's world-anchored noises (sub-texel detail, wind)."""
+    x = (ix * 73856093) ^ (iy * 19349663) ^ salt
+    x = (x ^ (x >> 13)) * 1274126177
+    return ((x ^ (x >> 16)) & 0xFFFF).astype(np.float64) / 65535.0
+
+
 def mix_seed(*parts: int) -> int:
     """Combine integers into one 32-bit seed (deterministic, order sensitive)."""
     h = np.array([0x2545F491], dtype=np.uint32)

@@ -36,7 +36,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from .geometry import ground_to_pixel, homography_ground_to_image
+from .geometry import ground_to_pixel, homography_ground_to_image, unproject
+from .noise import cell_hash01
 from .pose import Pose
 from .regions import Region
 
@@ -83,14 +84,9 @@ class RaisedObjects:
             shift = np.array([[1.0, 0.0, -u0], [0.0, 1.0, -v0], [0.0, 0.0, 1.0]])
             return cv2.warpPerspective(arr, shift @ h_img, (u1 - u0, v1 - v0), flags=interp,
                                        borderMode=cv2.BORDER_CONSTANT, borderValue=border)
-        hm = np.linalg.inv(h_img)
         gu, gv = self.r.cam.undistorted_grid()
-        gu, gv = gu[v0:v1, u0:u1].astype(np.float64), gv[v0:v1, u0:u1].astype(np.float64)
-        den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mx = ((hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den).astype(np.float32)
-            my = ((hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den).astype(np.float32)
-        return cv2.remap(arr, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+        mx, my = unproject(h_img, gu[v0:v1, u0:u1], gv[v0:v1, u0:u1])
+        return cv2.remap(arr, mx.astype(np.float32), my.astype(np.float32), interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
 
     @staticmethod
     def _roi(mask: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -240,20 +236,13 @@ def vegetation_noise(pose: Pose, renderer: "Renderer", img: np.ndarray, cls: np.
         return img
     cam = renderer.cam
     gu, gv = cam.undistorted_grid()
-    gu, gv = gu[::4, ::4].astype(np.float64), gv[::4, ::4].astype(np.float64)
-    hm = np.linalg.inv(homography_ground_to_image(dataclasses.replace(
-        pose, z_u_m=max(pose.z_u_m - renderer.ground_under(pose), 1e-3)), cam))
-    den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        gx = (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den
-        gy = (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
+    gx, gy = unproject(homography_ground_to_image(dataclasses.replace(
+        pose, z_u_m=max(pose.z_u_m - renderer.ground_under(pose), 1e-3)), cam), gu[::4, ::4], gv[::4, ::4])
     ok = np.isfinite(gx) & np.isfinite(gy)
     ix = np.floor(np.where(ok, gx, 0.0) / VEG_CELL_M).astype(np.int64)
     iy = np.floor(np.where(ok, gy, 0.0) / VEG_CELL_M).astype(np.int64)
     gust = int(math.floor(pose.t_s / VEG_GUST_S))
-    x = (ix * 73856093) ^ (iy * 19349663) ^ (seed * 83492791 + gust * 2654435761)
-    x = (x ^ (x >> 13)) * 1274126177
-    n = ((x ^ (x >> 16)) & 0xFFFF).astype(np.float32) / 65535.0 - 0.5
+    n = cell_hash01(ix, iy, seed * 83492791 + gust * 2654435761).astype(np.float32) - 0.5
     factor = cv2.resize(np.where(ok, 1.0 + 2.0 * amplitude * n, 1.0).astype(np.float32),
                         (img.shape[1], img.shape[0]), interpolation=cv2.INTER_LINEAR)
     out = img.astype(np.float32)

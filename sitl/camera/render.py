@@ -34,7 +34,8 @@ import cv2
 import numpy as np
 
 from .geometry import (CameraModel, ground_to_pixel, homography_ground_to_image, pixel_rays_enu, pixel_to_ground,
-                       rot_enu_from_cam)
+                       rot_enu_from_cam, unproject)
+from .noise import cell_hash01
 from .pose import Pose
 from .raised import RaisedObjects, vegetation_noise
 from .regions import Region
@@ -385,12 +386,7 @@ class Renderer:
         # Ground point of every other pixel (half resolution, then resized: the cells are
         # several pixels wide whenever the detail shows).
         gu, gv = self.cam.undistorted_grid()
-        gu, gv = gu[::2, ::2].astype(np.float64), gv[::2, ::2].astype(np.float64)
-        hm = np.linalg.inv(homography_ground_to_image(pose, self.cam))
-        den = hm[2, 0] * gu + hm[2, 1] * gv + hm[2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            gx = (hm[0, 0] * gu + hm[0, 1] * gv + hm[0, 2]) / den
-            gy = (hm[1, 0] * gu + hm[1, 1] * gv + hm[1, 2]) / den
+        gx, gy = unproject(homography_ground_to_image(pose, self.cam), gu[::2, ::2], gv[::2, ::2])
         ok = np.isfinite(gx) & np.isfinite(gy)
         gx, gy = np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
         seed = int(self.world.cfg.seed)
@@ -402,11 +398,10 @@ class Renderer:
             tx, ty = fx - ix, fy - iy
             tx, ty = tx * tx * (3 - 2 * tx), ty * ty * (3 - 2 * ty)
             ix, iy = ix.astype(np.int64), iy.astype(np.int64)
+            salt = seed * 83492791 + octave * 2654435761
 
             def h(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-                x = (a * 73856093) ^ (b * 19349663) ^ (seed * 83492791 + octave * 2654435761)
-                x = (x ^ (x >> 13)) * 1274126177
-                return ((x ^ (x >> 16)) & 0xFFFF).astype(np.float64) / 65535.0
+                return cell_hash01(a, b, salt)
 
             top = h(ix, iy) * (1 - tx) + h(ix + 1, iy) * tx
             bottom = h(ix, iy + 1) * (1 - tx) + h(ix + 1, iy + 1) * tx

@@ -186,6 +186,7 @@ pub fn map_leg(
         }
         prev = Some(t.xy());
         map.offer(orb, &f.image, &t.pose(), t.xy())?;
+        map.take_refined(); // nothing to store again here (no file)
     }
     Ok(path_m)
 }

@@ -557,7 +557,8 @@ impl KeyframeMap {
     }
 
     /// Keyframes changed since the last call (points triangulated after they were stored:
-    /// the caller stores them again).
+    /// the caller stores them again). Each `offer` adds at most one id; a caller that keeps
+    /// no file drains it anyway, or it grows by one id per keyframe.
     pub fn take_refined(&mut self) -> Vec<u32> {
         std::mem::take(&mut self.refined)
     }

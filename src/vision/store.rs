@@ -50,7 +50,9 @@
 //!
 //! # Size
 //! A record is 68 + 44 n bytes: 500 features -> 22 KiB per keyframe, ~0.7 MiB per km of
-//! path at 50 m height (keyframes every 30 m). The file is never compacted: the in-memory
+//! path at 50 m height (keyframes every 30 m), up to three times that when every keyframe
+//! is appended again twice (turned by the heading calibration, and its points triangulated
+//! against the next keyframe: at most once each). The file is never compacted: the in-memory
 //! map culls keyframes beyond `max_keyframes` (keeping the way home)
 //! ([`super::keyframes::KeyframeMap::insert`]), the file keeps every keyframe of the flight
 //! until the flight's map is archived. Opening reads the whole file and returns every
