@@ -46,6 +46,12 @@ log = logging.getLogger("camera")
 
 DEFAULT_TCP_PORT = 5610
 DEFAULT_POSE_UDP_PORT = 5611
+SUN_PREFETCH_LEAD_S = 5.0
+"""Live with ``--sun-change-at-s T``: from T minus this on, the idle time between frames also
+prefetches the later-sun world's tiles (same footprint / look-ahead / tilt envelope), so that
+the change shows the later sun without haze. Measured (hard world, 15 Hz, 60-90 m, 5-8 m/s):
+10-17 tiles after 0.5 s, 20-24 after 1 s (the footprint and its look-ahead span 16-30), 88-122
+by the change (the 40 deg tilt envelope spans 144); a longer lead keeps two caches longer."""
 
 
 def _floats(s: str, n: int) -> list[float]:
@@ -175,6 +181,10 @@ class App:
         sun_az, sun_el = (a.sun_azimuth_deg, a.sun_elevation_deg) if self.sun_change_pending else self.later_sun
         try:
             self.world = self.make_world(sun_az, sun_el)
+            # The same world (seed, terrain) under the later sun, swapped in at the change; live,
+            # the prefetch fills it from SUN_PREFETCH_LEAD_S before (offline it stays empty until
+            # then and generates its tiles on demand, as the first world does: same frames).
+            self.later_world = self.make_world(*self.later_sun) if self.sun_change_pending else None
         except ValueError as e:
             raise SystemExit(f"--relief-m: {e}") from None
         mr = [math.radians(v) for v in _floats(a.mount_rpy_deg, 3)]
@@ -228,14 +238,19 @@ class App:
                                  sun_azimuth_deg=sun_azimuth_deg, sun_elevation_deg=sun_elevation_deg))
 
     def change_sun_if_due(self, t_s: float) -> None:
-        """At ``--sun-change-at-s``: the same world under the later sun from this frame on (its
-        tiles are painted anew; the old ones are dropped)."""
+        """At ``--sun-change-at-s``: the same world under the later sun from this frame on (the
+        later world, with the tiles the live prefetch already painted for it, replaces the old
+        one, whose tiles are dropped; the tile budget and the statistics carry over)."""
         if not self.sun_change_pending or t_s < self.a.sun_change_at_s:
             return
         self.sun_change_pending = False
-        limit = self.world.max_new_tiles
-        self.world = self.make_world(*self.later_sun)
-        self.world.max_new_tiles = limit
+        old, new = self.world, self.later_world
+        assert new is not None
+        new.max_new_tiles = old.max_new_tiles
+        new.tiles_generated += old.tiles_generated
+        new.gen_time_s += old.gen_time_s
+        new.tiles_hazed += old.tiles_hazed
+        self.world, self.later_world = new, None
         self.renderer = Renderer(self.world, self.cam, self.sensor, self.render_options())
         emit("sun_changed", t_s=round(t_s, 3), sun_azimuth_deg=round(self.later_sun[0], 3),
              sun_elevation_deg=round(self.later_sun[1], 3))
@@ -309,8 +324,22 @@ class App:
             return True
         return bool(a.duration_s and time.monotonic() - self.t_wall0 >= a.duration_s)
 
-    def prefetch(self, pose: Pose, velocity_m_s: tuple[float, float], budget_s: float) -> None:
-        """Generate tiles the camera is about to need, in the idle time before the next frame."""
+    def prefetch_worlds(self, t_s: float) -> list[World]:
+        """The worlds the prefetch fills at ``t_s``: the current one, and within
+        SUN_PREFETCH_LEAD_S before the sun change also the later-sun one."""
+        if self.later_world is not None and t_s >= self.a.sun_change_at_s - SUN_PREFETCH_LEAD_S:
+            return [self.world, self.later_world]
+        return [self.world]
+
+    def prefetch(self, pose: Pose, velocity_m_s: tuple[float, float], budget_s: float,
+                 t_s: float | None = None) -> None:
+        """Generate tiles the camera is about to need, in the idle time before the next frame
+        ``t_s`` (default ``pose.t_s``) was rendered.
+
+        In order, each with the time left: the footprint and its look-ahead, then the ground a
+        tilt would show; before a sun change each in the current world, then in the later one
+        (the current world's are mostly cached already, so the later one gets most of the time).
+        """
         if budget_s < 0.01:
             return
         bb, _ = self.renderer.footprint(pose)
@@ -320,11 +349,14 @@ class App:
         bb = (min(bb[0], bb[0] + vx * look) - m, min(bb[1], bb[1] + vy * look) - m,
               max(bb[2], bb[2] + vx * look) + m, max(bb[3], bb[3] + vy * look) + m)
         t_end = time.monotonic() + budget_s
-        self.world.prefetch(bb, budget_s)
+        worlds = self.prefetch_worlds(pose.t_s if t_s is None else t_s)
+        for w in worlds:
+            w.prefetch(bb, t_end - time.monotonic())
         # then the ground a sudden tilt would show (a velocity reversal at a takeover)
         if self.a.prefetch_tilt_deg > 0:
-            self.world.prefetch(self.renderer.tilt_envelope(pose, self.a.prefetch_tilt_deg),
-                                t_end - time.monotonic())
+            env = self.renderer.tilt_envelope(pose, self.a.prefetch_tilt_deg)
+            for w in worlds:
+                w.prefetch(env, t_end - time.monotonic())
 
     # ---- modes ---------------------------------------------------------------------
     def run_live(self) -> int:
@@ -376,7 +408,7 @@ class App:
                 k += 1
                 p0 = buf.pose_at(t_frame - 0.5)
                 vel = ((pose.x_e_m - p0.x_e_m) / 0.5, (pose.y_n_m - p0.y_n_m) / 0.5)
-                self.prefetch(pose, vel, period - (time.monotonic() - t_start) - 0.005)
+                self.prefetch(pose, vel, period - (time.monotonic() - t_start) - 0.005, t_frame)
                 n_stats += 1
                 if time.monotonic() - last_stats > 10.0:
                     dt = time.monotonic() - last_stats

@@ -107,3 +107,49 @@ def test_a_sun_change_within_a_run_switches_at_its_time(tmp_path: Path) -> None:
     assert [r["sun_azimuth_deg"] for r in rows] == pytest.approx([150.0] * k + [az_later] * (len(rows) - k), abs=1e-3)
     assert all("sun_azimuth_deg" not in json.loads(line)
                for line in (tmp_path / "a" / "truth.jsonl").read_text().splitlines())
+
+
+def test_a_live_sun_change_swaps_in_a_prefetched_world_without_haze() -> None:
+    """Live (one new tile a frame, the rest haze), the later-sun world is prefetched from
+    SUN_PREFETCH_LEAD_S before the change: the change shows the later sun and no haze; before,
+    it swapped in an empty world and most of the next frames were haze."""
+    import cv2
+
+    from sitl.camera.cli import SUN_PREFETCH_LEAD_S, App, build_parser
+    from sitl.camera.pose import generate_leg
+
+    cv2.setNumThreads(1)
+    change, rate = 7.0, 10.0
+    common = ["--width", "320", "--height", "240", "--no-sensor", "--prefetch-tilt-deg", "0",
+              "--rate-hz", str(rate), "--sun-later-min", "60"]
+    app = App(build_parser().parse_args([*common, "--sun-change-at-s", str(change)]))
+    app.world.max_new_tiles = 1  # as run_live
+    later = app.later_world
+    tr = generate_leg("straight", 80.0, 50.0, 8.0, 0.0, 0.0, 60.0, t0_s=0.0, seed=1)
+    hazed, first_after = [], None
+    for k in range(int(8.5 * rate)):
+        t = k / rate
+        pose = tr.pose_at(t)
+        app.change_sun_if_due(t)
+        w = app.world
+        h0 = w.tiles_hazed
+        fr = app.renderer.render(pose, t, pose_at=tr.pose_at)
+        hazed.append(w.tiles_hazed - h0)
+        if first_after is None and t >= change:
+            first_after = (pose, t, fr.gray)
+        if t < change - SUN_PREFETCH_LEAD_S:
+            assert later.tiles_generated == 0, t  # the later world waits for the lead time
+        p0 = tr.pose_at(t - 0.5)
+        # a budget no machine exhausts: the look-ahead box is prefetched whole (deterministic)
+        app.prefetch(pose, ((pose.x_e_m - p0.x_e_m) / 0.5, (pose.y_n_m - p0.y_n_m) / 0.5), 60.0, t)
+    # Only the very first frame (an empty cache at start-up) shows haze; none at the change.
+    assert hazed[0] > 0 and hazed[1:] == [0] * (len(hazed) - 1), hazed
+    assert app.world is later and app.later_world is None
+    az_later = sun_later(150.0, 55.0, 60.0)[0]
+    assert app.world.cfg.sun_azimuth_deg == pytest.approx(az_later) and app.world.max_new_tiles == 1
+    assert app.world.tiles_hazed == hazed[0]  # the statistics carry over
+    # The prefetched tiles are the ones generated on demand: the first frame after the change is
+    # the one a run under the later sun throughout renders.
+    pose, t, img = first_after
+    ref = App(build_parser().parse_args(common)).renderer.render(pose, t, pose_at=tr.pose_at)
+    assert np.array_equal(img, ref.gray)
