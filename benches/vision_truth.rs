@@ -1,6 +1,6 @@
 //! Vision against the SITL renderer's ground truth: `scripts/bench-vision` renders the
 //! scenarios (`benches/vision_scenarios.py`) and runs this. Usage:
-//! `cargo test --bench vision_truth -- SCENARIO_DIR [--json]` (test profile, opt-level 2); with `--json` the last
+//! `cargo test --bench vision_truth -- SCENARIO_DIR [--json] [--vo-only]` (test profile, opt-level 2); with `--json` the last
 //! line is one JSON object with the figures.
 //!
 //! Definitions:
@@ -33,6 +33,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .filter(|a| a != "--bench")
         .collect();
     let json_out = args.iter().any(|a| a == "--json");
+    // The odometry legs only (a minute less per run when only the odometry changed).
+    let vo_only = args.iter().any(|a| a == "--vo-only");
     let dir = PathBuf::from(
         args.iter()
             .find(|a| !a.starts_with("--"))
@@ -97,6 +99,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         vo_frames += r.frames;
         vo_s += r.track_s;
         legs.push(json!({"name": s["name"], "leg": s["leg"], "drift_pct": r.drift_pct, "drift_pct_input_errors": rp.drift_pct, "max_drift_pct": r.max_drift_pct, "lost": r.lost}));
+    }
+    if vo_only {
+        let mean = drifts.iter().sum::<f64>() / drifts.len().max(1) as f64;
+        let mean_e = drifts_perturbed.iter().sum::<f64>() / drifts_perturbed.len().max(1) as f64;
+        eprintln!(
+            "vo: drift mean {mean:.2} %, p95 {:.2} %; with input errors mean {mean_e:.2} %, p95 {:.2} %",
+            percentile(&drifts, 95.0),
+            percentile(&drifts_perturbed, 95.0)
+        );
+        return Ok(());
     }
 
     let mut maps: HashMap<String, KeyframeMap> = HashMap::new();
