@@ -18,6 +18,13 @@ const STEP_M: f64 = 5.0;
 /// to -3.5 within 25 s of one mapping flight (the EKF re-aligning its yaw after each
 /// acceleration), and a 250 m memory (0.98) gave -6.9 deg at a cut where it was -3.5.
 const FORGET: f64 = 0.9;
+/// The scale fades slower (memory of about 250 m): the height gives the odometry's scale,
+/// and what is left of its error is the ground's own (trees, roofs, slopes under the
+/// camera), which changes with the ground flown over, not with the autopilot's yaw: over
+/// a 50 m memory the fit took the last stretch's local bias for the odometry's (measured
+/// in SITL's hard world: 0.88 at a cut after a stretch over trees, and the homing then came
+/// up 12 % short over open ground).
+const FORGET_SCALE: f64 = 0.98;
 /// No correction before this much GPS travel went into the fit, metres.
 const MIN_TRAVEL_M: f64 = 40.0;
 /// Corrections beyond these are refused (something else is wrong): radians, scale.
@@ -57,6 +64,10 @@ pub struct HeadingCalibration {
     s_dot: f64,
     s_cross: f64,
     s_vv: f64,
+    /// The same sums with the scale's memory.
+    s_dot_long: f64,
+    s_cross_long: f64,
+    s_vv_long: f64,
     total_m: f64,
 }
 
@@ -80,6 +91,9 @@ impl HeadingCalibration {
         self.s_dot = FORGET * self.s_dot + (dv[0] * dg[0] + dv[1] * dg[1]);
         self.s_cross = FORGET * self.s_cross + (dv[0] * dg[1] - dv[1] * dg[0]);
         self.s_vv = FORGET * self.s_vv + (dv[0] * dv[0] + dv[1] * dv[1]);
+        self.s_dot_long = FORGET_SCALE * self.s_dot_long + (dv[0] * dg[0] + dv[1] * dg[1]);
+        self.s_cross_long = FORGET_SCALE * self.s_cross_long + (dv[0] * dg[1] - dv[1] * dg[0]);
+        self.s_vv_long = FORGET_SCALE * self.s_vv_long + (dv[0] * dv[0] + dv[1] * dv[1]);
         self.total_m += len;
         self.anchor = Some((vo, gps));
     }
@@ -97,11 +111,11 @@ impl HeadingCalibration {
 
     /// The fitted correction, once enough travel went in and if it is plausible.
     pub fn correction(&self) -> Option<Correction> {
-        if self.total_m < MIN_TRAVEL_M || self.s_vv <= 0.0 {
+        if self.total_m < MIN_TRAVEL_M || self.s_vv <= 0.0 || self.s_vv_long <= 0.0 {
             return None;
         }
         let rot_rad = self.s_cross.atan2(self.s_dot);
-        let scale = self.s_dot.hypot(self.s_cross) / self.s_vv;
+        let scale = self.s_dot_long.hypot(self.s_cross_long) / self.s_vv_long;
         (rot_rad.abs() <= MAX_ROT_RAD && (SCALE_RANGE.0..=SCALE_RANGE.1).contains(&scale))
             .then_some(Correction { rot_rad, scale })
     }
@@ -205,5 +219,20 @@ mod tests {
             c.rot_rad.to_degrees()
         );
         assert!((cal.travel_m() - 250.0).abs() < 5.1, "{}", cal.travel_m());
+    }
+
+    #[test]
+    fn the_scale_is_not_taken_from_the_last_stretch_alone() {
+        // The odometry right for 300 m, then 13 % long over the last 50 m (trees under the
+        // camera): the scale stays near 1 (the rotation's 50 m memory alone gives 0.89).
+        let mut cal = HeadingCalibration::default();
+        let mut vo = [0.0, 0.0];
+        for i in 1..=700 {
+            let k = if i <= 600 { 1.0 } else { 1.13 };
+            vo[1] += 0.5 * k;
+            cal.add(vo, [0.0, 0.5 * f64::from(i)]);
+        }
+        let c = cal.correction().expect("correction");
+        assert!(c.scale > 0.95 && c.scale < 1.0, "{c:?}");
     }
 }
