@@ -48,12 +48,14 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   device=(tests/sitl/test_camera_device.py)
   python3 -m pytest -q -n 3 --dist loadgroup tests/sitl "${real[@]/#/--ignore=}" "${relief[@]/#/--ignore=}" \
     "${device[@]/#/--ignore=}"
-  # The relief flights two at a time: their renderer is the heaviest of the fakes, and their
-  # bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among four flights on two
-  # cores (2.63 m, CI of 2026-12-17). Real-time SITL under load: issue 15's lockstep clock
-  # is the cure; until then the load is kept to what the bound was measured with.
+  # The relief flights one at a time: their renderer is the heaviest of the fakes (parallax
+  # and relief), and their bound on the estimate's error (2.5 m; 0.6 m idle) failed CI among
+  # four flights on two cores (2.63 m, CI of 2026-12-17); two at a time it failed 3 of 3 local
+  # runs on 2026-12-22 (2.69, 2.72 m; touchdown 3.4 m with the build before session 14),
+  # one at a time it passed (146 s instead of 91). Real-time SITL under load: issue 15's
+  # lockstep clock is the cure; until then the load is kept to what the bound was measured with.
   stage "Python SITL tests: relief flights"
-  python3 -m pytest -q -n 2 "${relief[@]}"
+  python3 -m pytest -q "${relief[@]}"
   # The camera device path alone (about a minute): its frames are stamped on arrival, so
   # every delay of a loaded machine is in them (among three flights: 0 fixes; with two CPU
   # hogs: 4.9 m from home, 2026-12-22; docs/vision.md, "A real camera device").
