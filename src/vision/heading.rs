@@ -57,17 +57,30 @@ impl Correction {
     }
 }
 
+/// Sums of a Procrustes fit of odometry displacements onto GPS ones, fading old ones.
+#[derive(Debug, Clone, Copy, Default)]
+struct FadingSums {
+    dot: f64,
+    cross: f64,
+    vv: f64,
+}
+
+impl FadingSums {
+    fn add(&mut self, forget: f64, dv: [f64; 2], dg: [f64; 2]) {
+        self.dot = forget * self.dot + (dv[0] * dg[0] + dv[1] * dg[1]);
+        self.cross = forget * self.cross + (dv[0] * dg[1] - dv[1] * dg[0]);
+        self.vv = forget * self.vv + (dv[0] * dv[0] + dv[1] * dv[1]);
+    }
+}
+
 /// The running fit.
 #[derive(Debug, Clone, Default)]
 pub struct HeadingCalibration {
     anchor: Option<([f64; 2], [f64; 2])>,
-    s_dot: f64,
-    s_cross: f64,
-    s_vv: f64,
-    /// The same sums with the scale's memory.
-    s_dot_long: f64,
-    s_cross_long: f64,
-    s_vv_long: f64,
+    /// With the rotation's memory.
+    rot: FadingSums,
+    /// With the scale's memory.
+    scale: FadingSums,
     total_m: f64,
 }
 
@@ -88,12 +101,8 @@ impl HeadingCalibration {
             return;
         }
         let dv = [vo[0] - vo0[0], vo[1] - vo0[1]];
-        self.s_dot = FORGET * self.s_dot + (dv[0] * dg[0] + dv[1] * dg[1]);
-        self.s_cross = FORGET * self.s_cross + (dv[0] * dg[1] - dv[1] * dg[0]);
-        self.s_vv = FORGET * self.s_vv + (dv[0] * dv[0] + dv[1] * dv[1]);
-        self.s_dot_long = FORGET_SCALE * self.s_dot_long + (dv[0] * dg[0] + dv[1] * dg[1]);
-        self.s_cross_long = FORGET_SCALE * self.s_cross_long + (dv[0] * dg[1] - dv[1] * dg[0]);
-        self.s_vv_long = FORGET_SCALE * self.s_vv_long + (dv[0] * dv[0] + dv[1] * dv[1]);
+        self.rot.add(FORGET, dv, dg);
+        self.scale.add(FORGET_SCALE, dv, dg);
         self.total_m += len;
         self.anchor = Some((vo, gps));
     }
@@ -111,11 +120,12 @@ impl HeadingCalibration {
 
     /// The fitted correction, once enough travel went in and if it is plausible.
     pub fn correction(&self) -> Option<Correction> {
-        if self.total_m < MIN_TRAVEL_M || self.s_vv <= 0.0 || self.s_vv_long <= 0.0 {
+        let (r, k) = (&self.rot, &self.scale);
+        if self.total_m < MIN_TRAVEL_M || r.vv <= 0.0 || k.vv <= 0.0 {
             return None;
         }
-        let rot_rad = self.s_cross.atan2(self.s_dot);
-        let scale = self.s_dot_long.hypot(self.s_cross_long) / self.s_vv_long;
+        let rot_rad = r.cross.atan2(r.dot);
+        let scale = k.dot.hypot(k.cross) / k.vv;
         (rot_rad.abs() <= MAX_ROT_RAD && (SCALE_RANGE.0..=SCALE_RANGE.1).contains(&scale))
             .then_some(Correction { rot_rad, scale })
     }
