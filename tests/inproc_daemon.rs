@@ -129,7 +129,14 @@ struct Script {
     /// Kill the daemon at the first time (its future dropped mid-flight, as `kill -9`: no
     /// hand-back) and start a new one on the same state directory at the second.
     kill_restart_s: Option<(f64, f64)>,
+    /// The position source makes no fix during the outage until this long after the vehicle
+    /// first came within [`OVER_HOME_M`] of home (`INFINITY`: none at all); `None`: fixes as
+    /// the odometry makes them (near the mapped path, every second).
+    fix_delay_over_home_s: Option<f64>,
 }
+
+/// Within this distance of home (metres, the truth) the vehicle is over home for the tests.
+const OVER_HOME_M: f64 = 2.0;
 
 /// What the simulated PX4 saw, for the assertions.
 #[derive(Debug, Default)]
@@ -174,6 +181,14 @@ impl Log {
             .count()
     }
 
+    /// When the vehicle first came within [`OVER_HOME_M`] of home after `t_s` (the truth).
+    fn over_home_after(&self, t_s: f64) -> Option<f64> {
+        self.track
+            .iter()
+            .find(|r| r.0 >= t_s && r.1.hypot(r.2) <= OVER_HOME_M)
+            .map(|r| r.0)
+    }
+
     fn land_request_after(&self, t_s: f64) -> Option<f64> {
         self.set_mode
             .iter()
@@ -193,6 +208,47 @@ struct Shared {
 struct ScriptedSource {
     inner: SitlOdometry,
     shared: Arc<Mutex<Shared>>,
+    /// See [`Script::fix_delay_over_home_s`].
+    fix_delay_over_home_s: Option<f64>,
+    /// While fixes are withheld: the distance moved since the outage's start, metres ...
+    since_fix_m: f64,
+    /// ... the truth at the last poll ...
+    last: Option<EnuM>,
+    /// ... and when the vehicle first came over home in this outage (daemon s).
+    over_home_s: Option<f64>,
+    in_outage: bool,
+}
+
+impl ScriptedSource {
+    /// Fixes withheld as scripted: they become estimates with the distance since the outage's
+    /// start, until the scripted delay over home has passed (then the next output is a fix).
+    fn withhold(&mut self, now_s: f64, position: EnuM, out: Vec<Output>) -> Vec<Output> {
+        let Some(delay_s) = self.fix_delay_over_home_s else {
+            return out;
+        };
+        if let Some(last) = self.last.replace(position) {
+            self.since_fix_m += last.dist(position);
+        }
+        if self.in_outage && position.norm() <= OVER_HOME_M && self.over_home_s.is_none() {
+            self.over_home_s = Some(now_s);
+        }
+        if self.over_home_s.is_some_and(|s| now_s - s >= delay_s) {
+            self.fix_delay_over_home_s = None;
+            return out
+                .into_iter()
+                .map(|(Output::Estimate(mut e) | Output::Fix(mut e))| {
+                    e.since_fix_m = 0.0;
+                    Output::Fix(e)
+                })
+                .collect();
+        }
+        out.into_iter()
+            .map(|(Output::Estimate(mut e) | Output::Fix(mut e))| {
+                e.since_fix_m = self.since_fix_m;
+                Output::Estimate(e)
+            })
+            .collect()
+    }
 }
 
 impl PositionSource for ScriptedSource {
@@ -203,9 +259,13 @@ impl PositionSource for ScriptedSource {
         self.inner.set_map(points);
     }
     fn begin_outage(&mut self, at: EnuM, at_time_s: f64, now_s: f64) {
+        self.since_fix_m = 0.0;
+        self.last = None;
+        self.in_outage = true;
         self.inner.begin_outage(at, at_time_s, now_s);
     }
     fn end_outage(&mut self) {
+        self.in_outage = false;
         self.inner.end_outage();
     }
     fn poll(&mut self, now_s: f64) -> Vec<Output> {
@@ -220,7 +280,8 @@ impl PositionSource for ScriptedSource {
             time_s: now_s,
             position,
         });
-        self.inner.poll(now_s)
+        let out = self.inner.poll(now_s);
+        self.withhold(now_s, position, out)
     }
 }
 
@@ -632,6 +693,7 @@ async fn fly(name: &str, script: Script) -> Log {
     };
     let (link, mut peer) = Link::in_memory(header, (1, 1));
     let shared = Arc::new(Mutex::new(Shared::default()));
+    let fix_delay_over_home_s = script.fix_delay_over_home_s;
     let source = |shared: &Arc<Mutex<Shared>>| -> Box<dyn PositionSource> {
         Box::new(ScriptedSource {
             inner: SitlOdometry::new(SitlOdometryConfig {
@@ -643,6 +705,11 @@ async fn fly(name: &str, script: Script) -> Log {
                 seed: 7,
             }),
             shared: shared.clone(),
+            fix_delay_over_home_s,
+            since_fix_m: 0.0,
+            last: None,
+            over_home_s: None,
+            in_outage: false,
         })
     };
     let first_source = source(&shared);
@@ -812,6 +879,14 @@ async fn takes_control_within_the_debounce_streams_setpoints_and_lands_home(ap: 
         e.hypot(n) <= 3.0,
         "touched down at ({e:.1}, {n:.1}) at {t_td:.1} s; modes {:?}",
         log.modes
+    );
+    // Fixes near the mapped path all the way home: the LAND waits for no other.
+    let over = log.over_home_after(cut);
+    let land = over.and_then(|t| log.land_request_after(t));
+    assert!(
+        over.zip(land).is_some_and(|(o, l)| l - o <= 3.0),
+        "over home at {over:?}, LAND asked at {land:?}; {:?}",
+        log.set_mode
     );
 }
 
@@ -1103,6 +1178,28 @@ async fn a_gps_loss_after_a_landing_while_still_armed_never_takes_control(ap: Ap
     );
 }
 
+/// Over home with the odometry alone since the cut (no fix: 200 m of dead reckoning), the
+/// daemon holds there for a fix before the LAND; with none, it lands after the wait.
+async fn over_home_an_unconfirmed_estimate_waits_for_a_fix_before_the_land(ap: Ap) {
+    for (delay_s, wait_s) in [(4.0, (3.5, 6.5)), (f64::INFINITY, (7.0, 11.0))] {
+        let mut script = mission_script(ap);
+        let cut = script.gps_cut_s.unwrap_or(f64::NAN);
+        script.fix_delay_over_home_s = Some(delay_s);
+        let log = fly(&format!("confirm-{ap:?}-{delay_s}"), script).await;
+        let over = log.over_home_after(cut);
+        let land = over.and_then(|t| log.land_request_after(t));
+        let waited_s = over.zip(land).map(|(o, l)| l - o);
+        assert!(
+            waited_s.is_some_and(|w| (wait_s.0..=wait_s.1).contains(&w)),
+            "fix {delay_s} s over home: over home at {over:?}, LAND asked at {land:?} \
+             (expected {wait_s:?} s later); {:?}",
+            log.set_mode
+        );
+        let (_, e, n) = log.touchdown.unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+        assert!(e.hypot(n) <= 3.0, "touched down at ({e:.1}, {n:.1})");
+    }
+}
+
 /// One `#[tokio::test]` on a paused clock per flavour for each scenario.
 macro_rules! both_flavours {
     ($($name:ident),* $(,)?) => {
@@ -1134,6 +1231,7 @@ both_flavours!(
     a_daemon_killed_in_control_never_takes_control_back_after_its_restart,
     a_hand_back_with_the_feed_stopped_stays_so_across_a_restart,
     a_gps_loss_after_a_landing_while_still_armed_never_takes_control,
+    over_home_an_unconfirmed_estimate_waits_for_a_fix_before_the_land,
 );
 
 #[tokio::test(flavor = "current_thread", start_paused = true)]

@@ -280,6 +280,14 @@ const SETTLE_SPEED_M_S: f64 = 0.5;
 const SETTLE_RADIUS_M: f64 = 1.5;
 /// the hand-over waits at most this long, seconds.
 const SETTLE_MAX_S: f64 = 15.0;
+/// Over home, an estimate the odometry alone has carried farther than this since the last
+/// camera fix (metres) is first confirmed by a fix there (the take-off area is mapped) ...
+const CONFIRM_FLOWN_M: f64 = 10.0;
+/// ... waiting at most this long for it (seconds; then the hand-over goes on unconfirmed).
+/// Measured in CI over 20 m relief (PX4 fake, 2026-12-22): the last fix 32 m out, the
+/// estimate 5 m off at the hand-over and the touchdown 5.6 m from home; the fix that showed
+/// it came 1.8 s after the hand-over.
+const CONFIRM_MAX_S: f64 = 8.0;
 
 /// While homing, a setpoint goes into the flight record this often, seconds.
 const SETPOINT_LOG_S: f64 = 0.5;

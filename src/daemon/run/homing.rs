@@ -237,7 +237,10 @@ impl Daemon {
     /// Over home: the autopilot gets the vehicle (LAND, or the hand-back mode) only once it
     /// has stopped there, by its own velocity (aided by the daemon's estimate): measured on
     /// ArduCopter SITL, a LAND switched at 5 m/s over home (a copter brakes seconds after its
-    /// setpoint does) touched down 16 m away. At most [`SETTLE_MAX_S`] of waiting.
+    /// setpoint does) touched down 16 m away. An estimate the odometry alone carried more
+    /// than [`CONFIRM_FLOWN_M`] waits up to [`CONFIRM_MAX_S`] for a camera fix over home (the
+    /// vehicle holds there; a fix that moves the estimate moves the vehicle back over home).
+    /// At most [`SETTLE_MAX_S`] of waiting in all.
     pub(super) async fn settle_at_home(&mut self) {
         let Some(since) = self.homing.arrived_s else {
             return;
@@ -253,7 +256,11 @@ impl Daemon {
             .or_else(|| self.position())
             .is_some_and(|p| p.norm() <= SETTLE_RADIUS_M);
         let still = near && speed.is_some_and(|v| v <= SETTLE_SPEED_M_S);
-        if !(still || t - since >= SETTLE_MAX_S) {
+        // The odometry's distance since the last fix (or the last GPS position at the cut).
+        let since_fix_m = self.estimate.map(|e| e.since_fix_m);
+        let confirmed = since_fix_m.is_some_and(|m| m <= CONFIRM_FLOWN_M);
+        let waited_s = t - since;
+        if !((still && (confirmed || waited_s >= CONFIRM_MAX_S)) || waited_s >= SETTLE_MAX_S) {
             return;
         }
         self.homing.arrived_s = None;
@@ -265,7 +272,8 @@ impl Daemon {
             "event": "arrived", "flown_m": flown, "estimate": est,
             "legs": stats.legs, "fixes": stats.fixes, "source": source,
             "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
-            "settled": still, "settle_s": t - since, "speed_m_s": speed,
+            "settled": still, "settle_s": waited_s, "speed_m_s": speed,
+            "confirmed": confirmed, "since_fix_m": since_fix_m,
         }));
         self.post(Event::ArrivedHome);
     }
