@@ -3,9 +3,12 @@
 //! descriptor, in an R-tree of keyframe positions.
 //!
 //! # Selection
-//! A frame becomes a keyframe when the nearest existing keyframe's ground centre is farther
-//! than `(1 - min_overlap)` x the footprint's short side: the ground overlap with every
-//! stored keyframe is below `min_overlap`. Re-flying mapped ground adds nothing.
+//! A frame becomes a keyframe when its ground overlap with every stored keyframe is below
+//! `min_overlap` ([`overlap`]): at one height, when the nearest keyframe's ground centre is
+//! farther than `(1 - min_overlap)` x the footprint's short side; over the same ground,
+//! when the footprint grew or shrank by more than `1 / min_overlap` (a climb or a descent:
+//! scales ORB matches poorly across). Re-flying mapped ground at the same height adds
+//! nothing.
 //!
 //! # Points off the ground
 //! A feature is first projected on the ground plane under the lens (its height above the
@@ -379,6 +382,22 @@ pub struct KeyframeMap {
     refined: Vec<u32>,
 }
 
+/// The ground overlap of two footprints (short sides `a_m`, `b_m`, centres `d_m` apart),
+/// 0..1: their common width along the line between the centres over the larger one. Equal
+/// footprints overlap by `1 - d / width` (the spacing rule); a footprint centred in one three
+/// times its size overlaps it by a third: the climb out of home, 10 m above the ground and
+/// then 30 m, is two keyframes of the same ground at scales ORB cannot match across (a
+/// query at the homing height over home matched only an oblique keyframe 24 m out, and
+/// its fixes were 2-3 m off over 20 m of relief, 2026-12-25).
+pub fn overlap(d_m: f64, a_m: f64, b_m: f64) -> f64 {
+    let big = a_m.max(b_m);
+    if !(big > 0.0 && d_m.is_finite()) {
+        return 0.0;
+    }
+    let common = (0.5 * (a_m + b_m) - d_m).clamp(0.0, a_m.min(b_m));
+    common / big
+}
+
 impl KeyframeMap {
     /// An empty map.
     pub fn new(cfg: MapConfig) -> Self {
@@ -433,16 +452,19 @@ impl KeyframeMap {
     }
 
     /// Whether a frame whose ground centre is `center` and footprint short side is
-    /// `footprint_m` would be a keyframe.
+    /// `footprint_m` would be a keyframe: its overlap ([`overlap`]) with every stored
+    /// keyframe near it is below `min_overlap`.
     pub fn wants(&self, center: [f64; 2], footprint_m: f64) -> bool {
-        let spacing = (1.0 - self.cfg.min_overlap) * footprint_m;
-        match self.index.nearest_neighbor(&center) {
-            None => true,
-            Some(g) => {
-                let d = (g.geom()[0] - center[0]).hypot(g.geom()[1] - center[1]);
-                d > spacing
-            }
-        }
+        let Some(nearest) = self.index.nearest_neighbor(&center) else {
+            return true;
+        };
+        let d = |g: [f64; 2]| (g[0] - center[0]).hypot(g[1] - center[1]);
+        // Only keyframes whose footprints can reach this one's count; the nearest always.
+        let reach_m = d(*nearest.geom()) + footprint_m;
+        self.near(center, reach_m).iter().all(|k| {
+            overlap(d(k.ground_center_m), f64::from(k.footprint_m), footprint_m)
+                < self.cfg.min_overlap
+        })
     }
 
     /// Offers a frame taken while GPS is good, at camera position `camera_m` (home frame).
@@ -944,6 +966,19 @@ mod tests {
     }
 
     #[test]
+    fn overlap_of_footprints() {
+        assert!((overlap(0.0, 75.0, 75.0) - 1.0).abs() < 1e-12);
+        assert!((overlap(30.0, 75.0, 75.0) - 0.6).abs() < 1e-12);
+        assert_eq!(overlap(80.0, 75.0, 75.0), 0.0);
+        assert!((overlap(0.0, 15.0, 45.0) - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(overlap(0.0, 15.0, 45.0), overlap(0.0, 45.0, 15.0));
+        // A small footprint at the edge of a big one: half of it inside.
+        assert!((overlap(20.0, 10.0, 40.0) - 5.0 / 40.0).abs() < 1e-12);
+        assert_eq!(overlap(f64::NAN, 10.0, 10.0), 0.0);
+        assert_eq!(overlap(0.0, 0.0, 0.0), 0.0);
+    }
+
+    #[test]
     fn selection_by_overlap_and_index() {
         let mut m = KeyframeMap::new(MapConfig::default());
         assert!(m.wants([0.0, 0.0], 75.0));
@@ -951,6 +986,11 @@ mod tests {
         // 40 % of 75 m = 30 m.
         assert!(!m.wants([29.0, 0.0], 75.0));
         assert!(m.wants([31.0, 0.0], 75.0));
+        // Over the same ground, higher or lower by more than 1 / 0.6 in footprint.
+        assert!(!m.wants([0.0, 0.0], 120.0));
+        assert!(m.wants([0.0, 0.0], 130.0));
+        assert!(!m.wants([0.0, 0.0], 46.0));
+        assert!(m.wants([0.0, 0.0], 44.0));
         for i in 1..15 {
             m.insert(kf(i, 30.0 * f64::from(i)));
         }
