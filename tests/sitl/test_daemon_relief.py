@@ -31,8 +31,9 @@ EST_ERROR_MEDIAN_M = 2.5
 Measured with the rangefinder at 20 m relief: 0.6 m on an idle machine, but 1.05-1.56 m with
 three such flights at once (the daemon of 2026-12-16 under the same load: 1.62-1.77 m) and
 2.34 m in CI with four SITL tests at a time (2026-12-17): real-time SITL under load (frames and
-poses late; issue 15's lockstep clock is the cure). 1.5 m failed CI by load alone. Without the
-rangefinder the error is 2.6 m at idle (the xfail below)."""
+poses late; issue 15's lockstep clock is the cure). 1.5 m failed CI by load alone. Since the
+climb over home is mapped at every scale (2026-12-25) the fixes are 0.15-0.5 m off: 0.5-0.8 m,
+with the rangefinder or without, on both flavours (idle)."""
 
 
 def relief_flight(flavour: str, rangefinder: bool) -> homing_run.Result:
@@ -61,18 +62,6 @@ def homing_estimate_error_m(r: homing_run.Result) -> float:
     return errs[len(errs) // 2]
 
 
-ARDUPILOT_SHORT = (
-    "measured: ArduPilot's L is farther along at the cut (about 82 m out); over 20 m relief its homing "
-    "breaks the drift bound ('shortcut flown 113 m without crossing the mapped path'), with the rangefinder "
-    "and without: the fixes are 1-3 m off over slopes (plane model, issue 14 item 3)")
-
-NO_RANGEFINDER_SHORT = (
-    "measured (docs/vision.md, 'Height above the ground'): without a rangefinder the ground is assumed at "
-    "the home height; over 8 m of rising ground at 30 m the odometry's scale is up to 36 % off: the "
-    "estimate's median error while homing is 2.6 m at 20 m relief (0.6 m with the rangefinder), 2.3-2.8 m "
-    "at 30 m (0.9-1.35 m); the touchdown itself stayed within 3 m at 20 m (2.7-2.95 m)")
-
-
 def homing_shortfalls(r: homing_run.Result) -> list[str]:
     """What keeps a relief homing from the flat world's bounds (empty: within them)."""
     short = []
@@ -94,8 +83,7 @@ def homing_shortfalls(r: homing_run.Result) -> list[str]:
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
     """The odometry's height is the rangefinder's (fresh, in range) all through the outage:
-    the flight homes within the flat world's bounds (on ArduPilot an xfail with the measured
-    reason; what comes before it is checked on both)."""
+    the flight homes within the flat world's bounds on both flavours."""
     assert ground_under_the_l_m() > 6.0
     r = relief_flight(flavour, rangefinder=True)
     cut = r.first(event="gps", health="lost")
@@ -105,22 +93,20 @@ def test_homing_on_vision_over_relief_with_a_rangefinder(flavour: str) -> None:
     sources = r.all(event="height_source")
     assert any(e["source"] == "rangefinder" for e in sources), sources
     assert r.first(event="homing_started"), [e["event"] for e in r.events][-30:]
-    short = homing_shortfalls(r)
-    if short and flavour == "ardupilot":
-        pytest.xfail(ARDUPILOT_SHORT + ". This run: " + "; ".join(short))
-    # Measured 0.6 m at 20 m relief (0.9-1.35 m at 30 m); without the rangefinder 2.6 m.
-    assert not short, short
+    # Measured 2026-12-25 (idle, keyframes over home at every scale of the climb): PX4
+    # touchdown 0.2-1.4 m, estimate 0.5 m; ArduPilot 0.6-1.0 m, 0.65-0.82 m, flown 1.29-1.43 x.
+    assert not homing_shortfalls(r), homing_shortfalls(r)
 
 
 def test_homing_on_vision_over_relief_without_a_rangefinder() -> None:
-    """No rangefinder: the height is the altitude above home all through (nothing learnt).
-    The flat world's bounds are an xfail with the measured reason; the height source, the
-    takeover and the landing are checked."""
+    """No rangefinder: the height is the altitude above home all through (nothing learnt),
+    and the flight still homes within the flat world's bounds: the fixes (0.5 m off, median)
+    correct the odometry's scale error over the rising ground often enough."""
     r = relief_flight("px4", rangefinder=False)
     sources = r.all(event="height_source")
     assert sources and all(e["source"] == "home" for e in sources), sources
     assert r.first(event="homing_started"), [e["event"] for e in r.events][-30:]
     assert r.landed_record() is not None, "no touchdown"
-    short = homing_shortfalls(r)
-    if short:
-        pytest.xfail(NO_RANGEFINDER_SHORT + ". This run: " + "; ".join(short))
+    # Measured 2026-12-25 (idle): touchdown 0.57-0.6 m, estimate 0.51-0.53 m, 15-41 fixes
+    # (until 2026-12-24: 2.6 m estimate error, 2 fixes, an xfail).
+    assert not homing_shortfalls(r), homing_shortfalls(r)

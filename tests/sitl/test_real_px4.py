@@ -191,7 +191,7 @@ def test_c_vision_homing_with_ev_ctrl_set(baseline: dict[str, Any]) -> None:
             "ATTITUDE's yaw with the gyro walk correction (docs/vision.md), and PX4's own LAND after the hand-over "
             "lands on the vision-fed estimate: it swings 2-10 m about home in the descent, and with the feed "
             "ending at 2 m it slid 10 m unaided in the last metres (docs/daemon.md, 'The landing stays aided to "
-            "the last metre': since 2026-12-22 the feed lasts to 0.6 m; three idle flights 1.7, 3.9, 2.1 m)")
+            "the last metre': since 2026-12-22 the feed lasts to 0.6 m; three idle flights 1.7, 3.9, 2.1 m; 2026-12-25 2.84 m)")
 
 
 @needs_daemon
