@@ -264,12 +264,17 @@ def test_homing_on_vision_alone(flavour: str) -> None:
     assert src["keyframes"] >= 2 and src["fixes"] >= 3, src
     # Each fix against the truth at its frame's time: accurate, and its covariance honest: a
     # 2-D Gaussian puts 98.9 % within 3 sigma (at least 80 % of a dozen fixes must be), and
-    # its median error is 1.18 sigma (a sigma claiming 3x the error would be useless too).
+    # its median error is 1.18 sigma (a sigma claiming 5x the error would be useless too).
+    # The sigma has a floor: the map's georeferencing error, `reloc.map_sigma_m` = 0.5 m, set
+    # for a real receiver (the fix event's sigma is that fused with the odometry's, ~0.36 m).
+    # Since the climb over home is mapped at every scale (2026-12-25) the fixes here are
+    # 0.17-0.3 m off the truth: median e / sigma 0.31 in CI (ArduPilot); it was >= 0.35
+    # (3.4x) when the fixes were 0.3-0.5 m off. A sigma 5x the error fails (0.24).
     errors = r.fix_errors()
     assert len(errors) >= 3, r.all(event="fix")[:3]
     assert sorted(e for e, _ in errors)[len(errors) // 2] <= 1.0, errors
     assert sum(e <= 3.0 * s for e, s in errors) >= 0.8 * len(errors), errors
-    assert sorted(e / s for e, s in errors)[len(errors) // 2] >= 0.35, errors
+    assert sorted(e / s for e, s in errors)[len(errors) // 2] >= 0.24, errors
     land = r.landed_record()
     assert land is not None
     error_m = math.hypot(land["x_e_m"], land["y_n_m"])
