@@ -284,7 +284,7 @@ const SETTLE_MAX_S: f64 = 15.0;
 /// camera fix (metres) is first confirmed by a fix there (the take-off area is mapped) ...
 const CONFIRM_FLOWN_M: f64 = 10.0;
 /// ... waiting at most this long for it (seconds; then the hand-over goes on unconfirmed).
-/// Measured in CI over 20 m relief (PX4 fake, 2026-12-22): the last fix 32 m out, the
+/// Measured in stop 23's CI over 20 m relief (PX4 fake, 2026-12-24): the last fix 32 m out, the
 /// estimate 5 m off at the hand-over and the touchdown 5.6 m from home; the fix that showed
 /// it came 1.8 s after the hand-over.
 const CONFIRM_MAX_S: f64 = 8.0;
