@@ -3,12 +3,12 @@
 //! descriptor, in an R-tree of keyframe positions.
 //!
 //! # Selection
-//! A frame becomes a keyframe when its ground overlap with every stored keyframe is below
-//! `min_overlap` ([`overlap`]): at one height, when the nearest keyframe's ground centre is
-//! farther than `(1 - min_overlap)` x the footprint's short side; over the same ground,
-//! when the footprint grew or shrank by more than `1 / min_overlap` (a climb or a descent:
-//! scales ORB matches poorly across). Re-flying mapped ground at the same height adds
-//! nothing.
+//! A frame becomes a keyframe when no stored keyframe of about its scale covers its ground:
+//! at one height, when the nearest keyframe's ground centre is farther than
+//! `(1 - min_overlap)` x the footprint's short side (the spacing); within the spacing, when
+//! every keyframe there has a footprint more than `1 / min_overlap` larger or smaller (a
+//! climb or a descent over the same ground: ORB matches poorly across such a scale change).
+//! Re-flying mapped ground at the same height adds nothing.
 //!
 //! # Points off the ground
 //! A feature is first projected on the ground plane under the lens (its height above the
@@ -382,22 +382,6 @@ pub struct KeyframeMap {
     refined: Vec<u32>,
 }
 
-/// The ground overlap of two footprints (short sides `a_m`, `b_m`, centres `d_m` apart),
-/// 0..1: their common width along the line between the centres over the larger one. Equal
-/// footprints overlap by `1 - d / width` (the spacing rule); a footprint centred in one three
-/// times its size overlaps it by a third: the climb out of home, 10 m above the ground and
-/// then 30 m, is two keyframes of the same ground at scales ORB cannot match across (a
-/// query at the homing height over home matched only an oblique keyframe 24 m out, and
-/// its fixes were 2-3 m off over 20 m of relief, 2026-12-25).
-pub fn overlap(d_m: f64, a_m: f64, b_m: f64) -> f64 {
-    let big = a_m.max(b_m);
-    if !(big > 0.0 && d_m.is_finite()) {
-        return 0.0;
-    }
-    let common = (0.5 * (a_m + b_m) - d_m).clamp(0.0, a_m.min(b_m));
-    common / big
-}
-
 impl KeyframeMap {
     /// An empty map.
     pub fn new(cfg: MapConfig) -> Self {
@@ -452,18 +436,26 @@ impl KeyframeMap {
     }
 
     /// Whether a frame whose ground centre is `center` and footprint short side is
-    /// `footprint_m` would be a keyframe: its overlap ([`overlap`]) with every stored
-    /// keyframe near it is below `min_overlap`.
+    /// `footprint_m` would be a keyframe (module doc, "Selection").
+    ///
+    /// Scale is asked only within the spacing: a rule by the overlap of footprints of any
+    /// size (2026-12-25) also mapped the climb over home, but over relief, where the
+    /// footprint follows the ground, it made keyframes 1.5x denser and the hard bench's
+    /// recall fell from 53 % to 37 % with 2 false fixes; this rule gave back 53 % and 1,
+    /// the climb still mapped at three scales (docs/vision.md, "Keyframe map").
     pub fn wants(&self, center: [f64; 2], footprint_m: f64) -> bool {
         let Some(nearest) = self.index.nearest_neighbor(&center) else {
             return true;
         };
+        let spacing_m = (1.0 - self.cfg.min_overlap) * footprint_m;
         let d = |g: [f64; 2]| (g[0] - center[0]).hypot(g[1] - center[1]);
-        // Only keyframes whose footprints can reach this one's count; the nearest always.
-        let reach_m = d(*nearest.geom()) + footprint_m;
-        self.near(center, reach_m).iter().all(|k| {
-            overlap(d(k.ground_center_m), f64::from(k.footprint_m), footprint_m)
-                < self.cfg.min_overlap
+        if d(*nearest.geom()) > spacing_m {
+            return true;
+        }
+        let max_scale = 1.0 / self.cfg.min_overlap;
+        !self.near(center, spacing_m).iter().any(|k| {
+            let scale = f64::from(k.footprint_m) / footprint_m;
+            (1.0 / max_scale..=max_scale).contains(&scale)
         })
     }
 
@@ -966,20 +958,7 @@ mod tests {
     }
 
     #[test]
-    fn overlap_of_footprints() {
-        assert!((overlap(0.0, 75.0, 75.0) - 1.0).abs() < 1e-12);
-        assert!((overlap(30.0, 75.0, 75.0) - 0.6).abs() < 1e-12);
-        assert_eq!(overlap(80.0, 75.0, 75.0), 0.0);
-        assert!((overlap(0.0, 15.0, 45.0) - 1.0 / 3.0).abs() < 1e-12);
-        assert_eq!(overlap(0.0, 15.0, 45.0), overlap(0.0, 45.0, 15.0));
-        // A small footprint at the edge of a big one: half of it inside.
-        assert!((overlap(20.0, 10.0, 40.0) - 5.0 / 40.0).abs() < 1e-12);
-        assert_eq!(overlap(f64::NAN, 10.0, 10.0), 0.0);
-        assert_eq!(overlap(0.0, 0.0, 0.0), 0.0);
-    }
-
-    #[test]
-    fn selection_by_overlap_and_index() {
+    fn selection_by_spacing_scale_and_index() {
         let mut m = KeyframeMap::new(MapConfig::default());
         assert!(m.wants([0.0, 0.0], 75.0));
         m.insert(kf(0, 0.0));
@@ -991,6 +970,18 @@ mod tests {
         assert!(m.wants([0.0, 0.0], 130.0));
         assert!(!m.wants([0.0, 0.0], 46.0));
         assert!(m.wants([0.0, 0.0], 44.0));
+        // Over relief the footprint follows the ground: 20 % larger 29 m on is the same
+        // scale within the spacing (36 m), not a keyframe (by overlap of footprints it was:
+        // (82.5 - 29) / 90 < 0.6, and the map grew 1.5x denser over hills).
+        assert!(!m.wants([29.0, 0.0], 90.0));
+        // A keyframe of another scale does not cover the ground for this one.
+        let mut high = KeyframeMap::new(MapConfig::default());
+        high.insert(MapKeyframe {
+            footprint_m: 130.0,
+            ..kf(0, 0.0)
+        });
+        assert!(high.wants([10.0, 0.0], 75.0));
+        assert!(!high.wants([10.0, 0.0], 110.0));
         for i in 1..15 {
             m.insert(kf(i, 30.0 * f64::from(i)));
         }
