@@ -12,11 +12,6 @@ bash scripts/setup.sh
 stage "cargo fmt --check"
 cargo fmt --all -- --check
 
-stage "cargo clippy --all-targets -- -D warnings"
-# In the test profile, so that build scripts (and, with vision, the OpenCV bindings) are
-# built once for clippy and the tests.
-cargo clippy --quiet --profile test --all-targets -- -D warnings
-
 stage "Rust tests"
 # Property tests explore new random cases on every local run; in CI they use a fixed seed so
 # that a landing never hangs on a rare draw (a counterexample found locally becomes a named
@@ -31,10 +26,35 @@ else
   cargo test --no-fail-fast
 fi
 
-stage "Python SITL tests (fakes, and the daemon against them)"
 # The binary the integration tests use (same features as the test build above: building
 # `--bin homeward` alone would unify features without the dev-dependencies and recompile).
 cargo build --quiet --profile test --tests
+
+stage "cargo clippy --all-targets -- -D warnings, and the Python wheel: in the background"
+# Neither needs real time, and the SITL flights below leave most of the two cores idle (load
+# average 0.4-0.8 during the fakes, 2026-12-25): both run beside them under SCHED_IDLE
+# (`chrt --idle`: the CPU no other task wants, so they take nothing from the flights'
+# real-time processes), which takes their 4 minutes off the run. Their output and verdict
+# come after the flights. Clippy is in the test profile, so that build scripts (and the
+# OpenCV bindings) are those of the tests. The wheel: the dev profile, which has the test
+# profile's settings (Cargo.toml), so that the dependencies built for the tests are reused
+# (OpenCV's bindings above all): a release build takes 4.4 min (the test profile itself cannot
+# be used: maturin's `cargo rustc` would make a test harness of it). Users build the release
+# wheel (the README's "Python package").
+idle=(nice -n 19)
+if chrt --idle 0 true 2>/dev/null; then idle=(chrt --idle 0); fi
+background_log=target/test-background.log
+rm -f target/wheels/homeward-*.whl
+setsid "${idle[@]}" bash -c '
+  set -euo pipefail
+  cargo clippy --quiet --profile test --all-targets -- -D warnings
+  python3 -m maturin build --quiet --profile dev --strip --compatibility linux -m python/Cargo.toml -o target/wheels
+' >"$background_log" 2>&1 &
+background_pid=$!
+# A failing stage ends this script: its background job goes with it.
+trap 'kill -- -"$background_pid" 2>/dev/null || true' EXIT
+
+stage "Python SITL tests (fakes, and the daemon against them)"
 export HOMEWARD_BIN="$PWD/target/debug/homeward"
 if ls tests/sitl/test_*.py >/dev/null 2>&1; then
   # Exit code 5 means "no tests collected", which is a failure of this script too.
@@ -71,14 +91,19 @@ if ls tests/sitl/test_*.py >/dev/null 2>&1; then
 else
   echo "no Python tests"
 fi
+stage "cargo clippy and the Python wheel (in the background since the flights began)"
+background_ok=true
+wait "$background_pid" || background_ok=false
+trap - EXIT
+cat "$background_log"
+if ! $background_ok; then
+  echo "cargo clippy (warnings are errors) or the wheel's build failed: above" >&2
+  exit 1
+fi
+
 stage "Python package (one abi3 wheel by maturin) and homeward inspect"
-# The dev profile, which has the test profile's settings (Cargo.toml), so that the
-# dependencies built for the tests above are reused (OpenCV's bindings above all): 14 s here
-# against 4.4 min for a release build (the test profile itself cannot be used: maturin's
-# `cargo rustc` would make a test harness of it). Users build the release wheel (the
-# README's "Python package"). Installed into this Python, then tested against the CLI.
-rm -f target/wheels/homeward-*.whl
-python3 -m maturin build --quiet --profile dev --strip --compatibility linux -m python/Cargo.toml -o target/wheels
+# The wheel built in the background above, installed into this Python, then tested against
+# the CLI.
 python3 -m pip install -q --disable-pip-version-check --force-reinstall --no-deps target/wheels/homeward-*.whl 2>/tmp/homeward-pip.err \
   || { grep -q externally-managed /tmp/homeward-pip.err && python3 -m pip install -q --disable-pip-version-check --break-system-packages --force-reinstall --no-deps target/wheels/homeward-*.whl; } \
   || { cat /tmp/homeward-pip.err >&2; exit 1; }
