@@ -48,6 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     env_override("VISION_FEATURES", &mut cfg.map.features)?;
     env_override("VISION_RATIO", &mut cfg.reloc.ratio)?;
     env_override("VISION_MIN_INLIERS", &mut cfg.reloc.min_inliers)?;
+    env_override("VISION_INLIER_M", &mut cfg.reloc.inlier_m)?;
     env_override("VISION_VO_CORNERS", &mut cfg.vo.max_corners)?;
     env_override("VISION_KLT_WINDOW", &mut cfg.vo.klt_window_px)?;
     env_override("VISION_KLT_LEVELS", &mut cfg.vo.klt_levels)?;
