@@ -49,6 +49,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     env_override("VISION_RATIO", &mut cfg.reloc.ratio)?;
     env_override("VISION_MIN_INLIERS", &mut cfg.reloc.min_inliers)?;
     env_override("VISION_INLIER_M", &mut cfg.reloc.inlier_m)?;
+    env_override("VISION_GUIDED_RADIUS_M", &mut cfg.reloc.guided_radius_m)?;
+    env_override("VISION_AMBIGUITY_RATIO", &mut cfg.reloc.ambiguity_ratio)?;
+    env_override("VISION_REFINE_POSE", &mut cfg.reloc.refine_pose)?;
     env_override("VISION_VO_CORNERS", &mut cfg.vo.max_corners)?;
     env_override("VISION_KLT_WINDOW", &mut cfg.vo.klt_window_px)?;
     env_override("VISION_KLT_LEVELS", &mut cfg.vo.klt_levels)?;
@@ -217,6 +220,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         if std::env::var_os("VISION_BENCH_VERBOSE").is_some() {
             for r in q.iter().filter(|r| r.eligible && !r.fixed) {
                 eprintln!("  missed seq {}: {:?}", r.seq, r.rejection);
+            }
+            for r in q
+                .iter()
+                .filter(|r| r.err_m.is_some_and(|e| e > FALSE_FIX_M))
+            {
+                eprintln!(
+                    "  false fix seq {}: {:.1} m off, (inliers, ratio) {:?}",
+                    r.seq,
+                    r.err_m.unwrap_or(f64::NAN),
+                    r.inliers
+                );
+                if let Some((id, fix, truth)) = r.fix_at
+                    && let Some(kf) = m.get(id)
+                {
+                    eprintln!(
+                        "    fix {fix:.1?} truth {truth:.1?}; keyframe {id} camera {:.1?} ground centre {:.1?} at {:.1} m above home, {:.1} m above its ground",
+                        kf.camera_m, kf.ground_center_m, kf.camera_alt_m, kf.height_m
+                    );
+                }
             }
         }
         if falsefix {

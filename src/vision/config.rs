@@ -233,6 +233,17 @@ pub struct RelocConfig {
     pub min_inlier_ratio: f64,
     /// The verified rotation must be within this of the attitude's, degrees.
     pub max_rotation_deg: f64,
+    /// Guided matching ([`super::reloc`], step 3): a candidate whose ratio-test matches fit
+    /// with at least half of `min_inliers` inliers is matched again, each query feature
+    /// against the keyframe's points within this distance of where that fit puts it, and
+    /// verified on those matches if they give more inliers; metres, 0 turns it off.
+    pub guided_radius_m: f64,
+    /// A verified candidate is refused when the ratio-test matches its fit does not explain
+    /// hold a consensus of at least this fraction of those it does, elsewhere (a moved
+    /// shadow, a repeated pattern: `Rejection::Ambiguous`), and when another keyframe
+    /// verifies more than 2 x `inlier_m` away with this fraction of the best's inliers;
+    /// 0 turns both checks off.
+    pub ambiguity_ratio: f64,
     /// Keyframes compared per query at most (nearest to the estimate first).
     pub max_candidates: usize,
     /// One-sigma error (per axis) of the keyframes' georeferencing, metres: the error of the
@@ -259,6 +270,8 @@ impl Default for RelocConfig {
             min_inliers: 20,
             min_inlier_ratio: 0.25,
             max_rotation_deg: 5.0,
+            guided_radius_m: 2.0,
+            ambiguity_ratio: 0.5,
             max_candidates: 8,
             ransac_iters: 300,
             map_sigma_m: 0.5,
@@ -437,6 +450,18 @@ impl VisionConfig {
             errors.push(format!(
                 "reloc.inlier_m = {} / reloc.max_rotation_deg = {}: positive",
                 r.inlier_m, r.max_rotation_deg
+            ));
+        }
+        if !(r.guided_radius_m.is_finite() && (0.0..=20.0).contains(&r.guided_radius_m)) {
+            errors.push(format!(
+                "reloc.guided_radius_m = {}: 0..=20 (0: off)",
+                r.guided_radius_m
+            ));
+        }
+        if !(r.ambiguity_ratio.is_finite() && (0.0..=1.0).contains(&r.ambiguity_ratio)) {
+            errors.push(format!(
+                "reloc.ambiguity_ratio = {}: 0..=1 (0: off)",
+                r.ambiguity_ratio
             ));
         }
         if !(r.map_sigma_m.is_finite() && (0.0..=100.0).contains(&r.map_sigma_m)) {

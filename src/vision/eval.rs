@@ -205,6 +205,10 @@ pub struct QueryRecord {
     pub err_m: Option<f64>,
     /// The fix's one-sigma, metres.
     pub sigma_m: Option<f64>,
+    /// The fix's RANSAC inliers and inlier ratio (`None` without a fix).
+    pub inliers: Option<(usize, f64)>,
+    /// The fix's keyframe, its position and the truth, metres (`None` without a fix).
+    pub fix_at: Option<(u32, [f64; 2], [f64; 2])>,
     /// A verified candidate was rejected by the drift gate.
     pub gate_rejected: bool,
     /// Seconds the query took (features + matching + RANSAC).
@@ -281,6 +285,8 @@ pub fn run_reloc(
             fixed: false,
             err_m: None,
             sigma_m: None,
+            inliers: None,
+            fix_at: None,
             gate_rejected: false,
             query_s,
             rejection: None,
@@ -290,6 +296,8 @@ pub fn run_reloc(
                 rec.fixed = true;
                 rec.err_m = Some(dist(fix.position_m, t.xy()));
                 rec.sigma_m = Some(fix.sigma_m);
+                rec.inliers = Some((fix.inliers, fix.inlier_ratio));
+                rec.fix_at = Some((fix.keyframe_id, fix.position_m, t.xy()));
                 if run.apply_fixes {
                     vo.reset(fix.position_m);
                     since_fix = 0.0;

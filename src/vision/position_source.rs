@@ -208,6 +208,8 @@ pub struct VisionStats {
     pub fixes: u64,
     /// Verified candidates refused by the drift gate.
     pub gate_rejections: u64,
+    /// Verified candidates refused for a rival consensus elsewhere (`reloc.ambiguity_ratio`).
+    pub ambiguous: u64,
     /// Queries with no keyframe inside the gate.
     pub no_candidate: u64,
     /// Queries whose candidates all failed the verification (too few inliers, a low
@@ -610,6 +612,19 @@ impl Worker {
                         distance_m,
                         gate_m,
                         "vision: verified match outside the drift gate refused"
+                    );
+                }
+                Outcome::Rejected(super::reloc::Rejection::Ambiguous {
+                    inliers,
+                    rival_inliers,
+                    rival_offset_m,
+                }) => {
+                    self.stats.ambiguous += 1;
+                    tracing::info!(
+                        inliers,
+                        rival_inliers,
+                        rival_offset_m,
+                        "vision: match refused, a rival consensus elsewhere"
                     );
                 }
                 Outcome::Rejected(super::reloc::Rejection::NoCandidate) => {
@@ -1041,7 +1056,7 @@ impl PositionSource for VisionSource {
         Some(serde_json::json!({
             "frames": s.frames, "tracked": s.tracked, "gaps": s.gaps,
             "frame_errors": s.frame_errors, "no_pose": s.no_pose, "vo_implausible": s.vo_implausible, "keyframes": s.keyframes,
-            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections,
+            "queries": s.queries, "fixes": s.fixes, "gate_rejections": s.gate_rejections, "ambiguous": s.ambiguous,
             "no_candidate": s.no_candidate, "not_verified": s.not_verified,
             "not_verified_inliers": s.not_verified_inliers, "backlog_dropped": s.backlog_dropped,
             "poses_dropped": s.poses_dropped,

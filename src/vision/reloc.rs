@@ -11,13 +11,23 @@
 //! 3. **Verify.** 2-D rigid RANSAC ([`super::ransac`]) between the query's ground offsets and
 //!    the keyframe's georeferenced points; the heading correction must stay within
 //!    `max_rotation_deg`, and the fix needs `min_inliers` inliers and an inlier ratio of
-//!    `min_inlier_ratio`.
+//!    `min_inlier_ratio`. **Guided matching**: a candidate whose fit has at least half of
+//!    `min_inliers` is matched again, each query feature against the keyframe's points
+//!    within `guided_radius_m` of where the fit puts it (best Hamming there, ratio test
+//!    among those points only), and fitted again: the ratio test over the whole keyframe
+//!    drops true matches whose descriptor has a near twin anywhere in it (a changed light,
+//!    wind on the vegetation), and the fit's position finds them among a few neighbours.
+//!    **Ambiguity**: a fit is refused when the ratio-test matches it does not explain hold
+//!    a second consensus elsewhere ([`rival_consensus`]), or when two keyframes verify at
+//!    positions that disagree (`ambiguity_ratio`).
 //! 4. **Covariance.** Per axis: inlier residual variance / inliers, inflated by 4 for
 //!    correlated errors, plus a (0.1 m)^2 floor for the keyframe's own georeferencing.
 
 use super::VisionError;
 use super::config::RelocConfig;
-use super::keyframes::{GroundFeatures, KeyframeMap, MapKeyframe, OrbExtractor, nearest_two};
+use super::keyframes::{
+    GroundFeatures, KeyframeMap, MapKeyframe, OrbExtractor, hamming, nearest_two,
+};
 use super::ransac::fit_rigid;
 use super::vo::FramePose;
 use opencv::core::Mat;
@@ -63,6 +73,16 @@ pub enum Rejection {
         inliers: usize,
         /// Its ratio.
         ratio: f64,
+    },
+    /// A candidate verified, but its ratio-test matches hold a second consensus almost as
+    /// strong at another position (moved shadows, a repeated pattern): no fix.
+    Ambiguous {
+        /// Inliers of the fit.
+        inliers: usize,
+        /// Inliers of the rival consensus.
+        rival_inliers: usize,
+        /// Distance of the rival's position from the fit's, metres.
+        rival_offset_m: f64,
     },
     /// A candidate verified, but its position is outside the drift gate.
     OutsideGate {
@@ -135,6 +155,101 @@ fn matches(
     (out, idx, drops)
 }
 
+/// Guided matches of the query against one keyframe, given a first `fit` of it: each query
+/// feature against the keyframe's points within `radius_m` of where the fit puts it (its
+/// offset scaled to each point's drop, as in [`matches`]), the nearest descriptor there if
+/// within `max_hamming` and `ratio` x the second nearest there. Same output as [`matches`].
+fn guided_matches(
+    cfg: &RelocConfig,
+    q: &GroundFeatures,
+    kf: &MapKeyframe,
+    pose: &FramePose,
+    fit: &super::ransac::RigidFit,
+) -> (Pairs, Vec<usize>, Vec<f64>) {
+    let r2 = cfg.guided_radius_m.powi(2);
+    let (sin, cos) = fit.theta_rad.sin_cos();
+    // Each point's drop below the lens, and the scale of a query offset projected to it.
+    let drops_k: Vec<(f64, f64)> = (0..kf.points_m.len())
+        .map(|i| {
+            let drop = drop_below_m(pose, kf.point_alt_m.get(i)).unwrap_or(pose.height_m);
+            (drop, drop / pose.height_m)
+        })
+        .collect();
+    let mut out = Vec::new();
+    let mut idx = Vec::new();
+    let mut drops = Vec::new();
+    for (qi, (qd, o)) in q.descriptors.iter().zip(&q.offsets_m).enumerate() {
+        let ro = [cos * o[0] - sin * o[1], sin * o[0] + cos * o[1]];
+        let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, usize::MAX);
+        for (i, (p, d)) in kf.points_m.iter().zip(&kf.descriptors).enumerate() {
+            let k = drops_k[i].1;
+            let dx = fit.position_m[0] + ro[0] * k - f64::from(p[0]);
+            let dy = fit.position_m[1] + ro[1] * k - f64::from(p[1]);
+            if dx * dx + dy * dy > r2 {
+                continue;
+            }
+            let h = hamming(qd, d);
+            if h < best {
+                (second, best, bi) = (best, h, i);
+            } else if h < second {
+                second = h;
+            }
+        }
+        let unique = second == u32::MAX || f64::from(best) < cfg.ratio * f64::from(second);
+        if bi != usize::MAX && best <= cfg.max_hamming && unique {
+            let (drop, k) = drops_k[bi];
+            let p = kf.points_m[bi];
+            out.push(([o[0] * k, o[1] * k], [f64::from(p[0]), f64::from(p[1])]));
+            idx.push(qi);
+            drops.push(drop);
+        }
+    }
+    (out, idx, drops)
+}
+
+/// The rival of a `fit` among the ratio-test `pairs`: the strongest consensus of the pairs
+/// the fit does not explain (residual over 2 x `inlier_m`), if it lies more than 2 x
+/// `inlier_m` from the fit and holds at least `ambiguity_ratio` x the pairs the fit explains
+/// (and a third of `min_inliers`). Returns its inliers and its distance from the fit.
+/// A moved shadow or a repeated pattern gives two such consensus sets, and the larger one
+/// need not be the ground: such a query is refused rather than fixed on either.
+fn rival_consensus(
+    cfg: &RelocConfig,
+    pairs: &Pairs,
+    fit: &super::ransac::RigidFit,
+    max_theta_rad: f64,
+    seed: u64,
+) -> Option<(usize, f64)> {
+    if cfg.ambiguity_ratio <= 0.0 {
+        return None;
+    }
+    let (sin, cos) = fit.theta_rad.sin_cos();
+    let far = 2.0 * cfg.inlier_m;
+    let (mut explained, mut rest) = (0usize, Vec::new());
+    for &(o, p) in pairs {
+        let dx = fit.position_m[0] + cos * o[0] - sin * o[1] - p[0];
+        let dy = fit.position_m[1] + sin * o[0] + cos * o[1] - p[1];
+        if dx.hypot(dy) <= far {
+            explained += 1;
+        } else {
+            rest.push((o, p));
+        }
+    }
+    let floor = (cfg.min_inliers / 3).max(3);
+    let rival = fit_rigid(
+        &rest,
+        cfg.inlier_m,
+        max_theta_rad,
+        cfg.ransac_iters,
+        seed ^ 0x5eed,
+    )?;
+    let n = rival.inliers.len();
+    let offset_m =
+        (rival.position_m[0] - fit.position_m[0]).hypot(rival.position_m[1] - fit.position_m[1]);
+    (n >= floor && n as f64 >= cfg.ambiguity_ratio * explained as f64 && offset_m > far)
+        .then_some((n, offset_m))
+}
+
 impl Relocalizer {
     /// With its settings and an extractor (the same feature count as the map's).
     pub fn new(cfg: RelocConfig, orb: OrbExtractor) -> Self {
@@ -178,26 +293,54 @@ impl Relocalizer {
         let max_theta = self.cfg.max_rotation_deg.to_radians();
         let mut best: Option<(usize, f64, u32, super::ransac::RigidFit, Vec<Observation>)> = None;
         let mut best_any = (0usize, 0.0f64);
+        let mut ambiguous: Option<(usize, usize, f64)> = None;
+        let mut verified_at: Vec<(usize, [f64; 2])> = Vec::new();
         for kf in cands {
             let (pairs, qidx, drops) = matches(&self.cfg, &q, kf, pose);
-            let Some(fit) = fit_rigid(
-                &pairs,
-                self.cfg.inlier_m,
-                max_theta,
-                self.cfg.ransac_iters,
-                pose.t_us ^ u64::from(kf.id),
-            ) else {
+            let seed = pose.t_us ^ u64::from(kf.id);
+            let fit_of = |pairs: &Pairs| {
+                fit_rigid(
+                    pairs,
+                    self.cfg.inlier_m,
+                    max_theta,
+                    self.cfg.ransac_iters,
+                    seed,
+                )
+            };
+            let Some(fit) = fit_of(&pairs) else {
                 continue;
             };
+            let guide =
+                self.cfg.guided_radius_m > 0.0 && 2 * fit.inliers.len() >= self.cfg.min_inliers;
+            let guided = guide
+                .then(|| {
+                    let (gp, gi, gd) = guided_matches(&self.cfg, &q, kf, pose, &fit);
+                    fit_of(&gp).map(|gf| (gp, gi, gd, gf))
+                })
+                .flatten()
+                .filter(|g| g.3.inliers.len() > fit.inliers.len());
+            let rival = rival_consensus(
+                &self.cfg,
+                &pairs,
+                guided.as_ref().map_or(&fit, |g| &g.3),
+                max_theta,
+                seed,
+            );
+            let (pairs, qidx, drops, fit) = guided.unwrap_or((pairs, qidx, drops, fit));
             let n = fit.inliers.len();
             let ratio = n as f64 / pairs.len().max(1) as f64;
             if n > best_any.0 {
                 best_any = (n, ratio);
             }
-            if n >= self.cfg.min_inliers
-                && ratio >= self.cfg.min_inlier_ratio
-                && best.as_ref().is_none_or(|b| n > b.0)
-            {
+            let verified = n >= self.cfg.min_inliers && ratio >= self.cfg.min_inlier_ratio;
+            if let (true, Some(r)) = (verified, &rival) {
+                ambiguous.get_or_insert((n, r.0, r.1));
+                continue;
+            }
+            if verified {
+                verified_at.push((n, fit.position_m));
+            }
+            if verified && best.as_ref().is_none_or(|b| n > b.0) {
                 let obs = fit
                     .inliers
                     .iter()
@@ -213,11 +356,34 @@ impl Relocalizer {
             }
         }
         let Some((n, ratio, id, mut fit, obs)) = best else {
+            if let Some((inliers, rival_inliers, rival_offset_m)) = ambiguous {
+                return Ok(Outcome::Rejected(Rejection::Ambiguous {
+                    inliers,
+                    rival_inliers,
+                    rival_offset_m,
+                }));
+            }
             return Ok(Outcome::Rejected(Rejection::NotVerified {
                 inliers: best_any.0,
                 ratio: best_any.1,
             }));
         };
+        // Two keyframes that verify must agree: a consensus of points above the ground
+        // (roofs, trees) shifts a fit by their height / (camera height - theirs) x the
+        // baseline to the keyframe's camera, and differently for each keyframe.
+        if self.cfg.ambiguity_ratio > 0.0 {
+            let far = 2.0 * self.cfg.inlier_m;
+            if let Some(&(m, p)) = verified_at.iter().find(|(m, p)| {
+                (p[0] - fit.position_m[0]).hypot(p[1] - fit.position_m[1]) > far
+                    && *m as f64 >= self.cfg.ambiguity_ratio * n as f64
+            }) {
+                return Ok(Outcome::Rejected(Rejection::Ambiguous {
+                    inliers: n,
+                    rival_inliers: m,
+                    rival_offset_m: (p[0] - fit.position_m[0]).hypot(p[1] - fit.position_m[1]),
+                }));
+            }
+        }
         let refined = if self.cfg.refine_pose {
             refine_pose(&self.orb.camera().cfg, pose, &fit, &obs)
         } else {
@@ -487,6 +653,170 @@ mod tests {
 
     fn err(a: [f64; 2], b: [f64; 2]) -> f64 {
         (a[0] - b[0]).hypot(a[1] - b[1])
+    }
+
+    /// A keyframe of 200 points with random descriptors, the second hundred of them each a
+    /// 1-bit twin of one of the first (far from it on the ground: repetitive texture); and a
+    /// query camera at `c` (rotated by `theta`) that sees all 200, its descriptors 10 bits
+    /// off the map's (a changed light).
+    fn twinned_scene(c: [f64; 2], theta: f64) -> (MapKeyframe, GroundFeatures, FramePose) {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut points_m = Vec::new();
+        let mut descriptors: Vec<[u8; 32]> = Vec::new();
+        for i in 0..200 {
+            points_m.push([
+                c[0] as f32 + rng.gen_range(-30.0..30.0f32),
+                c[1] as f32 + rng.gen_range(-22.0..22.0f32),
+            ]);
+            let d = if i < 100 {
+                rng.r#gen::<[u8; 32]>()
+            } else {
+                let mut d = descriptors[i - 100];
+                d[2 + i % 30] ^= 0b1;
+                d
+            };
+            descriptors.push(d);
+        }
+        let (sin, cos) = (-theta).sin_cos();
+        let mut q = GroundFeatures {
+            offsets_m: Vec::new(),
+            descriptors: Vec::new(),
+            pixels_px: Vec::new(),
+        };
+        for (p, d) in points_m.iter().zip(&descriptors) {
+            let g = [f64::from(p[0]) - c[0], f64::from(p[1]) - c[1]];
+            q.offsets_m
+                .push([cos * g[0] - sin * g[1], sin * g[0] + cos * g[1]]);
+            // 10 bits off its point and 11 off its twin: the ratio test (0.8) fails.
+            let mut d = *d;
+            d[0] ^= 0xff;
+            d[1] ^= 0b11;
+            q.descriptors.push(d);
+            q.pixels_px.push([0.0, 0.0]);
+        }
+        let n = points_m.len();
+        let kf = MapKeyframe {
+            id: 1,
+            t_us: 1,
+            camera_m: c,
+            ground_center_m: c,
+            footprint_m: 44.0,
+            points_m,
+            descriptors,
+            camera_alt_m: 30.0,
+            height_m: 30.0,
+            point_alt_m: vec![0.0; n],
+        };
+        let pose = FramePose {
+            t_us: 9,
+            attitude: AttitudeRad::default(),
+            height_m: 30.0,
+            alt_m: 30.0,
+        };
+        (kf, q, pose)
+    }
+
+    /// `n` pairs of offsets seen from `c` (no rotation), plus `noise` random mismatches.
+    fn consensus(rng: &mut ChaCha8Rng, c: [f64; 2], n: usize) -> Pairs {
+        (0..n)
+            .map(|_| {
+                let o = [rng.gen_range(-30.0..30.0), rng.gen_range(-22.0..22.0)];
+                (o, [c[0] + o[0], c[1] + o[1]])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_second_consensus_elsewhere_makes_a_fit_ambiguous_and_noise_does_not() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let cfg = RelocConfig::default();
+        let c = [50.0, 20.0];
+        let mut pairs = consensus(&mut rng, c, 30);
+        for _ in 0..40 {
+            let o = [rng.gen_range(-30.0..30.0), rng.gen_range(-22.0..22.0)];
+            let p = [rng.gen_range(0.0..100.0), rng.gen_range(-10.0..50.0)];
+            pairs.push((o, p));
+        }
+        let fit = fit_rigid(&pairs, cfg.inlier_m, 0.1, 300, 1).expect("a fit");
+        assert!(err(fit.position_m, c) < 0.1, "{:?}", fit.position_m);
+        assert_eq!(
+            rival_consensus(&cfg, &pairs, &fit, 0.1, 1),
+            None,
+            "noise alone"
+        );
+        // A shifted copy of the scene (a moved shadow, a repeated pattern), 4 m away, with
+        // 20 pairs: two thirds of the fit's.
+        let shifted = consensus(&mut rng, [c[0] + 4.0, c[1] - 0.5], 20);
+        pairs.extend(shifted);
+        let fit = fit_rigid(&pairs, cfg.inlier_m, 0.1, 300, 1).expect("a fit");
+        let (n, offset_m) = rival_consensus(&cfg, &pairs, &fit, 0.1, 1).expect("a rival");
+        assert!((18..=32).contains(&n), "{n} rival inliers");
+        assert!((offset_m - 4.03).abs() < 0.3, "{offset_m} m");
+        // A weak copy (5 pairs, a sixth of the fit's) is no rival.
+        let mut weak = consensus(&mut rng, c, 30);
+        weak.extend(consensus(&mut rng, [c[0] + 4.0, c[1]], 5));
+        let fit = fit_rigid(&weak, cfg.inlier_m, 0.1, 300, 1).expect("a fit");
+        assert_eq!(rival_consensus(&cfg, &weak, &fit, 0.1, 1), None);
+        // Off, it is off.
+        let off = RelocConfig {
+            ambiguity_ratio: 0.0,
+            ..cfg
+        };
+        assert_eq!(rival_consensus(&off, &pairs, &fit, 0.1, 1), None);
+    }
+
+    #[test]
+    fn guided_matching_finds_the_twinned_features_the_ratio_test_dropped() {
+        let c = [120.0, -40.0];
+        let theta = 0.03;
+        let (kf, q, pose) = twinned_scene(c, theta);
+        let cfg = RelocConfig::default();
+        let (pairs, _, _) = matches(&cfg, &q, &kf, &pose);
+        // Every twinned feature fails the ratio test over the whole keyframe.
+        assert!(pairs.is_empty(), "{} ratio-test matches", pairs.len());
+        let truth = super::super::ransac::RigidFit {
+            position_m: c,
+            theta_rad: theta,
+            inliers: Vec::new(),
+            rms_m: 0.0,
+        };
+        // From a fit 1 m and 0.5 deg off, the neighbourhood search finds them all again.
+        let near = super::super::ransac::RigidFit {
+            position_m: [c[0] + 0.8, c[1] - 0.6],
+            theta_rad: theta + 0.01,
+            ..truth.clone()
+        };
+        let (guided, qidx, _) = guided_matches(&cfg, &q, &kf, &pose, &near);
+        assert!(guided.len() >= 190, "{} guided matches", guided.len());
+        let right = guided
+            .iter()
+            .zip(&qidx)
+            .filter(|&(&(_, m), &qi)| {
+                let p = kf.points_m[qi];
+                err(m, [f64::from(p[0]), f64::from(p[1])]) < 1e-6
+            })
+            .count();
+        assert!(right >= 190, "{right} of them the true point");
+        let fit = fit_rigid(&guided, cfg.inlier_m, 0.1, 300, 1).expect("a fit");
+        assert!(err(fit.position_m, c) < 0.05, "{:?}", fit.position_m);
+        assert!(fit.inliers.len() >= 190);
+        // From a fit on the wrong ground (10 m off), nothing matches.
+        let wrong = super::super::ransac::RigidFit {
+            position_m: [c[0] + 10.0, c[1]],
+            ..truth
+        };
+        let (far, _, _) = guided_matches(&cfg, &q, &kf, &pose, &wrong);
+        assert!(
+            far.len() <= 5,
+            "{} guided matches on the wrong ground",
+            far.len()
+        );
+        // Off, it is off.
+        let off = RelocConfig {
+            guided_radius_m: 0.0,
+            ..cfg
+        };
+        assert!(guided_matches(&off, &q, &kf, &pose, &near).0.is_empty());
     }
 
     #[test]
