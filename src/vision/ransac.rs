@@ -20,7 +20,16 @@ pub struct RigidFit {
     pub rms_m: f64,
 }
 
-fn rot(theta: f64, p: [f64; 2]) -> [f64; 2] {
+impl RigidFit {
+    /// Distance from where the fit puts the query offset `a` (position + R(theta) a) to the
+    /// map point `b`, metres.
+    pub fn residual_m(&self, a: [f64; 2], b: [f64; 2]) -> f64 {
+        residual(self.position_m, self.theta_rad, a, b)
+    }
+}
+
+/// `p` rotated by `theta` (anticlockwise seen from above).
+pub fn rot(theta: f64, p: [f64; 2]) -> [f64; 2] {
     let (s, c) = theta.sin_cos();
     [c * p[0] - s * p[1], s * p[0] + c * p[1]]
 }

@@ -28,7 +28,7 @@ use super::config::RelocConfig;
 use super::keyframes::{
     GroundFeatures, KeyframeMap, MapKeyframe, OrbExtractor, hamming, nearest_two,
 };
-use super::ransac::fit_rigid;
+use super::ransac::{fit_rigid, rot};
 use super::vo::FramePose;
 use opencv::core::Mat;
 
@@ -131,6 +131,13 @@ fn drop_below_m(pose: &FramePose, point_alt_m: Option<&f32>) -> Option<f64> {
 /// altitude (its offset scaled by drop / height), not to the query's ground plane: a roof,
 /// a crown or a slope then lands where the map has it ("Points off the ground" in
 /// [`super::keyframes`]).
+/// Keyframe point `i`'s drop below the lens, and the scale of a query offset projected to
+/// it (the query's offsets are on the plane `height_m` under the lens).
+fn point_drop(pose: &FramePose, kf: &MapKeyframe, i: usize) -> (f64, f64) {
+    let drop = drop_below_m(pose, kf.point_alt_m.get(i)).unwrap_or(pose.height_m);
+    (drop, drop / pose.height_m)
+}
+
 fn matches(
     cfg: &RelocConfig,
     q: &GroundFeatures,
@@ -145,8 +152,7 @@ fn matches(
         if best <= cfg.max_hamming && f64::from(best) < cfg.ratio * f64::from(second) {
             let p = kf.points_m[bi];
             let o = q.offsets_m[qi];
-            let drop = drop_below_m(pose, kf.point_alt_m.get(bi)).unwrap_or(pose.height_m);
-            let k = drop / pose.height_m;
+            let (drop, k) = point_drop(pose, kf, bi);
             out.push(([o[0] * k, o[1] * k], [f64::from(p[0]), f64::from(p[1])]));
             idx.push(qi);
             drops.push(drop);
@@ -167,19 +173,14 @@ fn guided_matches(
     fit: &super::ransac::RigidFit,
 ) -> (Pairs, Vec<usize>, Vec<f64>) {
     let r2 = cfg.guided_radius_m.powi(2);
-    let (sin, cos) = fit.theta_rad.sin_cos();
-    // Each point's drop below the lens, and the scale of a query offset projected to it.
     let drops_k: Vec<(f64, f64)> = (0..kf.points_m.len())
-        .map(|i| {
-            let drop = drop_below_m(pose, kf.point_alt_m.get(i)).unwrap_or(pose.height_m);
-            (drop, drop / pose.height_m)
-        })
+        .map(|i| point_drop(pose, kf, i))
         .collect();
     let mut out = Vec::new();
     let mut idx = Vec::new();
     let mut drops = Vec::new();
     for (qi, (qd, o)) in q.descriptors.iter().zip(&q.offsets_m).enumerate() {
-        let ro = [cos * o[0] - sin * o[1], sin * o[0] + cos * o[1]];
+        let ro = rot(fit.theta_rad, *o);
         let (mut best, mut second, mut bi) = (u32::MAX, u32::MAX, usize::MAX);
         for (i, (p, d)) in kf.points_m.iter().zip(&kf.descriptors).enumerate() {
             let k = drops_k[i].1;
@@ -223,13 +224,10 @@ fn rival_consensus(
     if cfg.ambiguity_ratio <= 0.0 {
         return None;
     }
-    let (sin, cos) = fit.theta_rad.sin_cos();
     let far = 2.0 * cfg.inlier_m;
     let (mut explained, mut rest) = (0usize, Vec::new());
     for &(o, p) in pairs {
-        let dx = fit.position_m[0] + cos * o[0] - sin * o[1] - p[0];
-        let dy = fit.position_m[1] + sin * o[0] + cos * o[1] - p[1];
-        if dx.hypot(dy) <= far {
+        if fit.residual_m(o, p) <= far {
             explained += 1;
         } else {
             rest.push((o, p));
@@ -319,28 +317,27 @@ impl Relocalizer {
                 })
                 .flatten()
                 .filter(|g| g.3.inliers.len() > fit.inliers.len());
-            let rival = rival_consensus(
-                &self.cfg,
-                &pairs,
-                guided.as_ref().map_or(&fit, |g| &g.3),
-                max_theta,
-                seed,
-            );
-            let (pairs, qidx, drops, fit) = guided.unwrap_or((pairs, qidx, drops, fit));
+            let ratio_pairs = &pairs;
+            let (pairs, qidx, drops, fit) = match &guided {
+                Some((gp, gi, gd, gf)) => (gp, gi, gd, gf),
+                None => (&pairs, &qidx, &drops, &fit),
+            };
             let n = fit.inliers.len();
             let ratio = n as f64 / pairs.len().max(1) as f64;
             if n > best_any.0 {
                 best_any = (n, ratio);
             }
-            let verified = n >= self.cfg.min_inliers && ratio >= self.cfg.min_inlier_ratio;
-            if let (true, Some(r)) = (verified, &rival) {
+            if n < self.cfg.min_inliers || ratio < self.cfg.min_inlier_ratio {
+                continue;
+            }
+            // The rival is looked for among the ratio-test matches: the guided ones all
+            // agree with the fit by construction.
+            if let Some(r) = rival_consensus(&self.cfg, ratio_pairs, fit, max_theta, seed) {
                 ambiguous.get_or_insert((n, r.0, r.1));
                 continue;
             }
-            if verified {
-                verified_at.push((n, fit.position_m));
-            }
-            if verified && best.as_ref().is_none_or(|b| n > b.0) {
+            verified_at.push((n, fit.position_m));
+            if best.as_ref().is_none_or(|b| n > b.0) {
                 let obs = fit
                     .inliers
                     .iter()
@@ -352,7 +349,7 @@ impl Relocalizer {
                         })
                     })
                     .collect();
-                best = Some((n, ratio, kf.id, fit, obs));
+                best = Some((n, ratio, kf.id, fit.clone(), obs));
             }
         }
         let Some((n, ratio, id, mut fit, obs)) = best else {
