@@ -194,10 +194,11 @@ pub struct MapConfig {
     /// Keyframes kept at most; beyond it the map is culled to 90 %, keeping the way home
     /// (bounded memory).
     pub max_keyframes: usize,
-    /// A keyframe needs the lens at least this high above the ground, metres: the climb out
-    /// of home sees a few metres of ground whose every height error is magnified at the
-    /// homing height (measured on PX4 SIH: fixes on the take-off keyframe were 6.5 m off
-    /// where the others were 2.3 m).
+    /// A keyframe needs the lens at least this high above the ground, metres. The climb out
+    /// of home is mapped from here so that the landing over home, below the homing height,
+    /// has keyframes of its own scale (`reloc.max_scale_ratio` keeps them from queries at
+    /// the homing height: when a query at 30 m could use one, a take-off keyframe gave PX4
+    /// SIH fixes 6.5 m off, and this was 10 m from 2026-12-17 to 2026-12-25).
     pub min_height_m: f64,
 }
 
@@ -207,7 +208,7 @@ impl Default for MapConfig {
             min_overlap: 0.6,
             features: 500,
             max_keyframes: 20_000,
-            min_height_m: 10.0,
+            min_height_m: 3.0,
         }
     }
 }
@@ -246,6 +247,11 @@ pub struct RelocConfig {
     pub ambiguity_ratio: f64,
     /// Keyframes compared per query at most (nearest to the estimate first).
     pub max_candidates: usize,
+    /// A keyframe is compared only when its footprint is within this factor of the query's
+    /// (larger or smaller): ORB's pyramid spans 1.2^7 = 3.6, and the climb out of home maps
+    /// footprints of a few metres that a query at the homing height must not use (a take-off
+    /// keyframe once gave PX4 SIH fixes 6.5 m off).
+    pub max_scale_ratio: f64,
     /// One-sigma error (per axis) of the keyframes' georeferencing, metres: the error of the
     /// GPS-corrected position the autopilot reported while mapping. Added to the fit's own
     /// variance in a fix's covariance. Measured in SITL: the fake's estimate is 0.43 m
@@ -273,10 +279,32 @@ impl Default for RelocConfig {
             guided_radius_m: 2.0,
             ambiguity_ratio: 0.5,
             max_candidates: 8,
+            max_scale_ratio: 3.0,
             ransac_iters: 300,
             map_sigma_m: 0.5,
             refine_pose: true,
         }
+    }
+}
+
+/// At and above this height the reloc ground tolerances (`inlier_m`, `guided_radius_m`)
+/// apply as configured (they were measured at 10-90 m); below it they shrink in proportion
+/// to the height, as the ground a pixel covers does: the climb out of home is mapped from
+/// `map.min_height_m` (3 m, a 4.5 m footprint) so that the landing over home gets fixes, and
+/// a 1 m tolerance there would be a quarter of the footprint.
+pub const FULL_TOLERANCE_HEIGHT_M: f64 = 10.0;
+
+impl RelocConfig {
+    /// These settings for a query with the lens `height_m` above the ground (see
+    /// [`FULL_TOLERANCE_HEIGHT_M`]); a height that is not finite and positive leaves them.
+    pub fn at_height(&self, height_m: f64) -> Self {
+        let k = (height_m / FULL_TOLERANCE_HEIGHT_M).min(1.0);
+        let mut c = self.clone();
+        if k.is_finite() && k > 0.0 {
+            c.inlier_m *= k;
+            c.guided_radius_m *= k;
+        }
+        c
     }
 }
 
@@ -462,6 +490,12 @@ impl VisionConfig {
             errors.push(format!(
                 "reloc.ambiguity_ratio = {}: 0..=1 (0: off)",
                 r.ambiguity_ratio
+            ));
+        }
+        if !(r.max_scale_ratio.is_finite() && (1.0..=100.0).contains(&r.max_scale_ratio)) {
+            errors.push(format!(
+                "reloc.max_scale_ratio = {}: 1..=100",
+                r.max_scale_ratio
             ));
         }
         if !(r.map_sigma_m.is_finite() && (0.0..=100.0).contains(&r.map_sigma_m)) {

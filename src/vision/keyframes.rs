@@ -866,7 +866,7 @@ mod tests {
             height_m,
             alt_m: height_m,
         };
-        for low in [0.5, 9.9, f64::NAN] {
+        for low in [0.5, 2.9, f64::NAN] {
             assert_eq!(
                 m.offer(&mut orb, &img, &pose(low), [0.0, 0.0])
                     .expect("offer"),
@@ -874,11 +874,15 @@ mod tests {
                 "{low}"
             );
         }
-        assert!(
-            m.offer(&mut orb, &img, &pose(30.0), [0.0, 0.0])
-                .expect("offer")
-                .is_some()
-        );
+        // From 3 m up (the climb out of home), and again at a scale 1/min_overlap apart.
+        for high in [3.0, 30.0] {
+            assert!(
+                m.offer(&mut orb, &img, &pose(high), [0.0, 0.0])
+                    .expect("offer")
+                    .is_some(),
+                "{high}"
+            );
+        }
     }
 
     #[test]

@@ -259,16 +259,29 @@ impl Relocalizer {
         self.cfg.gate_floor_m + self.cfg.alpha * prior.since_fix_m.max(0.0)
     }
 
-    /// Keyframes worth comparing for a prior (nearest first, at most `max_candidates`).
-    pub fn candidates<'m>(&self, map: &'m KeyframeMap, prior: &Prior) -> Vec<&'m MapKeyframe> {
+    /// Keyframes worth comparing for a prior and a query whose footprint's short side is
+    /// `footprint_m` (nearest first, at most `max_candidates`): within the gate, and of a
+    /// scale ORB can match (footprints within `max_scale_ratio` of each other; a NaN
+    /// footprint does not filter). The scale is asked before the count is cut: the climb out
+    /// of home leaves small keyframes there that would otherwise take the places of the
+    /// ones a query at the homing height can match.
+    pub fn candidates<'m>(
+        &self,
+        map: &'m KeyframeMap,
+        prior: &Prior,
+        footprint_m: f64,
+    ) -> Vec<&'m MapKeyframe> {
         let gate = self.gate_m(prior);
+        let max_scale = self.cfg.max_scale_ratio;
         let mut c: Vec<&MapKeyframe> = map
             .near(prior.estimate_m, gate + 100.0)
             .into_iter()
             .filter(|k| {
                 let d = (k.ground_center_m[0] - prior.estimate_m[0])
                     .hypot(k.ground_center_m[1] - prior.estimate_m[1]);
+                let scale = f64::from(k.footprint_m) / footprint_m;
                 d <= gate + 0.5 * f64::from(k.footprint_m)
+                    && !(scale > max_scale || scale < 1.0 / max_scale)
             })
             .collect();
         c.truncate(self.cfg.max_candidates);
@@ -283,36 +296,34 @@ impl Relocalizer {
         pose: &FramePose,
         prior: &Prior,
     ) -> Result<Outcome, VisionError> {
-        let cands = self.candidates(map, prior);
+        let cam = &self.orb.camera().cfg;
+        let footprint_m = f64::from(cam.width_px.min(cam.height_px)) * pose.height_m / cam.fx_px;
+        let cands = self.candidates(map, prior, footprint_m);
         if cands.is_empty() {
             return Ok(Outcome::Rejected(Rejection::NoCandidate));
         }
+        // The ground tolerances are metres as measured at the mapped heights; below
+        // `FULL_TOLERANCE_HEIGHT_M` they shrink with the height, as a pixel does.
+        let cfg = self.cfg.at_height(pose.height_m);
+        let cfg = &cfg;
         let q = self.orb.extract(image, pose)?;
-        let max_theta = self.cfg.max_rotation_deg.to_radians();
+        let max_theta = cfg.max_rotation_deg.to_radians();
         let mut best: Option<(usize, f64, u32, super::ransac::RigidFit, Vec<Observation>)> = None;
         let mut best_any = (0usize, 0.0f64);
         let mut ambiguous: Option<(usize, usize, f64)> = None;
         let mut verified_at: Vec<(usize, [f64; 2])> = Vec::new();
         for kf in cands {
-            let (pairs, qidx, drops) = matches(&self.cfg, &q, kf, pose);
+            let (pairs, qidx, drops) = matches(cfg, &q, kf, pose);
             let seed = pose.t_us ^ u64::from(kf.id);
-            let fit_of = |pairs: &Pairs| {
-                fit_rigid(
-                    pairs,
-                    self.cfg.inlier_m,
-                    max_theta,
-                    self.cfg.ransac_iters,
-                    seed,
-                )
-            };
+            let fit_of =
+                |pairs: &Pairs| fit_rigid(pairs, cfg.inlier_m, max_theta, cfg.ransac_iters, seed);
             let Some(fit) = fit_of(&pairs) else {
                 continue;
             };
-            let guide =
-                self.cfg.guided_radius_m > 0.0 && 2 * fit.inliers.len() >= self.cfg.min_inliers;
+            let guide = cfg.guided_radius_m > 0.0 && 2 * fit.inliers.len() >= cfg.min_inliers;
             let guided = guide
                 .then(|| {
-                    let (gp, gi, gd) = guided_matches(&self.cfg, &q, kf, pose, &fit);
+                    let (gp, gi, gd) = guided_matches(cfg, &q, kf, pose, &fit);
                     fit_of(&gp).map(|gf| (gp, gi, gd, gf))
                 })
                 .flatten()
@@ -327,12 +338,12 @@ impl Relocalizer {
             if n > best_any.0 {
                 best_any = (n, ratio);
             }
-            if n < self.cfg.min_inliers || ratio < self.cfg.min_inlier_ratio {
+            if n < cfg.min_inliers || ratio < cfg.min_inlier_ratio {
                 continue;
             }
             // The rival is looked for among the ratio-test matches: the guided ones all
             // agree with the fit by construction.
-            if let Some(r) = rival_consensus(&self.cfg, ratio_pairs, fit, max_theta, seed) {
+            if let Some(r) = rival_consensus(cfg, ratio_pairs, fit, max_theta, seed) {
                 ambiguous.get_or_insert((n, r.0, r.1));
                 continue;
             }
@@ -368,11 +379,11 @@ impl Relocalizer {
         // Two keyframes that verify must agree: a consensus of points above the ground
         // (roofs, trees) shifts a fit by their height / (camera height - theirs) x the
         // baseline to the keyframe's camera, and differently for each keyframe.
-        if self.cfg.ambiguity_ratio > 0.0 {
-            let far = 2.0 * self.cfg.inlier_m;
+        if cfg.ambiguity_ratio > 0.0 {
+            let far = 2.0 * cfg.inlier_m;
             if let Some(&(m, p)) = verified_at.iter().find(|(m, p)| {
                 (p[0] - fit.position_m[0]).hypot(p[1] - fit.position_m[1]) > far
-                    && *m as f64 >= self.cfg.ambiguity_ratio * n as f64
+                    && *m as f64 >= cfg.ambiguity_ratio * n as f64
             }) {
                 return Ok(Outcome::Rejected(Rejection::Ambiguous {
                     inliers: n,
@@ -381,7 +392,7 @@ impl Relocalizer {
                 }));
             }
         }
-        let refined = if self.cfg.refine_pose {
+        let refined = if cfg.refine_pose {
             refine_pose(&self.orb.camera().cfg, pose, &fit, &obs)
         } else {
             None
@@ -406,7 +417,7 @@ impl Relocalizer {
             }));
         }
         // The fit's own noise (rms over the inliers) plus the map's georeferencing error.
-        let var = 4.0 * fit.rms_m.powi(2) / (2.0 * n as f64) + 0.01 + self.cfg.map_sigma_m.powi(2);
+        let var = 4.0 * fit.rms_m.powi(2) / (2.0 * n as f64) + 0.01 + cfg.map_sigma_m.powi(2);
         Ok(Outcome::Fix(RelocFix {
             position_m: fit.position_m,
             cov_m2: [[var, 0.0], [0.0, var]],
@@ -814,6 +825,71 @@ mod tests {
             ..cfg
         };
         assert!(guided_matches(&off, &q, &kf, &pose, &near).0.is_empty());
+    }
+
+    #[test]
+    fn a_query_compares_only_keyframes_of_its_scale_and_tightens_its_tolerances_low() {
+        use crate::vision::camera::CameraModel;
+        use crate::vision::config::{FULL_TOLERANCE_HEIGHT_M, MapConfig};
+        // The climb out of home: keyframes over home at 3, 5, 8.3, 14 and 23 m (footprints
+        // 1.5 x the height), and one at 30 m beside it.
+        let mut map = KeyframeMap::new(MapConfig::default());
+        let (kf, _, _) = twinned_scene([0.0, 0.0], 0.0);
+        for (id, h) in [
+            (1, 3.0),
+            (2, 5.0),
+            (3, 8.3),
+            (4, 14.0),
+            (5, 23.0),
+            (6, 30.0),
+        ] {
+            let c = if id == 6 { [20.0, 0.0] } else { [0.0, 0.0] };
+            map.insert(MapKeyframe {
+                id,
+                camera_m: c,
+                ground_center_m: c,
+                footprint_m: (1.5 * h) as f32,
+                height_m: h as f32,
+                camera_alt_m: h as f32,
+                ..kf.clone()
+            });
+        }
+        let cam = CameraModel::new(&CameraConfig::sitl_default()).expect("camera");
+        let reloc = Relocalizer::new(
+            RelocConfig::default(),
+            OrbExtractor::new(500, cam).expect("orb"),
+        );
+        let prior = Prior {
+            estimate_m: [1.0, 0.0],
+            since_fix_m: 100.0,
+        };
+        let ids = |height_m: f64| -> Vec<u32> {
+            let mut v: Vec<u32> = reloc
+                .candidates(&map, &prior, 1.5 * height_m)
+                .iter()
+                .map(|k| k.id)
+                .collect();
+            v.sort_unstable();
+            v
+        };
+        // At the homing height (30 m) the take-off keyframes below 10 m are not compared.
+        assert_eq!(ids(30.0), vec![4, 5, 6]);
+        // Landing at 4 m: the climb's lowest three; at 1 m only the 3 m one.
+        assert_eq!(ids(4.0), vec![1, 2, 3]);
+        assert_eq!(ids(1.0), vec![1]);
+        // An unknown height does not filter.
+        assert_eq!(ids(f64::NAN).len(), 6);
+        // Tolerances: as configured from 10 m up, in proportion below, untouched by NaN.
+        let cfg = RelocConfig::default();
+        assert_eq!(cfg.at_height(45.0), cfg);
+        assert_eq!(cfg.at_height(f64::NAN), cfg);
+        let low = cfg.at_height(0.25 * FULL_TOLERANCE_HEIGHT_M);
+        assert!(
+            (low.inlier_m - 0.25 * cfg.inlier_m).abs() < 1e-12,
+            "{low:?}"
+        );
+        assert!((low.guided_radius_m - 0.25 * cfg.guided_radius_m).abs() < 1e-12);
+        assert_eq!(low.min_inliers, cfg.min_inliers);
     }
 
     #[test]
