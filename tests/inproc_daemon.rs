@@ -133,6 +133,8 @@ struct Script {
     /// first came within [`OVER_HOME_M`] of home (`INFINITY`: none at all); `None`: fixes as
     /// the odometry makes them (near the mapped path, every second).
     fix_delay_over_home_s: Option<f64>,
+    /// `homing.descend_to_m` (`None`: the daemon's default, 3 m).
+    descend_to_m: Option<f64>,
 }
 
 /// Within this distance of home (metres, the truth) the vehicle is over home for the tests.
@@ -308,7 +310,8 @@ struct Px4Sim {
 #[derive(Debug, Clone, Copy)]
 enum Target {
     Velocity([f64; 3]),
-    Position([f64; 2]),
+    /// North, east, down (the local frame's origin at home).
+    Position([f64; 3]),
 }
 
 impl Px4Sim {
@@ -379,7 +382,7 @@ impl Px4Sim {
                 let target = if velocity_only {
                     Target::Velocity([f64::from(sp.vy), f64::from(sp.vx), -f64::from(sp.vz)])
                 } else {
-                    Target::Position([f64::from(sp.x), f64::from(sp.y)])
+                    Target::Position([f64::from(sp.x), f64::from(sp.y), f64::from(sp.z)])
                 };
                 self.setpoint = Some((t, target));
                 let v = velocity_only.then_some([sp.vx, sp.vy, sp.vz]);
@@ -532,11 +535,13 @@ impl Px4Sim {
                     [0.0; 3]
                 }
                 Some((_, Target::Velocity(v))) => v,
-                Some((_, Target::Position([n, e]))) => {
+                Some((_, Target::Position([n, e, down]))) => {
                     let (de, dn) = (e - self.east_m, n - self.north_m);
                     let d = de.hypot(dn).max(1e-9);
                     let s = (0.8 * d).min(5.0) / d;
-                    [de * s, dn * s, 0.0]
+                    // Vertical as PX4's MPC_Z_VEL_MAX_DN / _UP (1.5 / 3 m/s).
+                    let up = (0.8 * (-down - self.up_m)).clamp(-1.5, 3.0);
+                    [de * s, dn * s, up]
                 }
                 None => [0.0; 3],
             },
@@ -678,10 +683,13 @@ fn state_dir(name: &str) -> std::path::PathBuf {
 /// Flies `script` with the daemon in-process; returns what the simulated PX4 saw.
 async fn fly(name: &str, script: Script) -> Log {
     let dir = state_dir(name);
-    let text = format!(
+    let mut text = format!(
         "[mapping]\nstate_dir = {:?}\n[homing]\nenabled = true\n",
         dir.display().to_string()
     );
+    if let Some(h) = script.descend_to_m {
+        text.push_str(&format!("descend_to_m = {h:?}\n"));
+    }
     let cfg = match config::parse(&text) {
         Ok(c) => c,
         Err(e) => panic!("test config: {e:?}"),
@@ -880,13 +888,22 @@ async fn takes_control_within_the_debounce_streams_setpoints_and_lands_home(ap: 
         "touched down at ({e:.1}, {n:.1}) at {t_td:.1} s; modes {:?}",
         log.modes
     );
-    // Fixes near the mapped path all the way home: the LAND waits for no other.
+    // Fixes near the mapped path all the way home: the LAND waits for no other, only for
+    // the descent over home to homing.descend_to_m (3 m) from the homing height (30 m, at
+    // the model's 1.5 m/s: 18 s and the slow-down).
     let over = log.over_home_after(cut);
     let land = over.and_then(|t| log.land_request_after(t));
     assert!(
-        over.zip(land).is_some_and(|(o, l)| l - o <= 3.0),
+        over.zip(land).is_some_and(|(o, l)| l - o <= 3.0 + 24.0),
         "over home at {over:?}, LAND asked at {land:?}; {:?}",
         log.set_mode
+    );
+    let up_at_land = land
+        .and_then(|l| log.track.iter().find(|p| p.0 >= l))
+        .map(|p| p.3);
+    assert!(
+        up_at_land.is_some_and(|h| h <= 3.0 + 0.8),
+        "LAND asked {up_at_land:?} m above home"
     );
 }
 
@@ -1185,6 +1202,8 @@ async fn over_home_an_unconfirmed_estimate_waits_for_a_fix_before_the_land(ap: A
         let mut script = mission_script(ap);
         let cut = script.gps_cut_s.unwrap_or(f64::NAN);
         script.fix_delay_over_home_s = Some(delay_s);
+        // The wait for a fix alone (over home at the homing height, no descent to hide it).
+        script.descend_to_m = Some(0.0);
         let log = fly(&format!("confirm-{ap:?}-{delay_s}"), script).await;
         let over = log.over_home_after(cut);
         let land = over.and_then(|t| log.land_request_after(t));

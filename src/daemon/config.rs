@@ -159,6 +159,13 @@ pub struct HomingConfig {
     pub setpoint_hz: f64,
     /// At home: `land`, `loiter` or `hand-back`.
     pub at_home: AtHome,
+    /// With `at_home = land`: over home the daemon keeps control and descends on its
+    /// position setpoint (home, in the autopilot's local frame) to this height above home,
+    /// metres, before it hands the touchdown to the autopilot's LAND; 0 hands over at the
+    /// homing height. The autopilot's LAND holds the position it believes it is at when it
+    /// starts: handed over at the homing height, a descent whose estimate the camera's fixes
+    /// corrected on the way down moved the vehicle by the correction (docs/daemon.md).
+    pub descend_to_m: f64,
     /// GPS back mid-homing: `finish` or `rtl`.
     pub on_gps_recovery: OnGpsRecovery,
 }
@@ -173,6 +180,7 @@ impl Default for HomingConfig {
             speed_m_s: 5.0,
             setpoint_hz: 20.0,
             at_home: AtHome::Land,
+            descend_to_m: 3.0,
             on_gps_recovery: OnGpsRecovery::Finish,
         }
     }
@@ -522,6 +530,12 @@ impl Config {
             "homing.altitude_m",
             h.altitude_m.to_string(),
             "must be within 2-500 m",
+        );
+        check(
+            h.descend_to_m.is_finite() && (0.0..=h.altitude_m.max(0.0)).contains(&h.descend_to_m),
+            "homing.descend_to_m",
+            h.descend_to_m.to_string(),
+            "must be within 0 (hand over at the homing height) and homing.altitude_m",
         );
         check(
             h.speed_m_s.is_finite() && h.speed_m_s > 0.0 && h.speed_m_s <= 30.0,

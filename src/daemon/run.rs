@@ -21,7 +21,7 @@
 //! outage and the estimator feed) and `run/telemetry.rs` (what the autopilot sends, home and
 //! the map, poses for the vision thread).
 
-use super::config::{Config, EstimatorSource, OnGpsRecovery};
+use super::config::{AtHome, Config, EstimatorSource, OnGpsRecovery};
 use super::detector::{Detector, GpsHealth, GpsSample};
 use super::estimator::{Estimate, Output, PositionSource, SitlOdometryConfig, SitlOdometryUdp};
 use super::executor::{
@@ -148,8 +148,10 @@ struct HomingState {
     executor: Option<Executor>,
     /// Braking on a quiet position source (see [`ESTIMATE_BRAKE_S`]).
     braking: bool,
-    /// When the executor reported the vehicle over home (it is settling there).
+    /// When the executor reported the vehicle over home (it is settling there), and its
+    /// height above home then.
     arrived_s: Option<f64>,
+    arrived_up_m: Option<f64>,
     /// The position setpoint held over home (autopilot local NED), once there.
     hold_at: Option<NedM>,
     /// The planner runs off the control loop (a blocking thread); its answers come back here.
@@ -278,8 +280,14 @@ enum Planned {
 const SETTLE_SPEED_M_S: f64 = 0.5;
 /// ... within this distance of home by the estimate, metres;
 const SETTLE_RADIUS_M: f64 = 1.5;
-/// the hand-over waits at most this long, seconds.
+/// the hand-over waits at most this long, seconds, plus the descent to
+/// `homing.descend_to_m` at [`DESCENT_MIN_M_S`];
 const SETTLE_MAX_S: f64 = 15.0;
+/// the slowest descent waited for, m/s (PX4's MPC_Z_VEL_MAX_DN is 1.5 by default, ArduPilot's
+/// WPNAV_SPEED_DN 1.5);
+const DESCENT_MIN_M_S: f64 = 0.5;
+/// and the descent counts as done within this of `homing.descend_to_m`, metres.
+const DESCENT_DONE_M: f64 = 0.7;
 /// Over home, an estimate the odometry alone has carried farther than this since the last
 /// camera fix (metres) is first confirmed by a fix there (the take-off area is mapped) ...
 const CONFIRM_FLOWN_M: f64 = 10.0;
@@ -567,6 +575,7 @@ impl Daemon {
                 executor: None,
                 braking: false,
                 arrived_s: None,
+                arrived_up_m: None,
                 hold_at: None,
                 plans_tx,
                 plans_rx,

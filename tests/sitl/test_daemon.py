@@ -305,6 +305,13 @@ def test_the_vision_feed_aids_the_landing_down_to_a_metre(flavour: str) -> None:
     assert min(aided) <= 1.5, f"vision aid ended {min(aided):.2f} m up"
     err = r.home_error_m()
     assert err is not None and err <= 3.0, err
+    # The daemon descends over home itself (homing.descend_to_m, 3 m) before the LAND: the
+    # autopilot's LAND holds where it believes it is at its start, and on PX4 SIH a LAND
+    # handed over at 30 m moved with the camera's corrections on the way down (touchdowns
+    # 1.7-4.1 m from home, 2026-12-22..25). Handed over at 30 m this fails.
+    assert land["z_u_m"] <= 3.0 + 1.5, (land["z_u_m"], r.first(event="arrived"))
+    over = r.first(event="over_home")
+    assert over and over["descend_to_m"] == 3.0, over
 
 
 def test_a_broken_drift_bound_ends_in_a_landing_not_a_fly_away() -> None:

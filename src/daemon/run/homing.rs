@@ -161,7 +161,12 @@ impl Daemon {
                     // Over home by the estimate; the hand-over waits until the vehicle has
                     // stopped there (see `settle_at_home`).
                     self.homing.arrived_s = Some(self.now());
-                    self.emit(json!({"event": "over_home", "estimate": self.estimate.map(|e| [e.position.x, e.position.y])}));
+                    self.homing.arrived_up_m = self.height_up_m();
+                    self.emit(json!({
+                        "event": "over_home",
+                        "estimate": self.estimate.map(|e| [e.position.x, e.position.y]),
+                        "up_m": self.homing.arrived_up_m, "descend_to_m": self.descend_to_m(),
+                    }));
                 }
                 Progress::Fault(why) => {
                     self.homing.arrived_s = None;
@@ -215,6 +220,13 @@ impl Daemon {
         self.recorder.setpoint(t, kind, None, &stop, None);
     }
 
+    /// The height above home the daemon descends to over home before LAND, if it does
+    /// (`homing.at_home = land` and `homing.descend_to_m` > 0).
+    pub(super) fn descend_to_m(&self) -> Option<f64> {
+        let h = &self.cfg.homing;
+        (h.at_home == AtHome::Land && h.descend_to_m > 0.0).then_some(h.descend_to_m)
+    }
+
     pub(super) fn height_up_m(&self) -> Option<f64> {
         match self.vehicle.local {
             Some(l) => Some(-l.position.down_m),
@@ -255,12 +267,27 @@ impl Daemon {
             .map(|e| e.position)
             .or_else(|| self.position())
             .is_some_and(|p| p.norm() <= SETTLE_RADIUS_M);
-        let still = near && speed.is_some_and(|v| v <= SETTLE_SPEED_M_S);
+        // Descending to the hand-over height (only on the position setpoint over home: the
+        // velocity fallback holds the homing height): done within DESCENT_DONE_M of it (or
+        // with no height to tell), waited for at DESCENT_MIN_M_S from the height at arrival.
+        let descending = self.homing.hold_at.and(self.descend_to_m());
+        let (low, descent_s) = match descending {
+            Some(h) => (
+                self.height_up_m().is_none_or(|up| up <= h + DESCENT_DONE_M),
+                self.homing
+                    .arrived_up_m
+                    .map_or(0.0, |up| (up - h).max(0.0) / DESCENT_MIN_M_S),
+            ),
+            None => (true, 0.0),
+        };
+        let still = near && low && speed.is_some_and(|v| v <= SETTLE_SPEED_M_S);
         // The odometry's distance since the last fix (or the last GPS position at the cut).
         let since_fix_m = self.estimate.map(|e| e.since_fix_m);
         let confirmed = since_fix_m.is_some_and(|m| m <= CONFIRM_FLOWN_M);
         let waited_s = t - since;
-        if !((still && (confirmed || waited_s >= CONFIRM_MAX_S)) || waited_s >= SETTLE_MAX_S) {
+        if !((still && (confirmed || waited_s >= CONFIRM_MAX_S))
+            || waited_s >= SETTLE_MAX_S + descent_s)
+        {
             return;
         }
         self.homing.arrived_s = None;
@@ -273,7 +300,7 @@ impl Daemon {
             "legs": stats.legs, "fixes": stats.fixes, "source": source,
             "control_after_loss_s": stats.control_s.zip(stats.lost_s).map(|(c, l)| c - l),
             "settled": still, "settle_s": waited_s, "speed_m_s": speed,
-            "confirmed": confirmed, "since_fix_m": since_fix_m,
+            "confirmed": confirmed, "since_fix_m": since_fix_m, "up_m": self.height_up_m(),
         }));
         self.post(Event::ArrivedHome);
     }
@@ -367,7 +394,11 @@ impl Daemon {
             // No estimate for a while: stop where the vehicle is (its own velocity estimate
             // still holds for seconds on the IMU) rather than fly on blind.
             self.send_zero_velocity(t, ms, "brake").await;
-        } else if let (Some(pos), Some(ex)) = (self.position(), &mut self.homing.executor) {
+        } else if let (Some(pos), descend_to_m, Some(ex)) = (
+            self.position(),
+            self.descend_to_m(),
+            &mut self.homing.executor,
+        ) {
             let (sp, progress) = ex.step(pos, alt);
             let target = match ex.leg() {
                 ActiveLeg::Follow {
@@ -375,14 +406,16 @@ impl Daemon {
                 } => waypoints.get(*next).map(|w| [w.x, w.y]),
                 _ => None,
             };
-            // Over home: a position setpoint there, at the height flown now, in the
-            // autopilot's local frame (home frame + the measured EKF-origin offset).
+            // Over home: a position setpoint there, in the autopilot's local frame (home
+            // frame + the measured EKF-origin offset), at the height flown now or, to land,
+            // `homing.descend_to_m` above home (never higher than now).
             let hold_at = match (ex.leg(), self.vehicle.local, self.ned_offset) {
                 (ActiveLeg::Home, Some(l), Some((dn, de))) => {
                     Some(*self.homing.hold_at.get_or_insert(NedM {
                         north_m: ex.map().goal().y + dn,
                         east_m: ex.map().goal().x + de,
-                        down_m: l.position.down_m,
+                        down_m:
+                            descend_to_m.map_or(l.position.down_m, |h| l.position.down_m.max(-h)),
                     }))
                 }
                 _ => {
