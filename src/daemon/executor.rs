@@ -85,6 +85,14 @@ fn nearest_segment_ahead(start: EnuM, waypoints: &[EnuM], next: usize, pos: EnuM
 /// point before a shortcut starts there.
 pub const JOIN_M: f64 = 3.0;
 
+/// A shortcut whose estimate passes its line's crossing with no fix at all on the leg ends
+/// there (planned from the crossing, as if a fix had come) while the drift bound puts the
+/// truth within this of the estimate, metres (the chord 2 sin(alpha / 2) x the distance
+/// flown on the leg: 57 m of leg at alpha = 10 deg). The camera's footprint at the homing
+/// height is 45 m or more, so the next leg, along the mapped path, still flies over the ground
+/// it mapped. Beyond it the leg flies on to its bound as before.
+const UNFIXED_CROSSING_MAX_ERR_M: f64 = 10.0;
+
 /// A mapped segment within this of a shortcut's origin (metres) is one the leg started on.
 const START_SEGMENT_M: f64 = 0.5;
 
@@ -763,6 +771,36 @@ impl Executor {
                 }
             }
         }
+        // Past the crossing with no fix on the leg at all (the camera did not relocalize over
+        // it: a changed light, ground it matches poorly): the leg ends at the crossing, the
+        // estimate's own, planned from there, while the drift bound keeps the truth near it.
+        // Flying on, the leg left the map behind: on the SITL hard world (orbit mission, the
+        // sun moved) a shortcut that crossed the take-off leg 22 m short of home, its estimate
+        // within 1 m of the truth, flew past home to its 109 m bound and landed 69 m away.
+        if let ActiveLeg::Shortcut {
+            origin,
+            origin_seg,
+            direction,
+            cross_m,
+            flown_m,
+            deferred: None,
+            ..
+        } = self.leg
+            && cross_m > 0.0
+            && (pos - origin).dot(direction.scaled(1.0)) >= cross_m + JOIN_M
+            && 2.0 * (0.5 * self.cfg.drift.alpha_rad()).sin() * flown_m
+                <= UNFIXED_CROSSING_MAX_ERR_M
+        {
+            let at = PathPos {
+                pos: origin,
+                seg: origin_seg,
+            };
+            if let Some(c) = first_crossing(&self.map, &at, direction)
+                && let Err(e) = self.plan(&c.at, pos, &mut out)
+            {
+                out.push(Progress::Fault(format!("planner: {e}")));
+            }
+        }
         // Trips on NaN too.
         if let ActiveLeg::Shortcut { flown_m, max_m, .. } = self.leg
             && (flown_m.is_nan() || flown_m > max_m)
@@ -1290,6 +1328,79 @@ mod tests {
         assert!(
             along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
             "{along_m} vs {cross_m}"
+        );
+    }
+
+    #[test]
+    fn a_shortcut_past_its_crossing_with_no_fix_at_all_ends_there_while_the_bound_is_tight() {
+        // As the fleet's hard-world orbit (px4 run 3, 2026-12-25): a shortcut that crosses
+        // the take-off leg a few tens of metres from its start, short of home; the camera
+        // relocalizes nowhere on it (the sun moved).
+        let pts = vec![
+            EnuM::new(0.0, 0.0),
+            EnuM::new(-60.0, 0.0),
+            EnuM::new(-60.0, 30.0),
+            EnuM::new(-30.0, 30.0),
+        ];
+        let (mut ex, _) = on_a_shortcut_of(pts);
+        let ActiveLeg::Shortcut {
+            origin,
+            direction,
+            cross_m,
+            ..
+        } = ex.leg
+        else {
+            panic!("{:?}", ex.leg);
+        };
+        assert!(cross_m > 0.0, "a line with a crossing: {:?}", ex.leg);
+        let chord = 2.0 * (0.5 * ex.cfg.drift.alpha_rad()).sin();
+        let mut est = origin + direction.scaled(10.0);
+        let mut log = Vec::new();
+        let mut ended = None;
+        for _ in 0..20_000 {
+            let (sp, p) = ex.step(est, 30.0);
+            assert!(!p.iter().any(|p| matches!(p, Progress::Fault(_))), "{p:?}");
+            if ended.is_none() && p.iter().any(|p| matches!(p, Progress::Leg { .. })) {
+                ended = Some(est);
+            }
+            log.extend(p.clone());
+            if log.iter().any(|p| matches!(p, Progress::Arrived)) {
+                break;
+            }
+            est = est + sp.vel_m_s * 0.05;
+        }
+        let at = ended.expect("the leg never ended");
+        let along_m = (at - origin).dot(direction.scaled(1.0));
+        assert!(
+            along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
+            "ended {along_m:.1} m along, crossing at {cross_m:.1} m"
+        );
+        assert!(chord * along_m <= UNFIXED_CROSSING_MAX_ERR_M, "{along_m}");
+        assert!(
+            log.iter().any(|p| matches!(p, Progress::Arrived)),
+            "not home: {log:?}"
+        );
+        assert!(est.norm() <= 1.0, "{est:?}");
+        // A crossing farther out than the bound allows: the leg flies on past it, to its
+        // fault bound (a fix would still end it), as before.
+        let far: Vec<EnuM> = the_l().iter().map(|p| *p * 3.0).collect();
+        let (mut ex, mut est) = on_a_shortcut_of(far);
+        let ActiveLeg::Shortcut { cross_m, .. } = ex.leg else {
+            panic!("{:?}", ex.leg);
+        };
+        assert!(chord * cross_m > UNFIXED_CROSSING_MAX_ERR_M, "{cross_m}");
+        let mut progress = Vec::new();
+        for _ in 0..20_000 {
+            let (sp, p) = ex.step(est, 30.0);
+            progress.extend(p);
+            if !progress.is_empty() {
+                break;
+            }
+            est = est + sp.vel_m_s * 0.05;
+        }
+        assert!(
+            matches!(progress.as_slice(), [Progress::Fault(m)] if m.contains("drift bound")),
+            "{progress:?}"
         );
     }
 
