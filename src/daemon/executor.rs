@@ -1299,15 +1299,7 @@ mod tests {
         // the shortcut go on, then the camera gives no fix over the crossing itself. The
         // leg must not fly on to the fault bound: past the crossing it ends at that fix.
         let (mut ex, _) = on_a_shortcut();
-        let ActiveLeg::Shortcut {
-            origin,
-            direction,
-            cross_m,
-            ..
-        } = ex.leg
-        else {
-            panic!("{:?}", ex.leg);
-        };
+        let (origin, direction, cross_m) = shortcut_line(&ex);
         let fix = origin + direction.scaled(cross_m - 12.0);
         let off_m = crate::planner::corridor::dist_to_map_m(ex.map(), fix);
         assert!(off_m > JOIN_M, "{fix:?} {off_m}");
@@ -1323,12 +1315,38 @@ mod tests {
             }
             est = est + sp.vel_m_s * 0.05;
         }
+        ended_past_the_crossing(ended, origin, direction, cross_m);
+    }
+
+    /// The shortcut being flown: its origin, direction and crossing distance.
+    fn shortcut_line(ex: &Executor) -> (EnuM, UnitDir, f64) {
+        let ActiveLeg::Shortcut {
+            origin,
+            direction,
+            cross_m,
+            ..
+        } = ex.leg
+        else {
+            panic!("not on a shortcut: {:?}", ex.leg);
+        };
+        (origin, direction, cross_m)
+    }
+
+    /// Where a leg ended (`None`: it did not), metres along its line from `origin`, asserted
+    /// to be between `cross_m + JOIN_M` and a metre more.
+    fn ended_past_the_crossing(
+        ended: Option<EnuM>,
+        origin: EnuM,
+        direction: UnitDir,
+        cross_m: f64,
+    ) -> f64 {
         let at = ended.expect("the leg never ended");
         let along_m = (at - origin).dot(direction.scaled(1.0));
         assert!(
             along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
-            "{along_m} vs {cross_m}"
+            "ended {along_m:.1} m along, crossing at {cross_m:.1} m"
         );
+        along_m
     }
 
     #[test]
@@ -1343,15 +1361,7 @@ mod tests {
             EnuM::new(-30.0, 30.0),
         ];
         let (mut ex, _) = on_a_shortcut_of(pts);
-        let ActiveLeg::Shortcut {
-            origin,
-            direction,
-            cross_m,
-            ..
-        } = ex.leg
-        else {
-            panic!("{:?}", ex.leg);
-        };
+        let (origin, direction, cross_m) = shortcut_line(&ex);
         assert!(cross_m > 0.0, "a line with a crossing: {:?}", ex.leg);
         let chord = 2.0 * (0.5 * ex.cfg.drift.alpha_rad()).sin();
         let mut est = origin + direction.scaled(10.0);
@@ -1369,12 +1379,7 @@ mod tests {
             }
             est = est + sp.vel_m_s * 0.05;
         }
-        let at = ended.expect("the leg never ended");
-        let along_m = (at - origin).dot(direction.scaled(1.0));
-        assert!(
-            along_m >= cross_m + JOIN_M && along_m <= cross_m + JOIN_M + 1.0,
-            "ended {along_m:.1} m along, crossing at {cross_m:.1} m"
-        );
+        let along_m = ended_past_the_crossing(ended, origin, direction, cross_m);
         assert!(chord * along_m <= UNFIXED_CROSSING_MAX_ERR_M, "{along_m}");
         assert!(
             log.iter().any(|p| matches!(p, Progress::Arrived)),
