@@ -1390,9 +1390,7 @@ mod tests {
         // fault bound (a fix would still end it), as before.
         let far: Vec<EnuM> = the_l().iter().map(|p| *p * 3.0).collect();
         let (mut ex, mut est) = on_a_shortcut_of(far);
-        let ActiveLeg::Shortcut { cross_m, .. } = ex.leg else {
-            panic!("{:?}", ex.leg);
-        };
+        let (_, _, cross_m) = shortcut_line(&ex);
         assert!(chord * cross_m > UNFIXED_CROSSING_MAX_ERR_M, "{cross_m}");
         let mut progress = Vec::new();
         for _ in 0..20_000 {

@@ -297,7 +297,9 @@ impl Relocalizer {
         prior: &Prior,
     ) -> Result<Outcome, VisionError> {
         let cam = &self.orb.camera().cfg;
-        let footprint_m = f64::from(cam.width_px.min(cam.height_px)) * pose.height_m / cam.fx_px;
+        // As the map measures a keyframe's (`KeyframeMap::offer`).
+        let footprint_m = super::geometry::GroundProjector::new(cam, pose.attitude, pose.height_m)
+            .footprint_width_m(cam.width_px.min(cam.height_px));
         let cands = self.candidates(map, prior, footprint_m);
         if cands.is_empty() {
             return Ok(Outcome::Rejected(Rejection::NoCandidate));
